@@ -1,0 +1,117 @@
+"""Run independent jobs (one per scan, one per sequence) on local processes or a Dask cluster.
+
+Pipelines take a *mapper*: ``mapper(fn, items)`` yields ``(index, result)`` pairs as jobs finish, where
+``result`` is the job's return value or the exception it raised (so one bad input never stops the rest).
+``make_mapper(workers, scheduler)`` builds one from the command-line options:
+
+- ``scheduler`` given: the jobs run on that Dask distributed cluster (``tcp://HOST:PORT``); a scheduler
+  that does not answer within ``connect_timeout_s`` is a clear error.
+- otherwise ``workers`` local processes (``workers <= 1``: in this process, in order).
+
+A job whose worker process dies is retried up to ``retries`` times before it is reported as failed.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+
+Mapper = Callable[[Callable, Sequence], Iterator[tuple[int, object]]]
+
+
+class WorkerDied(RuntimeError):
+    """A job's worker process died more often than the retry budget allows."""
+
+
+class SchedulerUnreachable(ConnectionError):
+    """The Dask scheduler address did not answer."""
+
+
+def _single_threaded_worker() -> None:
+    # Each worker gets one core's worth of threads; N workers then use N cores, not N x cores.
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = "1"
+
+
+def serial_map(fn: Callable, items: Sequence) -> Iterator[tuple[int, object]]:
+    """Run the jobs one after the other in this process."""
+    for i, item in enumerate(items):
+        try:
+            yield i, fn(item)
+        except Exception as exc:  # reported per job, like the parallel mappers do
+            yield i, exc
+
+
+def process_map(workers: int, retries: int = 2) -> Mapper:
+    """A mapper over ``workers`` local processes (spawned, single-threaded each)."""
+
+    def mapper(fn: Callable, items: Sequence) -> Iterator[tuple[int, object]]:
+        pending = list(range(len(items)))
+        attempts = dict.fromkeys(pending, 0)
+        while pending:
+            with ProcessPoolExecutor(
+                max_workers=min(workers, len(pending)), initializer=_single_threaded_worker,
+                mp_context=_spawn_context(),
+            ) as pool:
+                futures = {pool.submit(fn, items[i]): i for i in pending}
+                pending = []
+                waiting = set(futures)
+                while waiting:
+                    done, waiting = wait(waiting, return_when=FIRST_COMPLETED)
+                    for fut in done:
+                        i = futures[fut]
+                        try:
+                            yield i, fut.result()
+                        except BrokenProcessPool:
+                            attempts[i] += 1
+                            if attempts[i] > retries:
+                                yield i, WorkerDied(f"the worker process died {attempts[i]} times on job {i}")
+                            else:
+                                pending.append(i)
+                        except Exception as exc:
+                            yield i, exc
+
+    return mapper
+
+
+def _spawn_context():
+    import multiprocessing
+
+    return multiprocessing.get_context("spawn")
+
+
+def dask_map(scheduler: str, retries: int = 2, connect_timeout_s: float = 5.0) -> Mapper:
+    """A mapper over a Dask distributed cluster at ``scheduler`` (e.g. ``tcp://10.0.0.5:8786``)."""
+    from distributed import Client
+
+    try:
+        client = Client(scheduler, timeout=connect_timeout_s, set_as_default=False)
+    except (OSError, TimeoutError) as exc:
+        raise SchedulerUnreachable(
+            f"no Dask scheduler answered at {scheduler} within {connect_timeout_s:g} s ({exc.__class__.__name__}); "
+            "start one with `dask scheduler` and workers with `dask worker ADDRESS`, or drop --scheduler to run locally"
+        ) from None
+
+    def mapper(fn: Callable, items: Sequence) -> Iterator[tuple[int, object]]:
+        from distributed import as_completed
+
+        futures = {client.submit(fn, item, retries=retries, pure=False): i for i, item in enumerate(items)}
+        for fut in as_completed(futures):
+            i = futures[fut]
+            try:
+                yield i, fut.result()
+            except Exception as exc:
+                yield i, exc
+
+    mapper.client = client  # callers may close it when done
+    return mapper
+
+
+def make_mapper(workers: int | None = None, scheduler: str | None = None, retries: int = 2) -> Mapper:
+    """The mapper for ``--workers N`` / ``--scheduler ADDRESS`` (default: one process per core)."""
+    if scheduler:
+        return dask_map(scheduler, retries=retries)
+    n = (os.cpu_count() or 1) if workers is None else workers
+    return serial_map if n <= 1 else process_map(n, retries=retries)
