@@ -90,5 +90,5 @@ def write_npz(asset: BodyAsset, path: str | Path, overwrite: bool = False) -> Pa
                 info.compress_type = zipfile.ZIP_DEFLATED
                 info.external_attr = 0o644 << 16
                 with zf.open(info, "w", force_zip64=True) as fh:
-                    np.lib.format.write_array(fh, np.ascontiguousarray(arrays[name]), allow_pickle=False)
+                    np.lib.format.write_array(fh, np.asarray(arrays[name]), allow_pickle=False)
     return Path(path)
