@@ -129,16 +129,24 @@ class BodyAsset:
         )
 
     @cached_property
-    def skin_weight_matrix(self) -> np.ndarray:
-        """(k, J) dense float64 skin weights (zeros where a joint has no influence)."""
-        w = np.zeros((self.n_vertices, self.n_joints))
-        np.add.at(w, (np.arange(self.n_vertices)[:, None], self.skin_joint_indices), self.skin_joint_weights)
-        return w
+    def skin_weight_matrix(self) -> scipy.sparse.csr_matrix:
+        """(k, J) sparse float64 skin weights (``.toarray()`` for the dense matrix)."""
+        k, n = self.skin_joint_indices.shape
+        return scipy.sparse.csr_matrix(
+            (self.skin_joint_weights.astype(np.float64).ravel(), self.skin_joint_indices.ravel(), np.arange(0, k * n + 1, n)),
+            shape=(k, self.n_joints),
+        )
 
     @cached_property
     def shape_basis(self) -> np.ndarray:
         """(t, 3k) float64 components scaled to one standard deviation: row i = sqrt(lambda_i) e_i."""
         return (np.sqrt(self.variances)[:, None] * self.components.reshape(self.n_components, -1)).astype(np.float64)
+
+    @cached_property
+    def rest_frames(self) -> np.ndarray:
+        """(J, 3, 3) float64 joint rest frames, re-orthonormalised (float32 storage is off by ~1e-7)."""
+        u, _, vt = np.linalg.svd(self.joint_orientations.astype(np.float64))
+        return u @ vt
 
     @cached_property
     def joint_depth_levels(self) -> list[np.ndarray]:
@@ -222,22 +230,18 @@ class BodyAsset:
         The skinning transform of joint j is ``A_j = G_j @ [I | -rest_joints_j]``.
         """
         B = pose.shape[0]
-        orient = self.joint_orientations.astype(np.float64)
-        local = orient @ rodrigues(pose) @ np.swapaxes(orient, -1, -2)  # (B, J, 3, 3) in asset axes
-        rot = np.empty_like(local)
-        pos = np.empty((B, self.n_joints, 3))
+        # O R(theta) O^T = R(O theta): a rotation in the joint's rest frame, expressed in asset axes
+        local = rodrigues(np.einsum("jxy,bjy->bjx", self.rest_frames, pose))  # (B, J, 3, 3)
         parents = self.joint_parents
-        for level in self.joint_depth_levels:
-            par = parents[level]
-            roots = par < 0
-            if roots.all():
-                rot[:, level] = local[:, level]
-                pos[:, level] = rest_joints[:, level]
-                continue
-            p = np.where(roots, level, par)
-            offset = rest_joints[:, level] - np.where(roots[:, None], 0.0, rest_joints[:, p])
+        offsets = rest_joints.copy()
+        offsets[:, 1:] -= rest_joints[:, parents[1:]]  # validation guarantees the single root is joint 0
+        rot = np.empty_like(local)
+        pos = np.empty_like(offsets)
+        rot[:, 0], pos[:, 0] = local[:, 0], rest_joints[:, 0]
+        for level in self.joint_depth_levels[1:]:
+            p = parents[level]
             rot[:, level] = rot[:, p] @ local[:, level]
-            pos[:, level] = np.einsum("bjxy,bjy->bjx", rot[:, p], offset) + pos[:, p]
+            pos[:, level] = (rot[:, p] @ offsets[:, level, :, None])[..., 0] + pos[:, p]
         g = np.zeros((B, self.n_joints, 4, 4))
         g[..., :3, :3] = rot
         g[..., :3, 3] = pos
@@ -248,16 +252,25 @@ class BodyAsset:
 def rodrigues(axis_angle: np.ndarray) -> np.ndarray:
     """Rotation matrices (..., 3, 3) from axis-angle vectors (..., 3) in radians."""
     aa = np.asarray(axis_angle, dtype=np.float64)
-    angle = np.linalg.norm(aa, axis=-1, keepdims=True)
-    small = angle < 1e-12
-    axis = aa / np.where(small, 1.0, angle)
-    x, y, z = np.moveaxis(axis, -1, 0)
-    zero = np.zeros_like(x)
-    k = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], axis=-1).reshape(aa.shape[:-1] + (3, 3))
-    s = np.sin(angle)[..., None]
-    c = np.cos(angle)[..., None]
-    eye = np.broadcast_to(np.eye(3), k.shape)
-    return eye + s * k + (1.0 - c) * (k @ k)
+    angle = np.sqrt((aa * aa).sum(axis=-1))
+    safe = np.where(angle < 1e-12, 1.0, angle)
+    x, y, z = (aa / safe[..., None]).transpose((aa.ndim - 1,) + tuple(range(aa.ndim - 1)))
+    s, c = np.sin(angle), np.cos(angle)
+    t = 1.0 - c
+    xs, ys, zs = x * s, y * s, z * s
+    xt, yt = x * t, y * t
+    xyt, xzt, yzt = xt * y, xt * z, yt * z
+    r = np.empty(aa.shape[:-1] + (3, 3))
+    r[..., 0, 0] = c + xt * x
+    r[..., 0, 1] = xyt - zs
+    r[..., 0, 2] = xzt + ys
+    r[..., 1, 0] = xyt + zs
+    r[..., 1, 1] = c + yt * y
+    r[..., 1, 2] = yzt - xs
+    r[..., 2, 0] = xzt - ys
+    r[..., 2, 1] = yzt + xs
+    r[..., 2, 2] = c + z * z * t
+    return r
 
 
 def skinning_transforms(joint_transforms: np.ndarray, rest_joints: np.ndarray) -> np.ndarray:
@@ -277,13 +290,17 @@ def skin_vertices(rest_vertices: np.ndarray, transforms: np.ndarray, weights: np
     Args:
         rest_vertices: (B, k, 3) rest-posture vertices.
         transforms: (B, J, 3, 4) skinning transforms from ``skinning_transforms``.
-        weights: (k, J) skin weights, rows summing to 1.
+        weights: (k, J) skin weights (dense or scipy sparse), rows summing to 1.
     Returns:
         (B, k, 3) posed vertices.
     """
     B, J = transforms.shape[:2]
-    blended = (weights @ transforms.reshape(B, J, 12)).reshape(B, -1, 3, 4)  # (B, k, 3, 4)
-    return np.einsum("bkxy,bky->bkx", blended[..., :3], rest_vertices) + blended[..., 3]
+    m = weights @ transforms.reshape(B, J, 12).transpose(1, 0, 2).reshape(J, B * 12)  # blended 3x4 per vertex
+    m = np.asarray(m).reshape(-1, B, 12).transpose(1, 0, 2)  # (B, k, 12), row-major 3x4
+    x, y, z = rest_vertices[..., 0], rest_vertices[..., 1], rest_vertices[..., 2]
+    return np.stack(
+        [m[..., 4 * r] * x + m[..., 4 * r + 1] * y + m[..., 4 * r + 2] * z + m[..., 4 * r + 3] for r in range(3)], axis=-1
+    )
 
 
 # ----------------------------------------------------------------- containers

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -47,7 +48,7 @@ def read_npz_arrays(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
                     raise AssetError(path, [f"array {name!r} cannot be read: {exc}"]) from None
     except AssetError:
         raise
-    except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, OSError, ValueError) as exc:
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, zlib.error, EOFError, OSError, ValueError, KeyError) as exc:
         raise AssetError(path, [f"not a readable npz archive (truncated or corrupt): {exc}"]) from None
     if "metadata" not in arrays:
         raise AssetError(path, ["missing 'metadata' (a JSON string)"])
