@@ -236,7 +236,7 @@ def animation_transforms(asset: BodyAsset, translations, poses, shapes, bind_sha
     bind_rest = asset.joints_of(asset.shaped_vertices(bind_shape))
     g = asset.forward_kinematics(rest, poses)  # (F, J, 4, 4) rotation in asset axes, posed centre
     g[..., :3, 3] += translations[:, None, :] - np.einsum("fjxy,fjy->fjx", g[..., :3, :3], rest - bind_rest)
-    g[..., :3, :3] = g[..., :3, :3] @ asset.joint_orientations.astype(np.float64)
+    g[..., :3, :3] = g[..., :3, :3] @ asset.rest_frames
     return local_matrices(g, asset.joint_parents)
 
 
