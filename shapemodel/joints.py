@@ -18,7 +18,8 @@ Rules (``rule_joints``):
 - spine: centroid of the horizontal torso section at the omphalion.
 - chest: centroid of the horizontal torso section at 60 % of the way from omphalion to suprasternale height.
 - neck: midpoint of cervicale and suprasternale.
-- head: centroid of the horizontal section 40 % of the way from the neck joint to the vertex (head top).
+- head (the head's pivot on the neck, near the atlanto-occipital joint): centroid of the horizontal section
+  of the head through the nose tip (pronasale).
 - bone ends of the leaf joints: head -> vertex, wrist -> hand tip, ankle -> toe tip.
 """
 
@@ -26,8 +27,8 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.optimize
-import trimesh
-from matplotlib.path import Path as PolygonPath
+import scipy.sparse
+import scipy.sparse.csgraph
 
 from .skeleton import JOINT_NAMES, UP
 
@@ -44,64 +45,121 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
-def section_centroid(mesh: trimesh.Trimesh, origin: np.ndarray, normal: np.ndarray, hint: np.ndarray) -> np.ndarray:
-    """Area centroid (3,) of the closed cross-section loop of ``mesh`` in the plane (origin, normal).
+class MeshSections:
+    """Planar cross-sections of meshes of one (closed, consistently oriented) topology, vectorised.
 
-    The loop whose polygon contains ``hint`` (projected into the plane) is used; if none does, the loop
-    passing closest to ``hint``. Raises ValueError when the plane misses the mesh.
+    Build once per topology (``faces`` (m, 3)); ``centroid`` then cuts any vertex set of that topology.
+    The section is not chained into polylines: loops are the connected components of the crossed faces,
+    and areas, centroids and point-in-loop tests are sums over the loops' segments (Green's theorem and a
+    ray-crossing count), which needs no ordering.
     """
-    normal = _unit(np.asarray(normal, float))
-    section = mesh.section(plane_origin=origin, plane_normal=normal)
-    if section is None:
-        raise ValueError(f"the plane through {np.round(origin, 3)} misses the body surface")
-    e1 = _unit(np.cross(normal, [1.0, 0.0, 0.0] if abs(normal[0]) < 0.9 else [0.0, 1.0, 0.0]))
-    e2 = np.cross(normal, e1)
-    to2d = lambda p: np.stack([(p - origin) @ e1, (p - origin) @ e2], axis=-1)  # noqa: E731
-    h2 = to2d(np.asarray(hint, float))
-    best, best_key = None, None
-    for loop in section.discrete:
-        if len(loop) < 4:
-            continue
-        xy = to2d(loop)
-        inside = PolygonPath(xy).contains_point(h2)
-        dist = np.linalg.norm(xy - h2, axis=1).min()
-        key = (not inside, dist)
-        if best_key is None or key < best_key:
-            best, best_key = xy, key
-    if best is None:
-        raise ValueError(f"no closed cross-section loop through {np.round(origin, 3)}")
-    x, y = best[:, 0], best[:, 1]
-    xn, yn = np.roll(x, -1), np.roll(y, -1)
-    cross = x * yn - xn * y
-    area = cross.sum() / 2.0
-    if abs(area) < 1e-12:
-        c = best.mean(axis=0)
-    else:
-        c = np.array([((x + xn) * cross).sum(), ((y + yn) * cross).sum()]) / (6.0 * area)
-    return origin + c[0] * e1 + c[1] * e2
+
+    def __init__(self, faces: np.ndarray):
+        self.faces = np.asarray(faces, np.int64)
+        e = np.sort(self.faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+        self.edges, inverse = np.unique(e, axis=0, return_inverse=True)
+        self.face_edges = inverse.reshape(-1, 3)  # edge ids of (v0v1, v1v2, v2v0)
+
+    def loops(self, vertices: np.ndarray, origin: np.ndarray, normal: np.ndarray):
+        """Segments of the section and their loop labels.
+
+        Returns (p, q, label): (s, 3) segment start/end points oriented consistently around each loop
+        (counter-clockwise seen from +normal for outer boundaries of an outward-oriented mesh) and (s,)
+        loop index per segment; empty arrays when the plane misses the mesh.
+        """
+        v = np.asarray(vertices, np.float64)
+        d = (v - origin) @ normal
+        d = np.where(d == 0.0, 1e-12, d)  # no vertex exactly on the plane
+        pos = d > 0
+        ev = self.edges
+        crossed = pos[ev[:, 0]] != pos[ev[:, 1]]
+        fe = self.face_edges
+        fc = crossed[fe]
+        faces_hit = np.flatnonzero(fc.sum(axis=1) == 2)
+        if faces_hit.size == 0:
+            return np.empty((0, 3)), np.empty((0, 3)), np.empty(0, np.int64)
+        t = d[ev[:, 0]] / (d[ev[:, 0]] - d[ev[:, 1]])
+        points = v[ev[:, 0]] + t[:, None] * (v[ev[:, 1]] - v[ev[:, 0]])  # (only crossed edges are used)
+        sel = fc[faces_hit]
+        pair = fe[faces_hit][sel].reshape(-1, 2)  # the two crossed edges of each crossed face
+        p, q = points[pair[:, 0]], points[pair[:, 1]]
+        tri = v[self.faces[faces_hit]]
+        fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        flip = np.einsum("sx,sx->s", q - p, np.cross(normal, fn)) < 0
+        p, q = np.where(flip[:, None], q, p), np.where(flip[:, None], p, q)
+        used, local = np.unique(pair, return_inverse=True)
+        local = local.reshape(-1, 2)
+        graph = scipy.sparse.coo_matrix((np.ones(len(local)), (local[:, 0], local[:, 1])), shape=(len(used), len(used)))
+        _, comp = scipy.sparse.csgraph.connected_components(graph, directed=False)
+        return p, q, comp[local[:, 0]]
+
+    def centroid(self, vertices: np.ndarray, origin: np.ndarray, normal: np.ndarray, hint: np.ndarray) -> np.ndarray:
+        """Area centroid (3,) of a closed cross-section loop in the plane (origin, normal).
+
+        The largest loop whose polygon contains ``hint`` (projected into the plane) is used, so inner loops
+        (a mouth cavity, a fold) never replace the outer contour; if no loop contains it, the loop passing
+        closest to ``hint``. Raises ValueError when the plane misses the mesh.
+        """
+        origin = np.asarray(origin, np.float64)
+        normal = _unit(np.asarray(normal, np.float64))
+        p, q, label = self.loops(vertices, origin, normal)
+        if len(p) == 0:
+            raise ValueError(f"the plane through {np.round(origin, 3)} misses the body surface")
+        n_loops = int(label.max()) + 1
+        e1 = _unit(np.cross(normal, [1.0, 0.0, 0.0] if abs(normal[0]) < 0.9 else [0.0, 1.0, 0.0]))
+        e2 = np.cross(normal, e1)
+        h = np.asarray(hint, np.float64) - origin
+        h2 = np.array([h @ e1, h @ e2])
+        p2 = np.stack([(p - origin) @ e1, (p - origin) @ e2], axis=1)
+        q2 = np.stack([(q - origin) @ e1, (q - origin) @ e2], axis=1)
+        cross = p2[:, 0] * q2[:, 1] - q2[:, 0] * p2[:, 1]
+        area = np.bincount(label, cross, n_loops) / 2.0
+        cx = np.bincount(label, (p2[:, 0] + q2[:, 0]) * cross, n_loops)
+        cy = np.bincount(label, (p2[:, 1] + q2[:, 1]) * cross, n_loops)
+        # ray from the hint along +e1: count the segments it crosses, per loop
+        straddle = (p2[:, 1] > h2[1]) != (q2[:, 1] > h2[1])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x_at = p2[:, 0] + (h2[1] - p2[:, 1]) * (q2[:, 0] - p2[:, 0]) / (q2[:, 1] - p2[:, 1])
+        hits = np.bincount(label, (straddle & (x_at > h2[0])).astype(float), n_loops)
+        inside = (hits % 2) == 1
+        mid = (p2 + q2) / 2.0
+        dist = np.full(n_loops, np.inf)
+        np.minimum.at(dist, label, np.linalg.norm(mid - h2, axis=1))
+        big = np.abs(area) > 1e-12
+        if (inside & big).any():
+            best = int(np.argmax(np.where(inside & big, np.abs(area), -1.0)))
+        else:
+            best = int(np.argmin(np.where(big, dist, np.inf))) if big.any() else int(np.argmin(dist))
+        if abs(area[best]) > 1e-12:
+            c = np.array([cx[best], cy[best]]) / (6.0 * area[best])
+        else:
+            c = mid[label == best].mean(axis=0)
+        return origin + c[0] * e1 + c[1] * e2
 
 
-def rule_joints(vertices: np.ndarray, faces: np.ndarray, landmarks: dict[str, np.ndarray]) -> tuple[np.ndarray, dict]:
+def rule_joints(vertices: np.ndarray, faces: np.ndarray | MeshSections, landmarks: dict[str, np.ndarray]) -> tuple[np.ndarray, dict]:
     """Joint centres (J, 3) in ``JOINT_NAMES`` order and the bone ends of leaf joints, by the module's rules.
 
-    ``vertices`` (k, 3) metres, canonical frame; ``landmarks`` name -> (3,) on the surface.
+    ``vertices`` (k, 3) metres, canonical frame; ``faces`` (m, 3) or a prepared :class:`MeshSections`
+    of the topology; ``landmarks`` name -> (3,) on the surface.
     """
     missing = [n for n in REQUIRED_LANDMARKS if n not in landmarks]
     if missing:
         raise ValueError(f"joint rules need landmark(s) {missing}")
     L = {k: np.asarray(v, float) for k, v in landmarks.items()}
-    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    cut = faces if isinstance(faces, MeshSections) else MeshSections(faces)
+    v = np.asarray(vertices, np.float64)
     j: dict[str, np.ndarray] = {}
     width = np.linalg.norm(L["acromion_l"] - L["acromion_r"])
     for s in "lr":
-        j[f"elbow_{s}"] = section_centroid(mesh, L[f"radiale_{s}"], L[f"stylion_{s}"] - L[f"acromion_{s}"], L[f"radiale_{s}"])
-        j[f"wrist_{s}"] = section_centroid(mesh, L[f"stylion_{s}"], L[f"stylion_{s}"] - L[f"radiale_{s}"], L[f"stylion_{s}"])
-        j[f"knee_{s}"] = section_centroid(
-            mesh, L[f"tibiale_laterale_{s}"], L[f"malleolus_lateral_{s}"] - L[f"trochanterion_{s}"], L[f"tibiale_laterale_{s}"]
+        j[f"elbow_{s}"] = cut.centroid(v, L[f"radiale_{s}"], L[f"stylion_{s}"] - L[f"acromion_{s}"], L[f"radiale_{s}"])
+        j[f"wrist_{s}"] = cut.centroid(v, L[f"stylion_{s}"], L[f"stylion_{s}"] - L[f"radiale_{s}"], L[f"stylion_{s}"])
+        j[f"knee_{s}"] = cut.centroid(
+            v, L[f"tibiale_laterale_{s}"], L[f"malleolus_lateral_{s}"] - L[f"trochanterion_{s}"], L[f"tibiale_laterale_{s}"]
         )
         shank = _unit(L[f"tibiale_laterale_{s}"] - L[f"malleolus_lateral_{s}"])
         above = L[f"malleolus_lateral_{s}"] + 0.02 * shank
-        j[f"ankle_{s}"] = section_centroid(mesh, above, shank, above) - 0.02 * shank
+        j[f"ankle_{s}"] = cut.centroid(v, above, shank, above) - 0.02 * shank
         j[f"shoulder_{s}"] = L[f"acromion_{s}"] - 0.17 * width * UP
     pw = np.linalg.norm(L["asis_l"] - L["asis_r"])
     mid = (L["asis_l"] + L["asis_r"]) / 2.0
@@ -114,29 +172,35 @@ def rule_joints(vertices: np.ndarray, faces: np.ndarray, landmarks: dict[str, np
     j["pelvis"] = (j["hip_l"] + j["hip_r"]) / 2.0
     torso_hint = lambda z: np.array([mid[0], mid[1] + 0.08, z])  # noqa: E731  (inside the torso, behind the navel)
     z_omph, z_sup = L["omphalion"][2], L["suprasternale"][2]
-    j["spine"] = section_centroid(mesh, np.array([0, 0, z_omph]), UP, torso_hint(z_omph))
+    j["spine"] = cut.centroid(v, np.array([0, 0, z_omph]), UP, torso_hint(z_omph))
     z_chest = z_omph + 0.6 * (z_sup - z_omph)
     chest_hint = np.array([(L["cervicale"][0] + L["suprasternale"][0]) / 2, (L["cervicale"][1] + L["suprasternale"][1]) / 2, z_chest])
-    j["chest"] = section_centroid(mesh, np.array([0, 0, z_chest]), UP, chest_hint)
+    j["chest"] = cut.centroid(v, np.array([0, 0, z_chest]), UP, chest_hint)
     j["neck"] = (L["cervicale"] + L["suprasternale"]) / 2.0
-    z_head = j["neck"][2] + 0.4 * (L["vertex"][2] - j["neck"][2])
-    head_hint = (L["cervicale"] + L["pronasale"]) / 2.0
-    head_hint[2] = z_head
-    j["head"] = section_centroid(mesh, np.array([0, 0, z_head]), UP, head_hint)
+    # the plane through the nose tip always cuts the skull (a plane lower down may pass under the chin
+    # and cut the neck alone); the hint lies behind the nose tip, inside the head
+    z_head = L["pronasale"][2]
+    head_hint = L["pronasale"] + 0.5 * (L["cervicale"] - L["pronasale"]) * np.array([1.0, 1.0, 0.0])
+    j["head"] = cut.centroid(v, np.array([0, 0, z_head]), UP, head_hint)
     ends = {name: L[lm] for name, lm in LEAF_ENDS.items()}
     return np.stack([j[n] for n in JOINT_NAMES]), ends
 
 
 def fit_regressor(
-    vertices: np.ndarray, joints: np.ndarray, n_candidates: int = 128, ridge: float = 1e-3, prune: float = 1e-3
+    vertices: np.ndarray, joints: np.ndarray, n_candidates: int = 384, ridge: float = 1e-4, prune: float = 1e-3
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Sparse non-negative joint regressor with rows summing to 1, fitted over N training shapes.
+
+    Each joint is a convex combination of template vertices (the same weights for x, y and z, so it
+    moves with the surface around it): non-negative least squares over the ``n_candidates`` vertices
+    nearest to the joint on the mean shape, with the sum-to-one constraint as a heavily weighted row and
+    a small Tikhonov term (``ridge``) that keeps the weights sparse and stable when N is small.
 
     Args:
         vertices: (N, k, 3) training meshes in one topology (metres).
         joints: (N, J, 3) rule-based joint centres of those meshes.
         n_candidates: surface vertices nearest (on the mean shape) to each joint that may carry weight.
-        ridge: Tikhonov weight pulling each row towards uniform weights (keeps it stable for small N).
+        ridge: Tikhonov weight on the regressor weights.
         prune: weights below this are dropped and the row renormalised.
     Returns:
         CSR arrays (indptr (J+1,), indices (nnz,), weights (nnz,)) of the (J, k) regressor.
@@ -144,19 +208,28 @@ def fit_regressor(
     N, k, _ = vertices.shape
     J = joints.shape[1]
     mean = vertices.mean(axis=0)
+    n_candidates = min(n_candidates, k)
+    scale = 10.0 * np.sqrt(3 * N)  # weight of the sum-to-one row
     indptr, indices, weights = [0], [], []
     for j in range(J):
-        cand = np.argsort(np.linalg.norm(mean - joints[:, j].mean(axis=0), axis=1))[:n_candidates]
+        cand = np.sort(np.argsort(np.linalg.norm(mean - joints[:, j].mean(axis=0), axis=1), kind="stable")[:n_candidates])
         A = vertices[:, cand, :].transpose(0, 2, 1).reshape(3 * N, n_candidates)  # rows: subject x coord
         b = joints[:, j, :].reshape(3 * N)
-        scale = np.sqrt(3 * N)
-        A_aug = np.vstack([A, 10.0 * scale * np.ones((1, n_candidates)), np.sqrt(ridge) * np.eye(n_candidates)])
-        b_aug = np.concatenate([b, [10.0 * scale], np.sqrt(ridge) * np.full(n_candidates, 1.0 / n_candidates)])
+        A_aug = np.vstack([A, scale * np.ones((1, n_candidates)), np.sqrt(ridge) * np.eye(n_candidates)])
+        b_aug = np.concatenate([b, [scale], np.zeros(n_candidates)])
         w, _ = scipy.optimize.nnls(A_aug, b_aug, maxiter=50 * n_candidates)
         keep = w > prune
+        if not keep.any():
+            keep = w >= w.max()
         w = w[keep] / w[keep].sum()
-        order = np.argsort(cand[keep])
-        indices.extend(cand[keep][order].tolist())
-        weights.extend(w[order].tolist())
+        indices.extend(cand[keep].tolist())
+        weights.extend(w.tolist())
         indptr.append(len(indices))
     return np.asarray(indptr, np.int32), np.asarray(indices, np.int32), np.asarray(weights, np.float32)
+
+
+def regressor_matrix(indptr: np.ndarray, indices: np.ndarray, weights: np.ndarray, n_vertices: int):
+    """The (J, k) scipy CSR matrix of a regressor given as CSR arrays."""
+    import scipy.sparse
+
+    return scipy.sparse.csr_matrix((weights.astype(np.float64), indices, indptr), shape=(len(indptr) - 1, n_vertices))

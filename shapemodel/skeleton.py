@@ -51,6 +51,16 @@ JOINT_NAMES: tuple[str, ...] = tuple(j.name for j in SKELETON)
 JOINT_PARENTS: np.ndarray = np.array(
     [-1 if j.parent is None else JOINT_NAMES.index(j.parent) for j in SKELETON], dtype=np.int32
 )
+# Each joint's bone runs from it to BONE_CHILD[j], or (-1) to a surface end point (leaf joints).
+BONE_CHILD: np.ndarray = np.array(
+    [-1 if j.child is None else JOINT_NAMES.index(j.child) for j in SKELETON], dtype=np.int64
+)
+LEAF_JOINTS: tuple[str, ...] = tuple(j.name for j in SKELETON if j.child is None)
+# index of each joint's mirror image (left <-> right; centre joints map to themselves)
+MIRROR: np.ndarray = np.array(
+    [JOINT_NAMES.index(n[:-1] + {"l": "r", "r": "l"}[n[-1]]) if n[-2:] in ("_l", "_r") else i
+     for i, n in enumerate(JOINT_NAMES)], dtype=np.int64
+)
 
 
 def dof_limits() -> np.ndarray:
@@ -69,10 +79,26 @@ def bone_frame(direction: np.ndarray) -> np.ndarray:
     return np.stack([x, y, z], axis=1)
 
 
+def bone_tips(joints: np.ndarray, end_points: dict[str, np.ndarray]) -> np.ndarray:
+    """(..., J, 3) far end of every joint's bone: its child joint, or ``end_points[name]`` for leaf joints.
+
+    ``joints`` (..., J, 3); ``end_points`` leaf joint name -> (..., 3).
+    """
+    tips = np.array(joints, dtype=np.float64, copy=True)
+    has_child = BONE_CHILD >= 0
+    tips[..., has_child, :] = joints[..., BONE_CHILD[has_child], :]
+    for name in LEAF_JOINTS:
+        tips[..., JOINT_NAMES.index(name), :] = end_points[name]
+    return tips
+
+
+def bone_directions(joints: np.ndarray, tips: np.ndarray) -> np.ndarray:
+    """(..., J, 3) unit direction of every bone, from joint centres and bone tips (..., J, 3)."""
+    d = np.asarray(tips, np.float64) - np.asarray(joints, np.float64)
+    return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
 def rest_orientations(joints: np.ndarray, end_points: dict[str, np.ndarray]) -> np.ndarray:
     """(J, 3, 3) rest frames from joint centres (J, 3) and the bone end of leaf joints (name -> (3,))."""
-    frames = np.empty((len(SKELETON), 3, 3))
-    for j, spec in enumerate(SKELETON):
-        tip = joints[JOINT_NAMES.index(spec.child)] if spec.child else end_points[spec.name]
-        frames[j] = bone_frame(tip - joints[j])
-    return frames
+    tips = bone_tips(joints, end_points)
+    return np.stack([bone_frame(tips[j] - joints[j]) for j in range(len(SKELETON))])
