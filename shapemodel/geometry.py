@@ -14,38 +14,52 @@ import numpy as np
 import scipy.sparse
 import scipy.sparse.csgraph
 import scipy.sparse.linalg
+import open3d as o3d
 
 
 # ------------------------------------------------------------------ normals and areas
+def _cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (k, 3) arrays (faster than np.cross for many short rows)."""
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
+
+
+def face_cross(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(m, 3) un-normalised face normals (length = twice the triangle area)."""
+    v0 = vertices[faces[:, 0]]
+    return _cross_rows(vertices[faces[:, 1]] - v0, vertices[faces[:, 2]] - v0)
+
+
 def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(m, 3) unit face normals (zero for degenerate faces)."""
-    tri = vertices[faces]
-    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    length = np.linalg.norm(n, axis=1, keepdims=True)
+    n = face_cross(vertices, faces)
+    length = np.sqrt(np.einsum("ij,ij->i", n, n))[:, None]
     return np.divide(n, length, out=np.zeros_like(n), where=length > 0)
 
 
 def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(m,) triangle areas."""
-    tri = vertices[faces]
-    return 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    n = face_cross(vertices, faces)
+    return 0.5 * np.sqrt(np.einsum("ij,ij->i", n, n))
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(n, 3) unit area-weighted vertex normals (zero for isolated vertices)."""
-    tri = vertices[faces]
-    weighted = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # |.| = 2 * area
-    n = np.zeros((len(vertices), 3))
-    for k in range(3):
-        np.add.at(n, faces[:, k], weighted)
-    length = np.linalg.norm(n, axis=1, keepdims=True)
+    weighted = face_cross(vertices, faces)  # |.| = 2 * area
+    corners = faces.ravel()
+    n = np.column_stack([np.bincount(corners, weights=np.repeat(weighted[:, k], 3), minlength=len(vertices))
+                         for k in range(3)])
+    length = np.sqrt(np.einsum("ij,ij->i", n, n))[:, None]
     return np.divide(n, length, out=np.zeros_like(n), where=length > 0)
 
 
 def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
     """Signed enclosed volume (positive for a closed, outward-oriented mesh)."""
-    tri = vertices[faces]
-    return float(np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6.0)
+    v0 = vertices[faces[:, 0]]
+    return float(np.einsum("ij,ij->", v0, _cross_rows(vertices[faces[:, 1]], vertices[faces[:, 2]])) / 6.0)
 
 
 def points_on_faces(vertices: np.ndarray, faces: np.ndarray, face_ids: np.ndarray, barycentrics: np.ndarray) -> np.ndarray:
@@ -59,11 +73,18 @@ def edges(faces: np.ndarray) -> np.ndarray:
     return faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
 
 
+def _edge_keys(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """Undirected int64 key per half-edge (lo * n + hi), whether it runs hi -> lo, and n."""
+    e = edges(faces).astype(np.int64)
+    n = int(e.max()) + 1 if len(e) else 1
+    lo, hi = np.minimum(e[:, 0], e[:, 1]), np.maximum(e[:, 0], e[:, 1])
+    return lo * n + hi, e[:, 0] > e[:, 1], n
+
+
 def unique_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Undirected edges (e, 2) sorted per row, and how many faces use each (e,)."""
-    e = np.sort(edges(faces), axis=1).astype(np.int64)
-    n = int(e.max()) + 1 if len(e) else 1
-    keys, counts = np.unique(e[:, 0] * n + e[:, 1], return_counts=True)
+    keys, _, n = _edge_keys(faces)
+    keys, counts = np.unique(keys, return_counts=True)
     return np.column_stack([keys // n, keys % n]), counts
 
 
@@ -84,7 +105,11 @@ def graph_laplacian(faces: np.ndarray, n_vertices: int) -> scipy.sparse.csr_matr
 
 def vertex_components(faces: np.ndarray, n_vertices: int) -> tuple[int, np.ndarray]:
     """Connected components over faces: count and (n,) label per vertex."""
-    return scipy.sparse.csgraph.connected_components(vertex_adjacency(faces, n_vertices), directed=False)
+    f = np.asarray(faces)
+    rows = np.concatenate([f[:, 0], f[:, 1]])
+    cols = np.concatenate([f[:, 1], f[:, 2]])  # two edges per face connect all three corners
+    graph = scipy.sparse.coo_matrix((np.ones(len(rows), dtype=np.int8), (rows, cols)), shape=(n_vertices, n_vertices))
+    return scipy.sparse.csgraph.connected_components(graph.tocsr(), directed=False)
 
 
 def boundary_vertex_mask(faces: np.ndarray, n_vertices: int) -> np.ndarray:
@@ -113,11 +138,14 @@ class ManifoldReport:
 
 
 def manifold_report(faces: np.ndarray) -> ManifoldReport:
-    """Count boundary, non-manifold and inconsistently oriented edges."""
-    _, counts = unique_edges(faces)
-    directed = edges(faces).astype(np.int64)
-    n = int(directed.max()) + 1 if len(directed) else 1
-    _, directed_counts = np.unique(directed[:, 0] * n + directed[:, 1], return_counts=True)
+    """Count boundary, non-manifold and inconsistently oriented edges (one sort of the half-edges)."""
+    keys, reverse, _ = _edge_keys(faces)
+    directed = np.sort(keys * 2 + reverse)
+    starts = np.flatnonzero(np.r_[True, directed[1:] != directed[:-1]])
+    directed_counts = np.diff(np.r_[starts, len(directed)])
+    undirected = directed // 2
+    u_starts = np.flatnonzero(np.r_[True, undirected[1:] != undirected[:-1]])
+    counts = np.diff(np.r_[u_starts, len(undirected)])
     return ManifoldReport(
         boundary_edges=int((counts == 1).sum()),
         nonmanifold_edges=int((counts > 2).sum()),
@@ -216,8 +244,6 @@ class SurfaceQuery:
     """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, threads: int = 1):
-        import open3d as o3d
-
         self._o3d = o3d
         self.vertices = np.asarray(vertices, dtype=np.float64)
         self.faces = np.asarray(faces)

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import trimesh
 
 from . import geometry
 from .landmarks import LandmarkScheme
@@ -47,8 +48,6 @@ class ScanError(ValueError):
 # ------------------------------------------------------------------ loading
 def load_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """Vertices (n, 3) float64 and faces (m, 3) int64 of a PLY/OBJ/STL triangle mesh, as stored."""
-    import trimesh
-
     path = Path(path)
     if not path.is_file():
         raise ScanError(f"scan {path} does not exist")
@@ -98,10 +97,16 @@ class CleanReport:
         return dict(self.__dict__)
 
 
-def _row_keys(a: np.ndarray) -> np.ndarray:
-    """1-D keys identifying equal rows of a contiguous array (fast np.unique over rows)."""
+def _unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """First index of each distinct row of ``a`` (n, 3) and the (n,) inverse (like np.unique(axis=0))."""
     a = np.ascontiguousarray(a)
-    return a.view(np.dtype((np.void, a.dtype.itemsize * a.shape[1]))).ravel()
+    if a.dtype.kind == "i" and len(a) and int(a.max()) < 2_000_000 and int(a.min()) >= 0:
+        n = int(a.max()) + 1
+        keys = (a[:, 0] * n + a[:, 1]) * n + a[:, 2]  # exact for n < 2e6
+    else:
+        keys = a.view(np.dtype((np.void, a.dtype.itemsize * a.shape[1]))).ravel()
+    _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+    return first, inverse.reshape(-1)
 
 
 def clean_mesh(vertices: np.ndarray, faces: np.ndarray, min_component_fraction: float = 0.01,
@@ -122,24 +127,25 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, min_component_fraction: 
     f = (np.cumsum(finite) - 1)[f]
     v = v[finite]
 
-    _, first, inverse = np.unique(_row_keys(v), return_index=True, return_inverse=True)
+    first, inverse = _unique_rows(v)
     merged = len(v) - len(first)
-    f = inverse.reshape(-1)[f]
+    f = inverse[f]
     v = v[first]
 
     area = geometry.face_areas(v, f)
     repeated = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 2] == f[:, 0])
     degenerate = repeated | ~(area > 0)
-    f = f[~degenerate]
-    _, keep = np.unique(_row_keys(np.sort(f, axis=1)), return_index=True)
+    f, area = f[~degenerate], area[~degenerate]
+    keep, _ = _unique_rows(np.sort(f, axis=1))
     duplicates = len(f) - len(keep)
-    f = f[np.sort(keep)]
+    keep = np.sort(keep)
+    f, area = f[keep], area[keep]
     if len(f) == 0:
         raise ScanError(f"{source}: no valid triangles left after removing degenerate faces")
 
     n_comp, labels = geometry.vertex_components(f, len(v))
     face_label = labels[f[:, 0]]
-    comp_area = np.bincount(face_label, weights=geometry.face_areas(v, f), minlength=n_comp)
+    comp_area = np.bincount(face_label, weights=area, minlength=n_comp)
     keep_comp = comp_area >= min_component_fraction * comp_area.max()
     keep_face = keep_comp[face_label]
     dropped_components = int((~keep_comp & (np.bincount(face_label, minlength=n_comp) > 0)).sum())
@@ -274,8 +280,6 @@ def detect_frame(vertices: np.ndarray, landmarks: np.ndarray, scheme: LandmarkSc
 # ------------------------------------------------------------------ writing
 def mesh_bytes(vertices: np.ndarray, faces: np.ndarray, file_type: str = "ply") -> bytes:
     """A mesh encoded as binary PLY (float32 coordinates) or another trimesh export type."""
-    import trimesh
-
     mesh = trimesh.Trimesh(np.asarray(vertices, dtype=np.float32), np.asarray(faces, dtype=np.int64), process=False)
     return mesh.export(file_type=file_type)
 

@@ -98,6 +98,71 @@ def run_export(args) -> int:
     return 0
 
 
+# ------------------------------------------------------------------ register
+def add_register(sub) -> None:
+    p = sub.add_parser(
+        "register",
+        help="bring a folder of body scans into one template topology (with QA)",
+        description="Register body scans (PLY/OBJ/STL with landmark files .pp/.csv/.json of the same stem, beside "
+        "the scan or in a landmarks/ folder) onto one template: landmark thin-plate spline, iterative control "
+        "points, normal projection with hole filling. Writes OUT_DIR/template.ply (+ template_landmarks.json), "
+        "OUT_DIR/registrations/<id>.ply (template topology, each in its scan's frame and units) and "
+        "OUT_DIR/metrics.json (per-scan QA). An interrupted run resumes from OUT_DIR/cache. Exit status 0 when "
+        "every scan registered and passed QA, 1 when some did not (they are named), 2 on unusable input.",
+    )
+    p.add_argument("scans_dir", metavar="SCANS_DIR", help="folder of scans (or a folder with scans/ and landmarks/)")
+    p.add_argument("--out", required=True, metavar="OUT_DIR", help="output folder")
+    p.add_argument("--reference", metavar="ID", help="scan id to build the template from (default: the scan closest to the Procrustes mean landmark configuration)")
+    p.add_argument("--template", metavar="MESH", help="use this template mesh instead of building one (needs --template-landmarks)")
+    p.add_argument("--template-landmarks", metavar="FILE", help="landmark file of --template")
+    p.add_argument("--template-vertices", type=int, default=3000, metavar="N", help="template size when built from a reference scan (default: %(default)s)")
+    p.add_argument("--units", choices=["auto", "mm", "cm", "m"], default="auto", help="scan units (default: detected from the stature)")
+    p.add_argument("--up", choices=["auto", "x", "y", "z", "-x", "-y", "-z"], default="auto", help="scan up axis (default: detected from the head-top and heel landmarks)")
+    p.add_argument("--landmark-scheme", metavar="FILE", help="TOML/JSON listing the landmark names and which are head top, heels and toes (default: the 25 statbody dev landmarks)")
+    p.add_argument("--exclude", nargs="+", default=[], metavar="ID", help="scan ids to leave out")
+    p.add_argument("--qa-strict", action="store_true", help="leave out (do not write) scans that miss a QA limit")
+    p.add_argument("--workers", type=int, default=None, metavar="N", help="local worker processes (default: one per core; 1 = in this process)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="run on a Dask cluster (tcp://HOST:PORT) instead of local processes")
+    p.add_argument("--overwrite", action="store_true", help="replace the outputs of a different earlier run in OUT_DIR")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run_register)
+
+
+def run_register(args) -> int:
+    from shapemodel.batch import register_dir
+    from shapemodel.landmarks import load_scheme
+    from shapemodel.registration import RegistrationConfig
+
+    from .jobs import make_mapper
+
+    if args.template and args.reference:
+        raise ValueError("give either --reference or --template, not both")
+    config = RegistrationConfig(scheme=load_scheme(args.landmark_scheme), units=args.units, up=args.up,
+                                template_vertices=args.template_vertices)
+    try:
+        mapper = make_mapper(args.workers, args.scheduler)
+    except ConnectionError as exc:
+        raise ValueError(str(exc)) from None
+    run = register_dir(args.scans_dir, args.out, config, mapper, reference=args.reference,
+                       template_mesh=args.template, template_landmarks=args.template_landmarks,
+                       exclude=args.exclude, qa_strict=args.qa_strict, overwrite=args.overwrite,
+                       progress=not args.no_progress, log=lambda msg: print(msg, file=sys.stderr))
+    s = run.metrics["summary"]
+    print(f"registered {s['registered']} of {s['scans']} scans; {s['passed_qa']} passed QA; "
+          f"{s['written']} written to {run.out_dir / 'registrations'}; template {run.template.n_vertices} vertices")
+    for sid, problems in run.qa_failures.items():
+        print(f"QA FAIL  {sid}: {'; '.join(problems)}" + ("  (left out)" if sid in run.excluded else "  (written, flagged in metrics.json)"))
+    for sid, reason in sorted(run.errors.items()):
+        print(f"ERROR    {sid}: {reason}")
+    for sid, reason in sorted(run.excluded.items()):
+        if sid not in run.qa_failures:
+            print(f"EXCLUDED {sid}: {reason}")
+    for warning in run.warnings:
+        print(f"warning: {warning}")
+    print(f"metrics: {run.out_dir / 'metrics.json'}")
+    return 0 if not run.errors and not run.qa_failures else 1
+
+
 # ---------------------------------------------------------------------- main
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -107,7 +172,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"statbody {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for add in (add_validate, add_info, add_export):
+    for add in (add_validate, add_info, add_export, add_register):
         add(sub)
     return parser
 

@@ -1,0 +1,314 @@
+"""Registering one scan: the template brought onto a scan, in the template's topology.
+
+API::
+
+    config = RegistrationConfig()                       # every option, with defaults
+    template = prepare_template(ref_scan, config.scheme, config.template_vertices)   # shapemodel.template
+    result = register_scan(template, "scans/a.ply", config)                          # -> ScanResult
+    result.vertices            # (k, 3) in the scan's own frame and units (template.faces)
+    result.vertices_canonical  # (k, 3) metres, +Z up
+    result.qa, result.passed, result.problems
+
+Method (docs/registration.md): (1) load and clean the scan, detect units/up axis, validate the
+landmarks; (2) thin-plate spline from the template's landmarks to the scan's (smoothed); (3) iterate:
+control points spread over the template (farthest-point order) are moved to their closest scan points
+and scan samples pull the closest template points, the spline is re-solved with all of them; stop when
+the mean distance no longer improves or the iteration budget is spent; a step that flips triangles is
+retried smoother, then rejected; (4) each vertex moves along its normal (both directions) onto the scan;
+hits too far, facing the wrong way, at a hole's rim or much farther than the closest point are rejected
+and those vertices get the displacement of their neighbours by biharmonic interpolation; (5) QA.
+
+All computation happens in the canonical frame (metres, +Z up); options are in millimetres.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import geometry
+from .io import ScanFrame, clean_mesh, detect_frame, load_mesh
+from .landmarks import DEFAULT_SCHEME, LandmarkScheme, load_scan_landmarks
+from .template import Template, check_landmarks_on_surface
+from .tps import fit_tps
+
+MM = 1e-3  # metres per millimetre
+
+
+@dataclass(frozen=True)
+class RegistrationConfig:
+    """Every registration option (lengths in mm; smoothing values for the canonical metre frame)."""
+
+    scheme: LandmarkScheme = DEFAULT_SCHEME
+    units: str = "auto"  # "auto" | "mm" | "cm" | "m"
+    up: str = "auto"  # "auto" | "x" | "y" | "z" | "-x" | "-y" | "-z"
+    template_vertices: int = 3000
+    min_component_fraction: float = 0.01  # floaters: components below this share of the largest's area
+    landmark_tolerance_mm: float = 10.0  # landmarks farther than this from the scan surface are an error
+    # thin-plate spline and iterative control points
+    landmark_smoothing: float = 1e-5
+    control_smoothing: float = 1e-3
+    control_points: int = 300  # template control points (farthest-point spread)
+    scan_samples: int = 300  # scan points pulling the template (farthest-point spread)
+    start_distance_mm: float = 80.0  # correspondences farther than this are ignored at first ...
+    min_distance_mm: float = 10.0  # ... shrinking to this
+    distance_shrink: float = 0.7
+    max_iterations: int = 30
+    tolerance_mm: float = 0.02  # stop when the mean distance improves by less than this
+    normal_agreement: float = 0.5  # cos of the largest normal angle for a correspondence
+    # normal projection
+    projection_max_mm: float = 10.0
+    projection_normal_agreement: float = 0.5
+    # quality assurance (a scan beyond any limit fails QA)
+    qa_max_mean_mm: float = 2.0
+    qa_max_p95_mm: float = 8.0
+    qa_max_landmark_mm: float = 20.0
+    qa_max_filled_fraction: float = 0.25
+    qa_max_flipped: int = 0
+    threads: int = 1  # open3d query threads per scan (0 = all cores)
+    seed: int = 0
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["scheme"] = self.scheme.to_dict()
+        return d
+
+
+@dataclass(eq=False)
+class ScanResult:
+    """One registered scan (k = template vertices, L = landmarks).
+
+    Attributes:
+        scan_id: file stem; scan_path, landmark_path: the inputs.
+        vertices: (k, 3) registration in the scan's own frame and units (faces = the template's).
+        vertices_canonical: (k, 3) the same in metres, +Z up.
+        frame: the scan's units and up axis.
+        landmarks_canonical: (L, 3) the scan's landmarks, metres, +Z up.
+        vertex_distance_mm: (k,) distance of each registered vertex to the scan surface, mm.
+        filled: (k,) True where the vertex was interpolated, not projected onto the scan.
+        qa: metrics (see docs/registration.md); passed: all QA limits met; problems: the limits missed.
+    """
+
+    scan_id: str
+    scan_path: str
+    landmark_path: str
+    vertices: np.ndarray
+    vertices_canonical: np.ndarray
+    frame: ScanFrame
+    landmarks_canonical: np.ndarray
+    vertex_distance_mm: np.ndarray
+    filled: np.ndarray
+    qa: dict
+    passed: bool
+    problems: list[str] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class Scan:
+    """A loaded, cleaned scan in the canonical frame with its query structure."""
+
+    vertices: np.ndarray  # (n, 3) metres
+    faces: np.ndarray  # (m, 3)
+    normals: np.ndarray  # (n, 3) vertex normals
+    boundary: np.ndarray  # (n,) bool, vertices on a hole's rim
+    landmarks: np.ndarray  # (L, 3) metres
+    landmark_distance: np.ndarray  # (L,) landmark to surface, metres
+    frame: ScanFrame
+    query: geometry.SurfaceQuery
+    cleaning: dict
+    landmark_path: Path
+
+
+def load_scan(scan_path: str | Path, config: RegistrationConfig, landmark_path: str | Path | None = None) -> Scan:
+    """Load, clean, orient and validate a scan and its landmarks (ScanError/LandmarkError on bad input)."""
+    scan_path = Path(scan_path)
+    v, f = load_mesh(scan_path)
+    v, f, report = clean_mesh(v, f, config.min_component_fraction, source=str(scan_path))
+    lm, lm_path = load_scan_landmarks(scan_path, config.scheme, landmark_path)
+    frame = detect_frame(v, lm, config.scheme, config.units, config.up, source=str(scan_path))
+    v, lm = frame.to_canonical(v), frame.to_canonical(lm)
+    query = geometry.SurfaceQuery(v, f, config.threads)
+    d = check_landmarks_on_surface(v, f, lm, config.scheme, config.landmark_tolerance_mm * MM, str(lm_path), query)
+    return Scan(v, f, geometry.vertex_normals(v, f), geometry.boundary_vertex_mask(f, len(v)), lm, d, frame, query,
+                report.to_dict(), lm_path)
+
+
+# ------------------------------------------------------------------ TPS refinement
+def _spread_sample(points: np.ndarray, k: int, rng: np.random.Generator, pool: int = 8) -> np.ndarray:
+    """Indices of ``k`` well-spread points (farthest-point order over a random pool of ``pool * k``)."""
+    candidates = rng.choice(len(points), size=min(len(points), pool * k), replace=False)
+    return candidates[geometry.farthest_point_order(points[candidates], k)]
+
+
+def fit_warp(template: Template, scan: Scan, config: RegistrationConfig) -> tuple[np.ndarray, dict]:
+    """Landmark TPS, then iterative control points (module docstring). Returns warped vertices (k, 3)."""
+    rng = np.random.default_rng(config.seed)
+    tv, tf = template.vertices, template.faces
+    t_lm = template.landmark_positions
+    t_ctrl = geometry.farthest_point_order(tv, config.control_points)
+    s_ctrl = _spread_sample(scan.vertices, config.scan_samples, rng)
+    n_lm = len(t_lm)
+
+    warped = fit_tps(t_lm, scan.landmarks, config.landmark_smoothing)(tv)
+    normals = geometry.face_normals(warped, tf)
+    dmax = config.start_distance_mm * MM
+    history = [float(scan.query.closest(warped).distance.mean())]
+    rejected_steps = 0
+    iterations = 0
+    for iterations in range(1, config.max_iterations + 1):
+        vn = geometry.vertex_normals(warped, tf)
+        hits = scan.query.closest(warped[t_ctrl])
+        ok = (hits.distance < dmax) & (np.einsum("ij,ij->i", hits.normals, vn[t_ctrl]) > config.normal_agreement)
+        back = geometry.SurfaceQuery(warped, tf, config.threads).closest(scan.vertices[s_ctrl])
+        ok2 = (back.distance < dmax) & (
+            np.einsum("ij,ij->i", normals[back.face_ids], scan.normals[s_ctrl]) > config.normal_agreement)
+        src = np.vstack([t_lm, tv[t_ctrl[ok]],
+                         geometry.points_on_faces(tv, tf, back.face_ids[ok2], back.barycentrics[ok2])])
+        dst = np.vstack([scan.landmarks, hits.points[ok], scan.vertices[s_ctrl[ok2]]])
+        smoothing = np.full(len(src), config.control_smoothing)
+        smoothing[:n_lm] = config.landmark_smoothing
+        accepted = None
+        for attempt in range(3):  # fold-over guard: smoother retries, then reject the step
+            candidate = fit_tps(src, dst, smoothing * (10.0 ** attempt))(tv)
+            cand_normals = geometry.face_normals(candidate, tf)
+            if not geometry.flipped_faces(normals, cand_normals).any():
+                accepted = candidate, cand_normals
+                break
+        if accepted is None:
+            rejected_steps += 1
+            break
+        warped, normals = accepted
+        history.append(float(scan.query.closest(warped).distance.mean()))
+        dmax = max(dmax * config.distance_shrink, config.min_distance_mm * MM)
+        if dmax <= config.min_distance_mm * MM and history[-2] - history[-1] < config.tolerance_mm * MM:
+            break
+    info = {"iterations": iterations, "rejected_steps": rejected_steps,
+            "mean_distance_mm_per_iteration": [round(h / MM, 3) for h in history]}
+    return warped, info
+
+
+# ------------------------------------------------------------------ normal projection
+def project_onto_scan(template: Template, warped: np.ndarray, scan: Scan, config: RegistrationConfig
+                      ) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Move each vertex along its normal onto the scan; fill rejected ones from their neighbours.
+
+    Returns vertices (k, 3), the (k,) filled mask and rejection counts.
+    """
+    tf = template.faces
+    vn = geometry.vertex_normals(warped, tf)
+    closest = scan.query.closest(warped).distance
+    best_t = np.full(len(warped), np.inf)
+    best_pt = np.zeros_like(warped)
+    reasons = {"too_far": 0, "wrong_facing": 0, "hole_rim": 0, "no_hit": 0}
+    rim_face = scan.boundary[scan.faces].any(axis=1)
+    max_t = config.projection_max_mm * MM
+    for sign in (1.0, -1.0):
+        hits = scan.query.cast(warped, sign * vn)
+        hit = hits.hit
+        fid = np.where(hit, hits.face_ids, 0)
+        facing = np.einsum("ij,ij->i", hits.normals, vn) > config.projection_normal_agreement
+        far = hits.distance > np.minimum(max_t, 3.0 * closest + 2 * MM)
+        rim = rim_face[fid] & hit
+        good = hit & facing & ~far & ~rim & (hits.distance < best_t)
+        best_t[good] = hits.distance[good]
+        best_pt[good] = hits.points[good]
+    projected = np.isfinite(best_t)
+    # rejection reasons for the report (evaluated along the nearer of the two directions)
+    missing = ~projected
+    reasons["no_hit"] = int(missing.sum())
+    displacement = np.where(projected[:, None], best_pt - warped, 0.0)
+    for _ in range(3):  # projection must not flip triangles: refill the vertices of flipped faces
+        displacement = geometry.harmonic_fill(template.laplacian, projected, displacement, order=2)
+        result = warped + displacement
+        flipped = geometry.flipped_faces(geometry.face_normals(warped, tf), geometry.face_normals(result, tf))
+        if not flipped.any():
+            break
+        projected[tf[flipped].ravel()] = False
+    info = {"rejected": reasons, "refilled_for_flips": int((~projected).sum() - reasons["no_hit"])}
+    return result, ~projected, info
+
+
+# ------------------------------------------------------------------ QA
+def _stats_mm(d: np.ndarray) -> dict:
+    d = np.asarray(d) / MM
+    return {"mean": round(float(d.mean()), 4), "p95": round(float(np.percentile(d, 95)), 4),
+            "max": round(float(d.max()), 4)}
+
+
+def qa_metrics(template: Template, vertices: np.ndarray, warped: np.ndarray, scan: Scan, filled: np.ndarray
+               ) -> tuple[dict, np.ndarray]:
+    """QA of one registration (canonical frame): distances both ways (mm), landmark residuals (mm),
+    flipped / degenerate triangles, filled fraction. Returns (metrics, per-vertex distance to scan in mm)."""
+    tf = template.faces
+    to_scan = scan.query.closest(vertices).distance
+    reg_query = geometry.SurfaceQuery(vertices, tf)
+    from_scan = reg_query.closest(scan.vertices).distance
+    residual = np.linalg.norm(template.landmarks_of(vertices) - scan.landmarks, axis=1)
+    flipped = geometry.flipped_faces(geometry.face_normals(warped, tf), geometry.face_normals(vertices, tf))
+    metrics = {
+        "registration_to_scan_mm": _stats_mm(to_scan),
+        "scan_to_registration_mm": _stats_mm(from_scan),
+        "landmark_residual_mm": {str(n): round(float(r / MM), 3) for n, r in zip(template.landmark_names, residual)},
+        "landmark_residual_max_mm": round(float(residual.max() / MM), 3),
+        "landmark_residual_mean_mm": round(float(residual.mean() / MM), 3),
+        "landmark_surface_distance_max_mm": round(float(scan.landmark_distance.max() / MM), 3),
+        "flipped_triangles": int(flipped.sum()),
+        "degenerate_triangles": int(geometry.degenerate_faces(vertices, tf).sum()),
+        "filled_fraction": round(float(filled.mean()), 5),
+    }
+    return metrics, to_scan / MM
+
+
+def qa_problems(qa: dict, config: RegistrationConfig) -> list[str]:
+    """The QA limits a registration misses, each as a sentence."""
+    problems = []
+    for key in ("registration_to_scan_mm", "scan_to_registration_mm"):
+        if qa[key]["mean"] > config.qa_max_mean_mm:
+            problems.append(f"mean {key.replace('_mm', '').replace('_', ' ')} distance {qa[key]['mean']:.2f} mm > {config.qa_max_mean_mm:g} mm")
+        if qa[key]["p95"] > config.qa_max_p95_mm:
+            problems.append(f"95th percentile {key.replace('_mm', '').replace('_', ' ')} distance {qa[key]['p95']:.2f} mm > {config.qa_max_p95_mm:g} mm")
+    if qa["landmark_residual_max_mm"] > config.qa_max_landmark_mm:
+        worst = max(qa["landmark_residual_mm"], key=qa["landmark_residual_mm"].get)
+        problems.append(f"landmark {worst} is {qa['landmark_residual_max_mm']:.1f} mm from the registration > {config.qa_max_landmark_mm:g} mm")
+    if qa["filled_fraction"] > config.qa_max_filled_fraction:
+        problems.append(f"{qa['filled_fraction']:.0%} of vertices filled (no usable scan surface) > {config.qa_max_filled_fraction:.0%}")
+    if qa["flipped_triangles"] > config.qa_max_flipped:
+        problems.append(f"{qa['flipped_triangles']} flipped triangles > {config.qa_max_flipped}")
+    return problems
+
+
+# ------------------------------------------------------------------ one scan
+def register_scan(template: Template, scan_path: str | Path, config: RegistrationConfig = RegistrationConfig(),
+                  landmark_path: str | Path | None = None) -> ScanResult:
+    """Register one scan file onto ``template`` (see module docstring).
+
+    Raises ScanError / LandmarkError (ValueError subclasses naming the file) for unusable input; a scan
+    that registers but misses a QA limit comes back with ``passed=False`` and its ``problems``.
+    """
+    if tuple(template.landmark_names) != tuple(config.scheme.names):
+        raise ValueError("the template's landmarks and the configured landmark scheme differ; "
+                         "prepare the template with the same scheme")
+    t0 = time.perf_counter()
+    scan = load_scan(scan_path, config, landmark_path)
+    t1 = time.perf_counter()
+    warped, fit_info = fit_warp(template, scan, config)
+    t2 = time.perf_counter()
+    vertices, filled, proj_info = project_onto_scan(template, warped, scan, config)
+    t3 = time.perf_counter()
+    qa, distance_mm = qa_metrics(template, vertices, warped, scan, filled)
+    qa.update({
+        "time_s": round(t3 - t0, 4),
+        "time_load_s": round(t1 - t0, 4), "time_fit_s": round(t2 - t1, 4), "time_project_s": round(t3 - t2, 4),
+        "fit": fit_info, "projection": proj_info, "frame": scan.frame.to_dict(), "cleaning": scan.cleaning,
+        "scan_vertices": len(scan.vertices),
+    })
+    problems = qa_problems(qa, config)
+    return ScanResult(
+        scan_id=Path(scan_path).stem, scan_path=str(scan_path), landmark_path=str(scan.landmark_path),
+        vertices=scan.frame.from_canonical(vertices), vertices_canonical=vertices, frame=scan.frame,
+        landmarks_canonical=scan.landmarks, vertex_distance_mm=distance_mm, filled=filled, qa=qa,
+        passed=not problems, problems=problems,
+    )
