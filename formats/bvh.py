@@ -25,9 +25,10 @@ from scipy.spatial.transform import Rotation
 
 from .asset import BodyAsset, rodrigues
 from .atomic import atomic_path
+from .axes import Y_UP_FROM_ASSET
 from .motion import motion_arrays
 
-TO_BVH = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # asset (Z up, -Y front) -> BVH (Y up, +Z front)
+TO_BVH = Y_UP_FROM_ASSET  # asset (Z up, facing -Y) -> BVH (Y up, facing +Z)
 UNIT_SCALE = {"m": 1.0, "cm": 100.0, "mm": 1000.0}
 ROTATION_CHANNELS = "Zrotation Xrotation Yrotation"
 EULER_ORDER = "ZXY"  # intrinsic: R = Rz @ Rx @ Ry, the order of ROTATION_CHANNELS

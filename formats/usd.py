@@ -326,6 +326,15 @@ def layer_problems(layer) -> list[str]:
     return problems
 
 
+def _error_text(exc: Exception) -> str:
+    """USD's error message, shortened (a corrupt file can put invalid UTF-8 into it)."""
+    try:
+        text = str(exc)
+    except UnicodeDecodeError:
+        text = "the parser's message is not valid UTF-8"
+    return " ".join(text.split())[:300]
+
+
 def open_untrusted(path: str | Path):
     """Open a USD file as a stage without following anything it points to.
 
@@ -343,34 +352,45 @@ def open_untrusted(path: str | Path):
         raise AssetError(path, [f"not a USD layer file (suffix {path.suffix!r}; expected .usda, .usdc or .usd)"])
     try:
         layer = Sdf.Layer.OpenAsAnonymous(str(path.resolve()))
+        if layer is None:
+            raise AssetError(path, ["not a readable USD file (corrupt or truncated)"])
+        problems = layer_problems(layer)
+        if problems:
+            shown = "; ".join(problems[:5]) + (f"; and {len(problems) - 5} more" if len(problems) > 5 else "")
+            raise AssetError(path, [
+                f"refusing a USD file that composes or points to other files (untrusted input): {shown}. "
+                "A statbody asset is one self-contained layer; flatten it first (usdcat --flatten) if you trust it"
+            ])
+        return Usd.Stage.Open(layer, Usd.Stage.LoadNone)
     except Tf.ErrorException as exc:
-        detail = " ".join(str(exc).split())[:300]
-        raise AssetError(path, [f"not a readable USD file (corrupt or truncated): {detail}"]) from None
-    if layer is None:
-        raise AssetError(path, ["not a readable USD file (corrupt or truncated)"])
-    problems = layer_problems(layer)
-    if problems:
-        shown = "; ".join(problems[:5]) + (f"; and {len(problems) - 5} more" if len(problems) > 5 else "")
-        raise AssetError(path, [
-            f"refusing a USD file that composes or points to other files (untrusted input): {shown}. "
-            "A statbody asset is one self-contained layer; flatten it first (usdcat --flatten) if you trust it"
-        ])
-    return Usd.Stage.Open(layer, Usd.Stage.LoadNone)
+        raise AssetError(path, [f"not a readable USD file (corrupt or truncated): {_error_text(exc)}"]) from None
 
 
-def _get(prim, name: str, problems: list[str]):
+def _read(prim, name: str, type_name: str, problems: list[str], dtype=None, shape=None):
+    """The authored value of ``prim.name`` checked to have USD type ``type_name`` ('float3[]', ...),
+    as a numpy array of ``dtype`` (reshaped to ``shape``) or, without dtype, as USD returns it.
+    Appends a specific problem and returns None when it is missing, mistyped or mis-sized."""
+    from pxr import Sdf
+
     attr = prim.GetAttribute(name)
-    value = attr.Get() if attr else None
+    where = f"<{prim.GetPath()}>.{name}"
+    if not attr or not attr.HasAuthoredValue():
+        problems.append(f"{where} is missing")
+        return None
+    expected = Sdf.ValueTypeNames.Find(type_name)
+    if attr.GetTypeName().type != expected.type:
+        problems.append(f"{where} has type {attr.GetTypeName()}, expected {type_name}")
+        return None
+    value = attr.Get()
     if value is None:
-        problems.append(f"<{prim.GetPath()}> has no attribute {name!r}")
-    return value
-
-
-def _array(value, dtype, shape=None, what: str = "", problems: list[str] | None = None) -> np.ndarray | None:
+        problems.append(f"{where} has no value")
+        return None
+    if dtype is None:
+        return value
     a = np.asarray(value, dtype=dtype)
     if shape is not None:
         if a.size != int(np.prod(shape)):
-            problems.append(f"{what} has {a.size} values, expected {' x '.join(map(str, shape))} = {int(np.prod(shape))}")
+            problems.append(f"{where} has {a.size} values, expected {' x '.join(map(str, shape))} = {int(np.prod(shape))}")
             return None
         a = a.reshape(shape)
     return a
@@ -380,30 +400,46 @@ def _find_prims(stage, type_name: str) -> list:
     return [p for p in stage.Traverse() if p.GetTypeName() == type_name]
 
 
-def usd_asset_contents(stage, path) -> tuple[dict[str, np.ndarray], dict, dict]:
-    """Raw asset arrays, metadata and the UsdSkel-side values to cross-check (``consistency_problems``)
-    from a statbody USD stage; AssetError naming what is missing."""
+def _find_parts(stage, path):
+    """The SkelRoot, its one Skeleton and its one skinned Mesh; AssetError naming what is missing."""
     from pxr import UsdSkel
 
     roots = _find_prims(stage, "SkelRoot")
     if not roots:
         raise AssetError(path, ["no SkelRoot prim (a statbody USD asset holds a SkelRoot with a Skeleton and a Mesh)"])
-    root = stage.GetDefaultPrim() if stage.GetDefaultPrim() and stage.GetDefaultPrim().GetTypeName() == "SkelRoot" else roots[0]
+    default = stage.GetDefaultPrim()
+    root = default if default and default.GetTypeName() == "SkelRoot" else roots[0]
     skels = [p for p in _find_prims(stage, "Skeleton") if p.GetPath().HasPrefix(root.GetPath())]
     if len(skels) != 1:
         raise AssetError(path, [f"expected one UsdSkel Skeleton under <{root.GetPath()}>, found {len(skels)}"
                                 + ("" if skels else " (the skeleton is missing)")])
-    skel = UsdSkel.Skeleton(skels[0])
-    meshes = [p for p in _find_prims(stage, "Mesh") if p.GetPath().HasPrefix(root.GetPath())
-              and UsdSkel.BindingAPI(p).GetSkeletonRel().GetTargets() in ([skel.GetPath()], [])]
-    meshes = [p for p in meshes if p.HasAPI(UsdSkel.BindingAPI)]
+    meshes = [p for p in _find_prims(stage, "Mesh") if p.GetPath().HasPrefix(root.GetPath()) and p.HasAPI(UsdSkel.BindingAPI)]
     if len(meshes) != 1:
-        raise AssetError(path, [f"expected one skinned Mesh (SkelBindingAPI) under <{root.GetPath()}>, found {len(meshes)}"])
-    mesh = meshes[0]
-    binding = UsdSkel.BindingAPI(mesh)
-    problems: list[str] = []
+        raise AssetError(path, [f"expected one skinned Mesh (with SkelBindingAPI) under <{root.GetPath()}>, found {len(meshes)}"])
+    return root, skels[0], meshes[0]
 
-    meta_raw = _get(root, NS + "metadata", problems)
+
+def _joint_tree(tokens, problems: list[str]) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Joint leaf names (J,), parent indices (J,) and path -> index from UsdSkel joint paths."""
+    paths = [str(x) for x in tokens]
+    index = {p: i for i, p in enumerate(paths)}
+    parents = np.full(len(paths), -1, dtype=np.int32)
+    for i, p in enumerate(paths):
+        if "/" in p:
+            parent = p.rsplit("/", 1)[0]
+            if index.get(parent, i) >= i:
+                problems.append(f"joint {p!r}: parent joint {parent!r} is missing or listed after it")
+            else:
+                parents[i] = index[parent]
+    return np.array([p.rsplit("/", 1)[-1] for p in paths], dtype=np.str_), parents, index
+
+
+def usd_asset_contents(stage, path) -> tuple[dict[str, np.ndarray], dict, dict]:
+    """Raw asset arrays, metadata and the UsdSkel-side values to cross-check (``consistency_problems``)
+    from a statbody USD stage; AssetError naming everything missing or malformed."""
+    root, skel, mesh = _find_parts(stage, path)
+    problems: list[str] = []
+    meta_raw = _read(root, NS + "metadata", "string", problems)
     if meta_raw is None:
         raise AssetError(path, problems + ["this is a UsdSkel file but not a statbody asset (no statbody:metadata)"])
     try:
@@ -414,131 +450,114 @@ def usd_asset_contents(stage, path) -> tuple[dict[str, np.ndarray], dict, dict]:
         raise AssetError(path, ["statbody:metadata JSON must be an object"])
 
     # skeleton
-    joints = skel.GetJointsAttr().Get()
-    bind = skel.GetBindTransformsAttr().Get()
-    if not joints:
-        raise AssetError(path, [f"Skeleton <{skel.GetPath()}> has no joints"])
+    joints = _read(skel, "joints", "token[]", problems)
+    bind = _read(skel, "bindTransforms", "matrix4d[]", problems, np.float64)
+    if problems or not len(joints):
+        raise AssetError(path, problems or [f"Skeleton <{skel.GetPath()}> has no joints"])
     J = len(joints)
-    jpaths = [str(x) for x in joints]
-    index = {p: i for i, p in enumerate(jpaths)}
-    parents = np.full(J, -1, dtype=np.int32)
-    for i, p in enumerate(jpaths):
-        if "/" in p:
-            parent = p.rsplit("/", 1)[0]
-            if parent not in index or index[parent] >= i:
-                problems.append(f"joint {p!r}: parent joint {parent!r} is missing or listed after it")
-            else:
-                parents[i] = index[parent]
-    names = np.array([p.rsplit("/", 1)[-1] for p in jpaths])
-    if bind is None or len(bind) != J:
-        raise AssetError(path, problems + [f"Skeleton bindTransforms must hold {J} matrices, has {0 if bind is None else len(bind)}"])
-    bind = np.swapaxes(np.asarray(bind, dtype=np.float64), -1, -2)  # column convention
-    orientations = bind[:, :3, :3].astype(np.float32)
+    names, parents, index = _joint_tree(joints, problems)
+    if bind.shape != (J, 4, 4):
+        raise AssetError(path, problems + [f"Skeleton bindTransforms hold {len(bind)} matrices for {J} joints"])
+    bind = np.swapaxes(bind, -1, -2)  # USD multiplies row vectors; statbody uses column vectors
 
-    # mesh
-    points = mesh.GetAttribute("points").Get()
-    counts = mesh.GetAttribute("faceVertexCounts").Get()
-    fvi = mesh.GetAttribute("faceVertexIndices").Get()
-    if points is None or counts is None or fvi is None:
-        raise AssetError(path, [f"Mesh <{mesh.GetPath()}> lacks points, faceVertexCounts or faceVertexIndices"])
-    counts = np.asarray(counts)
-    if counts.size and (counts != 3).any():
+    # mesh, skin weights and blend shapes
+    verts = _read(mesh, "points", "point3f[]", problems, np.float32)
+    counts = _read(mesh, "faceVertexCounts", "int[]", problems, np.int64)
+    if verts is None or counts is None:
+        raise AssetError(path, problems)
+    verts, k = verts.reshape(-1, 3), len(verts)
+    if (counts != 3).any():
         problems.append(f"Mesh <{mesh.GetPath()}> has {int((counts != 3).sum())} non-triangle face(s); statbody assets are triangle meshes")
-    verts = np.asarray(points, dtype=np.float32).reshape(-1, 3)
-    k = len(verts)
-    faces = _array(fvi, np.int32, (len(counts), 3), "faceVertexIndices", problems)
-    ji, jw = binding.GetJointIndicesPrimvar(), binding.GetJointWeightsPrimvar()
-    if not ji or not jw or ji.Get() is None or jw.Get() is None:
-        raise AssetError(path, problems + [f"Mesh <{mesh.GetPath()}> has no skin weights (primvars:skel:jointIndices/jointWeights)"])
-    if ji.GetInterpolation() != "vertex" or jw.GetInterpolation() != "vertex" or ji.GetElementSize() != jw.GetElementSize():
-        problems.append("skin primvars must both have vertex interpolation and the same elementSize")
-    n = ji.GetElementSize()
-    skin_i = _array(ji.Get(), np.int32, (k, n), "primvars:skel:jointIndices", problems)
-    skin_w = _array(jw.Get(), np.float32, (k, n), "primvars:skel:jointWeights", problems)
-    mesh_joints = binding.GetJointsAttr().Get() if binding.GetJointsAttr() else None
-    if mesh_joints and skin_i is not None:  # the mesh's own joint order (skel:joints) -> skeleton order
-        missing = [str(j) for j in mesh_joints if str(j) not in index]
-        if missing:
-            problems.append(f"skel:joints on the mesh names joints the skeleton lacks: {missing}")
-        elif skin_i.size and (skin_i.min() < 0 or skin_i.max() >= len(mesh_joints)):
-            problems.append(f"primvars:skel:jointIndices outside 0..{len(mesh_joints) - 1}")
+    faces = _read(mesh, "faceVertexIndices", "int[]", problems, np.int32, (len(counts), 3))
+    skin = {}
+    for what, type_name, dtype in (("jointIndices", "int[]", np.int32), ("jointWeights", "float[]", np.float32)):
+        attr = mesh.GetAttribute(f"primvars:skel:{what}")
+        n = attr.GetMetadata("elementSize") if attr else None
+        if attr and (attr.GetMetadata("interpolation") != "vertex" or not isinstance(n, int) or n < 1):
+            problems.append(f"primvars:skel:{what} must have vertex interpolation and an elementSize, has "
+                            f"{attr.GetMetadata('interpolation')!r} and {n!r}")
+            continue
+        skin[what] = _read(mesh, f"primvars:skel:{what}", type_name, problems, dtype, (k, n) if n else None)
+    if len(skin) == 2 and all(v is not None for v in skin.values()) and skin["jointIndices"].shape != skin["jointWeights"].shape:
+        problems.append("primvars:skel:jointIndices and jointWeights have different elementSize")
+    mesh_joints = mesh.GetAttribute("skel:joints")
+    if mesh_joints and mesh_joints.HasAuthoredValue() and skin.get("jointIndices") is not None:
+        # the mesh's own joint order (skel:joints) -> skeleton order
+        order = [index.get(str(j), -1) for j in mesh_joints.Get()]
+        si = skin["jointIndices"]
+        if -1 in order or (si.size and (si.min() < 0 or si.max() >= len(order))):
+            problems.append("skel:joints on the mesh names joints the skeleton lacks, or jointIndices exceed it")
         else:
-            skin_i = np.array([index[str(j)] for j in mesh_joints], dtype=np.int32)[skin_i]
-
-    # blend shapes = the PCA components
-    shapes = binding.GetBlendShapesAttr().Get() if binding.GetBlendShapesAttr() else None
-    targets = binding.GetBlendShapeTargetsRel().GetTargets() if binding.GetBlendShapeTargetsRel() else []
-    if not shapes or not targets:
+            skin["jointIndices"] = np.asarray(order, dtype=np.int32)[si]
+    shapes_attr = mesh.GetAttribute("skel:blendShapes")
+    targets_rel = mesh.GetRelationship("skel:blendShapeTargets")
+    targets = targets_rel.GetTargets() if targets_rel else []
+    if not (shapes_attr and shapes_attr.HasAuthoredValue() and targets):
         raise AssetError(path, problems + [f"Mesh <{mesh.GetPath()}> has no blend shapes (skel:blendShapes / "
                                            "skel:blendShapeTargets); a statbody asset has one per PCA component"])
-    if len(shapes) != len(targets):
-        problems.append(f"skel:blendShapes has {len(shapes)} names but skel:blendShapeTargets {len(targets)} targets")
+    shapes = _read(mesh, "skel:blendShapes", "token[]", problems)
 
-    values = {}
-    for name in ("components", "variances", "explainedVarianceRatio", "totalVariance", "jointDofLimits",
-                 "regressorIndptr", "regressorIndices", "regressorWeights", "landmarkNames", "landmarkFaces",
-                 "landmarkBarycentrics", "bindShape"):
-        values[name] = _get(root, NS + name, problems)
-    if problems:
-        raise AssetError(path, problems)
-    t = len(values["variances"])
-    L = len(values["landmarkNames"])
+    # the statbody data on the SkelRoot
+    var = _read(root, NS + "variances", "double[]", problems, np.float64)
+    lnames = _read(root, NS + "landmarkNames", "string[]", problems)
+    t = len(var) if var is not None else 0
+    L = len(lnames) if lnames is not None else 0
     arrays = {
         "mean_vertices": verts,
         "faces": faces,
-        "components": _array(values["components"], np.float32, (t, k, 3), NS + "components", problems),
-        "variances": np.asarray(values["variances"], dtype=np.float64),
-        "explained_variance_ratio": np.asarray(values["explainedVarianceRatio"], dtype=np.float64),
-        "total_variance": np.asarray(float(values["totalVariance"]), dtype=np.float64),
+        "components": _read(root, NS + "components", "float3[]", problems, np.float32, (t, k, 3)),
+        "variances": var,
+        "explained_variance_ratio": _read(root, NS + "explainedVarianceRatio", "double[]", problems, np.float64),
+        "total_variance": _read(root, NS + "totalVariance", "double", problems, np.float64),
         "joint_names": names,
         "joint_parents": parents,
-        "joint_orientations": orientations,
-        "joint_dof_limits": _array(values["jointDofLimits"], np.float32, (J, 3, 2), NS + "jointDofLimits", problems),
-        "regressor_indptr": np.asarray(values["regressorIndptr"], dtype=np.int32),
-        "regressor_indices": np.asarray(values["regressorIndices"], dtype=np.int32),
-        "regressor_weights": np.asarray(values["regressorWeights"], dtype=np.float32),
-        "skin_joint_indices": skin_i,
-        "skin_joint_weights": skin_w,
-        "landmark_names": np.array([str(x) for x in values["landmarkNames"]], dtype=np.str_),
-        "landmark_faces": np.asarray(values["landmarkFaces"], dtype=np.int32),
-        "landmark_barycentrics": _array(values["landmarkBarycentrics"], np.float32, (L, 3), NS + "landmarkBarycentrics", problems),
+        "joint_orientations": bind[:, :3, :3].astype(np.float32),
+        "joint_dof_limits": _read(root, NS + "jointDofLimits", "float[]", problems, np.float32, (J, 3, 2)),
+        "regressor_indptr": _read(root, NS + "regressorIndptr", "int[]", problems, np.int32),
+        "regressor_indices": _read(root, NS + "regressorIndices", "int[]", problems, np.int32),
+        "regressor_weights": _read(root, NS + "regressorWeights", "float[]", problems, np.float32),
+        "skin_joint_indices": skin.get("jointIndices"),
+        "skin_joint_weights": skin.get("jointWeights"),
+        "landmark_names": np.array([str(x) for x in lnames or []], dtype=np.str_),
+        "landmark_faces": _read(root, NS + "landmarkFaces", "int[]", problems, np.int32),
+        "landmark_barycentrics": _read(root, NS + "landmarkBarycentrics", "float3[]", problems, np.float32, (L, 3)),
     }
-    if len(shapes) != t:
+    bind_shape = _read(root, NS + "bindShape", "double[]", problems, np.float64)
+    if shapes is not None and len(shapes) != len(targets):
+        problems.append(f"skel:blendShapes has {len(shapes)} names but skel:blendShapeTargets {len(targets)} targets")
+    elif shapes is not None and len(shapes) != t:
         problems.append(f"the mesh has {len(shapes)} blend shapes but statbody:variances {t} components")
     if problems:
         raise AssetError(path, problems)
-    extra = {
-        "blend_shapes": [str(s) for s in shapes],
-        "blend_shape_targets": targets,
-        "bind": bind,
-        "bind_shape": np.asarray(values["bindShape"], dtype=np.float64),
-    }
+    extra = {"blend_shapes": [str(s) for s in shapes], "blend_shape_targets": targets, "bind": bind, "bind_shape": bind_shape}
     return arrays, metadata, extra
 
 
 def consistency_problems(stage, asset: BodyAsset, extra: dict) -> list[str]:
     """What UsdSkel shows (blend-shape offsets, bind pose) must agree with the statbody data."""
-    from pxr import UsdSkel
-
-    problems = []
+    problems: list[str] = []
     expected = component_names(asset.n_components)
     if extra["blend_shapes"] != expected:
         problems.append(f"blend shapes are named {extra['blend_shapes'][:4]}..., expected {expected[:4]}... in order")
     sigma = np.sqrt(asset.variances)
     for i, target in enumerate(extra["blend_shape_targets"][: asset.n_components]):
         prim = stage.GetPrimAtPath(target)
-        shape = UsdSkel.BlendShape(prim) if prim and prim.GetTypeName() == "BlendShape" else None
-        offsets = shape.GetOffsetsAttr().Get() if shape else None
-        if offsets is None:
-            problems.append(f"blend shape target <{target}> is missing or has no offsets")
+        if not prim or prim.GetTypeName() != "BlendShape":
+            problems.append(f"blend shape target <{target}> is missing or not a BlendShape")
             continue
-        indices = shape.GetPointIndicesAttr().Get()
+        off = _read(prim, "offsets", "vector3f[]", problems, np.float32)
+        if off is None:
+            continue
+        if not np.isfinite(off).all():
+            problems.append(f"blend shape <{target}> has non-finite offsets")
+            continue
+        off = off.astype(np.float64).reshape(-1, 3)
+        has_indices = prim.GetAttribute("pointIndices").HasAuthoredValue()
+        idx = _read(prim, "pointIndices", "int[]", problems, np.int64) if has_indices else np.arange(asset.n_vertices)
+        if idx is None or len(idx) != len(off) or (idx.size and (idx.min() < 0 or idx.max() >= asset.n_vertices)):
+            problems.append(f"blend shape <{target}> has {len(off)} offsets that do not match its point indices")
+            continue
         dense = np.zeros((asset.n_vertices, 3))
-        off = np.asarray(offsets, dtype=np.float64).reshape(-1, 3)
-        idx = np.arange(asset.n_vertices) if not indices else np.asarray(indices)
-        if len(idx) != len(off) or (idx.size and (idx.min() < 0 or idx.max() >= asset.n_vertices)):
-            problems.append(f"blend shape <{target}> has {len(off)} offsets for {len(idx)} point indices")
-            continue
         dense[idx] = off
         err = np.abs(dense - sigma[i] * asset.components[i]).max()
         if err > OFFSET_TOL + 1e-6 * sigma[i]:
@@ -563,13 +582,18 @@ def read_usd(path: str | Path) -> BodyAsset:
     ``asset_problems`` (including the content checksum), or blend shapes and bind pose that disagree
     with the stored model.
     """
+    from pxr import Tf
+
     stage = open_untrusted(path)
-    arrays, metadata, extra = usd_asset_contents(stage, path)
-    problems = asset_problems(arrays, metadata)
-    if problems:
-        raise AssetError(path, problems)
-    asset = asset_from_arrays(arrays, metadata)
-    problems = consistency_problems(stage, asset, extra)
+    try:  # a .usdc reads values lazily: corrupt data surfaces here
+        arrays, metadata, extra = usd_asset_contents(stage, path)
+        problems = asset_problems(arrays, metadata)
+        if problems:
+            raise AssetError(path, problems)
+        asset = asset_from_arrays(arrays, metadata)
+        problems = consistency_problems(stage, asset, extra)
+    except Tf.ErrorException as exc:
+        raise AssetError(path, [f"corrupt USD data: {_error_text(exc)}"]) from None
     if problems:
         raise AssetError(path, problems)
     return asset

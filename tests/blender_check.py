@@ -10,7 +10,9 @@ REQUEST.json::
      "usd": "body.usda",                       # optional: a write_usd asset
      "poses": [{"elbow_l": [ax, ay, az]}, ...],  # axis-angle per bone, radians, in the bone's rest frame
      "usd_animation": "motion.usda",           # optional: a write_usd_animation file
-     "bvh": "motion.bvh", "fps": 30}           # optional: a write_bvh file
+     "bvh": "motion.bvh",                      # optional: a write_bvh file
+     "gltf": "body.glb",                       # optional: a write_gltf file
+     "frames": 6}                              # frames of the animation / BVH to sample
 
 Every position is in Blender world space (metres, +Z up).
 """
@@ -157,6 +159,37 @@ def dump_bvh(request: dict, out: dict) -> None:
     out["bvh_heads"], out["bvh_rotations"] = np.array(heads), np.array(rots)
 
 
+def dump_gltf(request: dict, out: dict) -> None:
+    import addon_utils
+
+    reset()
+    addon_utils.enable("io_scene_gltf2")
+    result = bpy.ops.import_scene.gltf(filepath=request["gltf"])
+    if "FINISHED" not in result:
+        raise RuntimeError(f"import_scene.gltf of {request['gltf']} returned {result}")
+    obj = [o for o in objects("MESH") if o.data.shape_keys][0]  # the importer also adds a bone-shape mesh
+    arm = objects("ARMATURE")[0]
+    me = obj.data
+    out["gltf_n_vertices"], out["gltf_n_faces"] = len(me.vertices), len(me.polygons)
+    out["gltf_bone_names"] = np.array([b.name for b in arm.data.bones])
+    out["gltf_bone_parents"] = np.array([b.parent.name if b.parent else "" for b in arm.data.bones])
+    keys = me.shape_keys.key_blocks
+    out["gltf_shape_key_names"] = np.array([k.name for k in keys])
+    out["gltf_rest_vertices"] = world_vertices(obj)
+    evaluated = []
+    for key in keys[1:]:
+        key.value = 1.0
+        evaluated.append(world_vertices(obj))
+        key.value = 0.0
+    out["gltf_shape_key_vertices"] = np.array(evaluated)
+    groups = [g.name for g in obj.vertex_groups]
+    w = np.zeros((len(me.vertices), len(groups)))
+    for v in me.vertices:
+        for g in v.groups:
+            w[v.index, g.group] = g.weight
+    out["gltf_group_names"], out["gltf_group_weights"] = np.array(groups), w
+
+
 def main(argv: list[str]) -> None:
     with open(argv[0]) as fh:
         request = json.load(fh)
@@ -167,6 +200,8 @@ def main(argv: list[str]) -> None:
         dump_usd_animation(request, out)
     if request.get("bvh"):
         dump_bvh(request, out)
+    if request.get("gltf"):
+        dump_gltf(request, out)
     np.savez(request["out"], **out)
 
 

@@ -1,4 +1,4 @@
-"""The USD, USD animation and BVH exports, imported into real Blender (the ``bpy`` module).
+"""The USD, USD animation, BVH and glTF exports, imported into real Blender (the ``bpy`` module).
 
 Blender runs in a subprocess (``tests/blender_check.py``: importing open3d before bpy in one process
 breaks bpy); it dumps what it imported and the assertions here compare that with ``BodyAsset``.
@@ -18,6 +18,7 @@ import pytest
 
 from formats import load_asset
 from formats.bvh import write_bvh
+from formats.gltf import write_gltf
 from formats.usd import bind_matrices, write_usd, write_usd_animation
 
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("bpy") is None, reason="bpy (Blender as a Python module) is not installed")
@@ -53,9 +54,10 @@ def blender(tmp_path_factory):
     write_usd(asset, d / "body.usda")
     write_usd_animation(asset, d / "motion.usda", translations, poses, shapes, FPS)
     write_bvh(asset, d / "motion.bvh", poses, translations, bvh_shape, FPS)
+    write_gltf(asset, d / "body.glb")
     request = {
         "out": str(d / "dump.npz"), "usd": str(d / "body.usda"), "poses": POSES,
-        "usd_animation": str(d / "motion.usda"), "bvh": str(d / "motion.bvh"), "frames": F,
+        "usd_animation": str(d / "motion.usda"), "bvh": str(d / "motion.bvh"), "gltf": str(d / "body.glb"), "frames": F,
     }
     (d / "request.json").write_text(json.dumps(request))
     proc = subprocess.run([sys.executable, str(SCRIPT), str(d / "request.json")], capture_output=True, text=True, timeout=600)
@@ -164,3 +166,22 @@ def test_bvh_imports_with_the_joint_motion_of_evaluate(blender):
     rest = asset.joints_of(asset.shaped_vertices(shapes))
     rot = asset.forward_kinematics(rest, m["poses"])[..., :3, :3]
     assert np.abs(d["bvh_rotations"][:, order] - rot).max() < 1e-5
+
+
+def test_gltf_imports_with_mesh_skin_and_morph_targets(blender):
+    asset, d, _ = blender
+    assert int(d["gltf_n_vertices"]) == asset.n_vertices and int(d["gltf_n_faces"]) == len(asset.faces)
+    # Blender's glTF importer converts glTF's +Y up back to +Z up: the body lands in the asset frame
+    assert np.abs(d["gltf_rest_vertices"] - asset.mean_vertices).max() < 1e-6
+    assert [str(x) for x in d["gltf_shape_key_names"]] == ["Basis"] + [f"pc{i:02d}" for i in range(asset.n_components)]
+    expected = asset.mean_vertices[None].astype(np.float64) + np.sqrt(asset.variances)[:, None, None] * asset.components
+    assert np.abs(d["gltf_shape_key_vertices"] - expected).max() < 1e-6
+    names = [str(x) for x in d["gltf_bone_names"]]
+    assert sorted(names) == sorted(str(x) for x in asset.joint_names)
+    parent_of = dict(zip(names, (str(x) for x in d["gltf_bone_parents"])))
+    for j, name in enumerate(asset.joint_names):
+        p = asset.joint_parents[j]
+        assert parent_of[str(name)] == ("" if p < 0 else str(asset.joint_names[p]))
+    groups = [str(x) for x in d["gltf_group_names"]]
+    w = d["gltf_group_weights"][:, [groups.index(str(n)) for n in asset.joint_names]]
+    assert np.abs(w - asset.skin_weight_matrix.toarray()).max() < 1e-6
