@@ -1,0 +1,122 @@
+#!/usr/bin/env python
+"""Correspondence error of a registration run against the dev set's ground truth (a benchmark: reads gt/).
+
+Correspondence error = distance between a registered vertex and the true position of the same body
+point on that subject. The template's vertices are mapped onto the reference scan's ground-truth surface
+(closest point -> barycentric coordinates in the shared ground-truth topology); for every other scan the
+registered vertex is compared with the same barycentric point on that scan's ground truth.
+
+    python scripts/eval_correspondence.py ../shared/bodyscans/dev --out /tmp/reg-dev --workers 2
+
+registers the set into ``--out`` first when it holds no finished run (or with ``--register``; a finished
+run is resumed from its cache), then prints and writes ``<out>/correspondence.json``: median / p95 / mean
+correspondence error over all vertices of all non-reference scans, per-scan medians, surface distances,
+flipped triangles and per-scan times from ``metrics.json``, and the issue's targets met or not.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from formats.atomic import write_json  # noqa: E402
+from shapemodel.geometry import SurfaceQuery, points_on_faces  # noqa: E402
+
+TARGETS = {"median_mm": 4.0, "p95_mm": 12.0, "mean_scan_to_registration_mm": 1.0, "flipped_triangles": 0,
+           "median_time_per_scan_s": 3.0}
+
+
+def load_gt(data: Path, sid: str) -> tuple[np.ndarray, np.ndarray]:
+    with np.load(data / "gt" / f"{sid}.npz", allow_pickle=False) as z:
+        return z["vertices"].astype(np.float64), z["faces"].astype(np.int64)
+
+
+def read_ply(path: Path) -> np.ndarray:
+    return np.asarray(trimesh.load(path, process=False).vertices, dtype=np.float64)
+
+
+def correspondence_errors(data: Path, out: Path, reference: str, ids: list[str]) -> dict[str, np.ndarray]:
+    """{scan id: (k,) error in the ground truth's units (mm)} for every registered scan in ``ids``."""
+    template = read_ply(out / "template.ply")  # the reference scan's frame and units = its gt frame
+    ref_v, gt_faces = load_gt(data, reference)
+    hits = SurfaceQuery(ref_v, gt_faces, threads=0).closest(template)
+    errors = {}
+    for sid in ids:
+        gv, _ = load_gt(data, sid)
+        truth = points_on_faces(gv, gt_faces, hits.face_ids, hits.barycentrics)
+        errors[sid] = np.linalg.norm(read_ply(out / "registrations" / f"{sid}.ply") - truth, axis=1)
+    return errors
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("data", type=Path, help="dataset folder with scans/, landmarks/ and gt/")
+    ap.add_argument("--out", type=Path, required=True, help="registration output folder")
+    ap.add_argument("--register", action="store_true", help="(re)run the registration into --out first (resumes)")
+    ap.add_argument("--workers", type=int, default=None, help="worker processes for the registration")
+    ap.add_argument("--reference", help="reference scan id for the registration (default: automatic)")
+    args = ap.parse_args(argv)
+
+    if args.register or not (args.out / "metrics.json").is_file():
+        from shapemodel.batch import register_dir
+        from shapemodel.registration import RegistrationConfig
+        from statbody.jobs import make_mapper
+
+        register_dir(args.data, args.out, RegistrationConfig(), make_mapper(args.workers), reference=args.reference,
+                     log=lambda m: print(m, file=sys.stderr))
+    metrics = json.loads((args.out / "metrics.json").read_text())
+    reference = metrics["template"]["chosen"]["id"]
+    registered = sorted(s for s, e in metrics["scans"].items() if e.get("registration"))
+    others = [s for s in registered if s != reference]
+    errors = correspondence_errors(args.data, args.out, reference, registered)
+    all_err = np.concatenate([errors[s] for s in others])
+    qa = {s: metrics["scans"][s]["qa"] for s in registered}
+    s2r = [qa[s]["scan_to_registration_mm"]["mean"] for s in registered]
+    r2s = [qa[s]["registration_to_scan_mm"]["mean"] for s in registered]
+    times = [qa[s]["time_s"] for s in registered]
+    result = {
+        "reference": reference,
+        "scans_evaluated": len(others),
+        "vertices_per_scan": int(len(all_err) // max(len(others), 1)),
+        "correspondence_error_mm": {
+            "median": round(float(np.median(all_err)), 3), "p95": round(float(np.percentile(all_err, 95)), 3),
+            "mean": round(float(all_err.mean()), 3), "max": round(float(all_err.max()), 3),
+        },
+        "reference_self_error_median_mm": round(float(np.median(errors[reference])), 3) if reference in errors else None,
+        "per_scan_median_mm": {s: round(float(np.median(errors[s])), 3) for s in others},
+        "per_scan_p95_mm": {s: round(float(np.percentile(errors[s], 95)), 3) for s in others},
+        "mean_scan_to_registration_mm": round(float(np.mean(s2r)), 4),
+        "max_scan_to_registration_mean_mm": round(float(np.max(s2r)), 4),
+        "mean_registration_to_scan_mm": round(float(np.mean(r2s)), 4),
+        "flipped_triangles": int(sum(qa[s]["flipped_triangles"] for s in registered)),
+        "degenerate_triangles": int(sum(qa[s]["degenerate_triangles"] for s in registered)),
+        "median_time_per_scan_s": round(float(np.median(times)), 3),
+        "time_note": "per-scan time inside the worker (load + fit + projection + QA) during this run; "
+                     "the machine may be shared, see scripts/bench_registration.py for side-by-side ratios",
+        "qa_failures": metrics["summary"]["failed_qa"],
+        "errors": metrics["summary"]["errors"],
+    }
+    result["targets"] = {
+        "median_mm<=4": result["correspondence_error_mm"]["median"] <= TARGETS["median_mm"],
+        "p95_mm<=12": result["correspondence_error_mm"]["p95"] <= TARGETS["p95_mm"],
+        "mean_scan_to_registration_mm<=1.0": result["mean_scan_to_registration_mm"] <= TARGETS["mean_scan_to_registration_mm"],
+        "flipped_triangles==0": result["flipped_triangles"] == 0,
+        "median_time_per_scan_s<=3": result["median_time_per_scan_s"] <= TARGETS["median_time_per_scan_s"],
+    }
+    write_json(args.out / "correspondence.json", result, overwrite=True)
+    print(json.dumps({k: v for k, v in result.items() if not k.startswith("per_scan")}, indent=1))
+    worst = sorted(result["per_scan_median_mm"].items(), key=lambda kv: -kv[1])[:5]
+    print("worst per-scan medians (mm):", ", ".join(f"{s} {m:.1f}" for s, m in worst))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
