@@ -13,7 +13,6 @@ position, direction and transform is converted from the asset frame (+Z up, faci
 
 from __future__ import annotations
 
-import json
 import struct
 from importlib.metadata import version as package_version
 from pathlib import Path
@@ -162,14 +161,25 @@ def read_glb(path: str | Path) -> dict:
 
     Returns ``vertices`` (k, 3), ``faces`` (m, 3), ``normals`` (k, 3), ``joint_indices``/``joint_weights``
     (k, 4s), ``targets`` (t, k, 3) displacements, ``target_names``, ``joint_names``, ``joint_parents``
-    (J,), ``joint_world`` (J, 4, 4) rest transforms from the node hierarchy and ``inverse_bind``
-    (J, 4, 4), both column convention in asset axes, and ``extras`` (the file's ``asset.extras``).
+    (J,), ``joint_world`` (J, 4, 4) rest joint frames from the node hierarchy (local axes and centre in
+    asset coordinates) and ``inverse_bind`` (J, 4, 4) mapping asset coordinates into those frames, both
+    column convention, and ``extras`` (the file's ``asset.extras``).
     """
     path = Path(path)
     try:
-        gltf = pygltflib.GLTF2().load_binary(str(path))
+        data = path.read_bytes()
+    except OSError as exc:
+        raise AssetError(path, [f"cannot read: {exc}"]) from None
+    if len(data) < 20 or data[:4] != b"glTF":
+        raise AssetError(path, ["not a binary glTF file (no 'glTF' header)"])
+    version, length = struct.unpack("<II", data[4:12])
+    if version != 2 or length != len(data):
+        raise AssetError(path, [f"binary glTF header says version {version}, {length} bytes; the file has {len(data)} bytes "
+                                "(truncated, or not glTF 2.0)"])
+    try:
+        gltf = pygltflib.GLTF2.load_from_bytes(data)
         blob = gltf.binary_blob()
-    except (OSError, ValueError, KeyError, struct.error, json.JSONDecodeError) as exc:
+    except (ValueError, KeyError, TypeError, AttributeError, struct.error, UnicodeDecodeError) as exc:
         raise AssetError(path, [f"not a readable binary glTF file: {exc}"]) from None
     if gltf is None or blob is None or not gltf.meshes or not gltf.skins:
         raise AssetError(path, ["binary glTF without a mesh, a skin or a binary buffer"])
@@ -210,7 +220,7 @@ def read_glb(path: str | Path) -> dict:
     to_asset[:3, :3] = back
     out["joint_names"] = [gltf.nodes[n].name for n in joints]
     out["joint_parents"] = parents
-    out["joint_world"] = to_asset @ world @ np.linalg.inv(to_asset)
+    out["joint_world"] = to_asset @ world  # joint frames (local axes, centre) in asset coordinates
     ibm = get(skin.inverseBindMatrices).astype(np.float64).reshape(-1, 4, 4).transpose(0, 2, 1)
-    out["inverse_bind"] = to_asset @ ibm @ np.linalg.inv(to_asset)
+    out["inverse_bind"] = ibm @ to_asset.T  # maps asset coordinates into each joint frame
     return out
