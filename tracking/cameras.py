@@ -1,0 +1,379 @@
+"""Calibrated cameras: EasyMocap / OpenCV ``intri.yml`` + ``extri.yml``, a JSON/TOML rig file, projection
+with lens distortion and its analytic Jacobian.
+
+Camera model (OpenCV): ``x_cam = R @ X + T`` (metres), ``x' = x_cam[:2] / x_cam[2]``, radial-tangential
+distortion with ``dist = (k1, k2, p1, p2, k3)``, then ``uv = K @ [x'', 1]``. Pixel centres sit at integer
+coordinates (OpenCV convention). World units are metres.
+
+Rig file (``.json`` or ``.toml``), one table per camera::
+
+    {"units": "m",                      # unit of T / centre: "m" (default), "cm" or "mm"
+     "cameras": [
+       {"name": "cam0", "width": 640, "height": 480,
+        "K": [[fx, 0, cx], [0, fy, cy], [0, 0, 1]],      # or "fx", "fy", "cx", "cy" (and optional "skew")
+        "dist": [k1, k2, p1, p2, k3],                     # optional, 0..5 (or 8, extra ignored) values
+        "R": [[...], [...], [...]],                       # world -> camera rotation, or "rvec": [3] (Rodrigues)
+        "T": [tx, ty, tz]}                                # x_cam = R X + T; or "centre": [3] (camera position)
+     ]}
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from formats.atomic import atomic_path
+
+
+class CalibrationError(ValueError):
+    """A calibration file that cannot be used; the message names the file, the camera and the problem."""
+
+
+@dataclass(frozen=True, eq=False)
+class Camera:
+    """One calibrated pinhole camera with OpenCV radial-tangential distortion.
+
+    Attributes:
+        name: camera name (as in the calibration and the image folders).
+        K: (3, 3) float64 intrinsic matrix, pixels.
+        dist: (5,) float64 distortion (k1, k2, p1, p2, k3).
+        R: (3, 3) float64 world-to-camera rotation.
+        T: (3,) float64 world-to-camera translation, metres (``x_cam = R X + T``).
+        width, height: image size in pixels.
+    """
+
+    name: str
+    K: np.ndarray
+    dist: np.ndarray
+    R: np.ndarray
+    T: np.ndarray
+    width: int
+    height: int
+
+    @property
+    def centre(self) -> np.ndarray:
+        """(3,) camera position in world coordinates, metres."""
+        return -self.R.T @ self.T
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """(width, height) in pixels."""
+        return self.width, self.height
+
+    def to_camera(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) world points -> (N, 3) camera coordinates."""
+        return np.asarray(points, dtype=np.float64) @ self.R.T + self.T
+
+    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel coordinates (N, 2) of world points (N, 3) and a (N,) bool mask of points in front."""
+        uv, _, valid = self._project(points, jacobian=False)
+        return uv, valid
+
+    def project_jacobian(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Pixels (N, 2), d(uv)/d(X) (N, 2, 3) in px/m, and a (N,) bool mask of points in front."""
+        return self._project(points, jacobian=True)
+
+    def _project(self, points, jacobian):
+        xc = self.to_camera(points)
+        z = xc[:, 2]
+        valid = z > 1e-6
+        iz = 1.0 / np.where(valid, z, 1.0)
+        x = xc[:, 0] * iz
+        y = xc[:, 1] * iz
+        k1, k2, p1, p2, k3 = self.dist
+        x2, y2, xy = x * x, y * y, x * y
+        r2 = x2 + y2
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        xd = x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * x2)
+        yd = y * radial + p1 * (r2 + 2.0 * y2) + 2.0 * p2 * xy
+        K = self.K
+        u = K[0, 0] * xd + K[0, 1] * yd + K[0, 2]
+        v = K[1, 1] * yd + K[1, 2]
+        uv = np.stack([u, v], axis=1)
+        if not jacobian:
+            return uv, None, valid
+        # d(radial)/dr2, then d(xd, yd)/d(x, y)
+        drad = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
+        dxd_dx = radial + 2.0 * x2 * drad + 2.0 * p1 * y + 6.0 * p2 * x
+        dxd_dy = 2.0 * x * y * drad + 2.0 * p1 * x + 2.0 * p2 * y
+        dyd_dx = 2.0 * x * y * drad + 2.0 * p1 * x + 2.0 * p2 * y
+        dyd_dy = radial + 2.0 * y2 * drad + 6.0 * p1 * y + 2.0 * p2 * x
+        # d(u, v)/d(x, y) = K[:2, :2] @ D
+        a00 = K[0, 0] * dxd_dx + K[0, 1] * dyd_dx
+        a01 = K[0, 0] * dxd_dy + K[0, 1] * dyd_dy
+        a10 = K[1, 1] * dyd_dx
+        a11 = K[1, 1] * dyd_dy
+        # d(x, y)/d(xc) = [[iz, 0, -x iz], [0, iz, -y iz]]; then d(xc)/dX = R
+        j = np.empty((xc.shape[0], 2, 3))
+        j[:, 0, 0] = a00 * iz
+        j[:, 0, 1] = a01 * iz
+        j[:, 0, 2] = -(a00 * x + a01 * y) * iz
+        j[:, 1, 0] = a10 * iz
+        j[:, 1, 1] = a11 * iz
+        j[:, 1, 2] = -(a10 * x + a11 * y) * iz
+        return uv, j @ self.R, valid
+
+    def pixel_rays(self, uv: np.ndarray) -> np.ndarray:
+        """Unit world-space ray directions (N, 3) through pixels (N, 2), distortion removed."""
+        pts = cv2.undistortPoints(np.asarray(uv, dtype=np.float64).reshape(-1, 1, 2), self.K, self.dist)
+        d = np.concatenate([pts.reshape(-1, 2), np.ones((pts.shape[0], 1))], axis=1) @ self.R  # R^T d_cam
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    def with_size(self, width: int, height: int) -> Camera:
+        return Camera(self.name, self.K, self.dist, self.R, self.T, int(width), int(height))
+
+
+# ------------------------------------------------------------------ checks
+def _check_camera(source: str, name: str, K, dist, R, T, width, height) -> Camera:
+    where = f"{source}: camera {name!r}"
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise CalibrationError(f"{where}: K has shape {K.shape}, expected 3x3")
+    if not np.isfinite(K).all():
+        raise CalibrationError(f"{where}: K has non-finite entries {K.tolist()}")
+    if abs(np.linalg.det(K)) < 1e-9 or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise CalibrationError(f"{where}: K is singular or has non-positive focal lengths (fx={K[0, 0]:g}, fy={K[1, 1]:g})")
+    if not np.allclose(K[2], [0.0, 0.0, 1.0]) or abs(K[1, 0]) > 1e-9:
+        raise CalibrationError(f"{where}: K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}")
+    dist = np.asarray(dist if dist is not None else [], dtype=np.float64).reshape(-1)
+    if dist.size > 5 and np.any(dist[5:] != 0):
+        raise CalibrationError(f"{where}: rational/thin-prism distortion (coefficients beyond k3) is not supported")
+    dist = np.concatenate([dist[:5], np.zeros(max(0, 5 - dist.size))])
+    if not np.isfinite(dist).all():
+        raise CalibrationError(f"{where}: distortion has non-finite values {dist.tolist()}")
+    R = np.asarray(R, dtype=np.float64)
+    if R.shape != (3, 3) or not np.isfinite(R).all():
+        raise CalibrationError(f"{where}: rotation must be a finite 3x3 matrix, got shape {R.shape}")
+    err = np.abs(R @ R.T - np.eye(3)).max()
+    if err > 1e-4 or np.linalg.det(R) < 0:
+        raise CalibrationError(f"{where}: R is not a rotation matrix (|R R^T - I| = {err:.2g}, det = {np.linalg.det(R):.3g})")
+    u, _, vt = np.linalg.svd(R)
+    R = u @ vt
+    T = np.asarray(T, dtype=np.float64).reshape(-1)
+    if T.shape != (3,) or not np.isfinite(T).all():
+        raise CalibrationError(f"{where}: T must be 3 finite numbers, got {T.tolist()}")
+    width, height = int(width or 0), int(height or 0)
+    if width < 0 or height < 0:
+        raise CalibrationError(f"{where}: negative image size {width}x{height}")
+    return Camera(name, K, dist, R, T, width, height)
+
+
+# ------------------------------------------------------------------ EasyMocap
+def _read_matrix(fs: cv2.FileStorage, key: str):
+    node = fs.getNode(key)
+    if node.empty():
+        return None
+    if node.isMap():
+        return node.mat()
+    if node.isSeq():
+        return np.array([node.at(i).real() for i in range(node.size())])
+    return node.real()
+
+
+def _read_names(fs: cv2.FileStorage, path: Path) -> list[str]:
+    node = fs.getNode("names")
+    if node.empty() or not node.isSeq():
+        raise CalibrationError(f"{path}: no 'names' list of cameras")
+    return [node.at(i).string() for i in range(node.size())]
+
+
+def _open_storage(path: Path) -> cv2.FileStorage:
+    if not path.is_file():
+        raise CalibrationError(f"calibration file {path} not found")
+    try:
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    except cv2.error as exc:
+        raise CalibrationError(f"{path}: not a readable OpenCV YAML file ({str(exc).strip().splitlines()[-1]})") from None
+    if not fs.isOpened():
+        raise CalibrationError(f"{path}: not a readable OpenCV YAML file")
+    return fs
+
+
+def load_easymocap(intri: str | Path, extri: str | Path) -> dict[str, Camera]:
+    """Cameras from EasyMocap ``intri.yml`` (names, K_<cam>, dist_<cam>, H_, W_) and ``extri.yml``
+    (R_<cam> Rodrigues or Rot_<cam> 3x3, T_<cam>). Returns name -> Camera in the file's order.
+
+    Raises CalibrationError naming the file and camera for a missing entry, a camera present in one
+    file but not the other, or non-finite / singular matrices.
+    """
+    intri, extri = Path(intri), Path(extri)
+    fi, fe = _open_storage(intri), _open_storage(extri)
+    names = _read_names(fi, intri)
+    names_e = _read_names(fe, extri) if not fe.getNode("names").empty() else names
+    if set(names) != set(names_e):
+        only_i = sorted(set(names) - set(names_e))
+        only_e = sorted(set(names_e) - set(names))
+        raise CalibrationError(
+            f"{intri} and {extri} list different cameras"
+            + (f"; only in intri: {', '.join(only_i)}" if only_i else "")
+            + (f"; only in extri: {', '.join(only_e)}" if only_e else "")
+        )
+    cams = {}
+    for name in names:
+        K = _read_matrix(fi, f"K_{name}")
+        if K is None:
+            raise CalibrationError(f"{intri}: camera {name!r} has no K_{name}")
+        dist = _read_matrix(fi, f"dist_{name}")
+        if dist is None:
+            dist = _read_matrix(fi, f"D_{name}")
+        h = _read_matrix(fi, f"H_{name}")
+        w = _read_matrix(fi, f"W_{name}")
+        rot = _read_matrix(fe, f"Rot_{name}")
+        if rot is None:
+            rvec = _read_matrix(fe, f"R_{name}")
+            if rvec is None:
+                raise CalibrationError(f"{extri}: camera {name!r} has neither Rot_{name} nor R_{name}")
+            rvec = np.asarray(rvec, dtype=np.float64).reshape(-1)
+            if rvec.size == 9:
+                rot = rvec.reshape(3, 3)
+            elif rvec.size == 3 and np.isfinite(rvec).all():
+                rot = cv2.Rodrigues(rvec)[0]
+            else:
+                raise CalibrationError(f"{extri}: R_{name} must be a Rodrigues 3-vector, got {rvec.tolist()}")
+        T = _read_matrix(fe, f"T_{name}")
+        if T is None:
+            raise CalibrationError(f"{extri}: camera {name!r} has no T_{name}")
+        cams[name] = _check_camera(f"{intri.name}/{extri.name}", name, K, dist, rot, T,
+                                   0 if w is None else w, 0 if h is None else h)
+    fi.release()
+    fe.release()
+    return cams
+
+
+def write_easymocap(cameras: dict[str, Camera] | list[Camera], folder: str | Path, overwrite: bool = False) -> tuple[Path, Path]:
+    """Write ``intri.yml`` and ``extri.yml`` (EasyMocap layout) into ``folder``, atomically."""
+    cams = list(cameras.values()) if isinstance(cameras, dict) else list(cameras)
+    folder = Path(folder)
+    paths = folder / "intri.yml", folder / "extri.yml"
+    with atomic_path(paths[0], overwrite) as tmp:
+        fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_WRITE)
+        fs.write("names", [c.name for c in cams])
+        for c in cams:
+            fs.write(f"K_{c.name}", c.K)
+            fs.write(f"dist_{c.name}", c.dist.reshape(1, 5))
+            fs.write(f"H_{c.name}", int(c.height))
+            fs.write(f"W_{c.name}", int(c.width))
+        fs.release()
+    with atomic_path(paths[1], overwrite) as tmp:
+        fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_WRITE)
+        fs.write("names", [c.name for c in cams])
+        for c in cams:
+            fs.write(f"R_{c.name}", cv2.Rodrigues(c.R)[0])
+            fs.write(f"Rot_{c.name}", c.R)
+            fs.write(f"T_{c.name}", c.T.reshape(3, 1))
+        fs.release()
+    return paths
+
+
+# ------------------------------------------------------------------ rig file
+UNIT_SCALE = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+
+
+def load_rig(path: str | Path) -> dict[str, Camera]:
+    """Cameras from a JSON or TOML rig file (format in the module docstring)."""
+    path = Path(path)
+    if not path.is_file():
+        raise CalibrationError(f"rig file {path} not found")
+    text = path.read_bytes()
+    try:
+        if path.suffix.lower() == ".toml":
+            try:
+                import tomllib
+            except ModuleNotFoundError:  # Python 3.10
+                import tomli as tomllib
+            data = tomllib.loads(text.decode("utf-8"))
+        else:
+            data = json.loads(text)
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise CalibrationError(f"{path}: cannot parse rig file ({exc})") from None
+    if not isinstance(data, dict) or not isinstance(data.get("cameras"), list) or not data["cameras"]:
+        raise CalibrationError(f"{path}: expected a top-level 'cameras' list")
+    units = str(data.get("units", "m"))
+    if units not in UNIT_SCALE:
+        raise CalibrationError(f"{path}: unknown units {units!r}; expected one of {', '.join(UNIT_SCALE)}")
+    scale = UNIT_SCALE[units]
+    cams = {}
+    for i, entry in enumerate(data["cameras"]):
+        if not isinstance(entry, dict):
+            raise CalibrationError(f"{path}: cameras[{i}] is not a table")
+        name = str(entry.get("name", f"cam{i}"))
+        if name in cams:
+            raise CalibrationError(f"{path}: camera name {name!r} appears twice")
+        try:
+            if "K" in entry:
+                K = np.asarray(entry["K"], dtype=np.float64)
+            else:
+                K = np.array([[entry["fx"], entry.get("skew", 0.0), entry["cx"]], [0.0, entry["fy"], entry["cy"]], [0.0, 0.0, 1.0]], dtype=np.float64)
+            if "R" in entry:
+                R = np.asarray(entry["R"], dtype=np.float64)
+            elif "rvec" in entry:
+                rvec = np.asarray(entry["rvec"], dtype=np.float64).reshape(3)
+                R = cv2.Rodrigues(rvec)[0] if np.isfinite(rvec).all() else np.full((3, 3), np.nan)
+            else:
+                raise KeyError("R (or rvec)")
+            if "T" in entry:
+                T = np.asarray(entry["T"], dtype=np.float64).reshape(-1) * scale
+            elif "centre" in entry or "center" in entry:
+                c = np.asarray(entry.get("centre", entry.get("center")), dtype=np.float64).reshape(-1) * scale
+                T = -R @ c if c.shape == (3,) else c
+            else:
+                raise KeyError("T (or centre)")
+        except KeyError as exc:
+            raise CalibrationError(f"{path}: camera {name!r} lacks {exc.args[0]}") from None
+        except (TypeError, ValueError) as exc:
+            raise CalibrationError(f"{path}: camera {name!r}: {exc}") from None
+        cams[name] = _check_camera(path.name, name, K, entry.get("dist"), R, T, entry.get("width", 0), entry.get("height", 0))
+    return cams
+
+
+def rig_dict(cameras: dict[str, Camera] | list[Camera]) -> dict:
+    """The rig-file representation (JSON-serialisable) of ``cameras``."""
+    cams = list(cameras.values()) if isinstance(cameras, dict) else list(cameras)
+    return {"units": "m", "cameras": [
+        {"name": c.name, "width": c.width, "height": c.height, "K": c.K.tolist(), "dist": c.dist.tolist(),
+         "R": c.R.tolist(), "T": c.T.tolist()} for c in cams]}
+
+
+def load_calibration(seq_dir: str | Path, rig: str | Path | None = None) -> dict[str, Camera]:
+    """Cameras of a sequence folder: ``rig`` if given, else ``intri.yml``/``extri.yml``, else ``rig.json``/``rig.toml``."""
+    seq_dir = Path(seq_dir)
+    if rig is not None:
+        return load_rig(rig)
+    if (seq_dir / "intri.yml").exists() or (seq_dir / "extri.yml").exists():
+        return load_easymocap(seq_dir / "intri.yml", seq_dir / "extri.yml")
+    for name in ("rig.json", "rig.toml"):
+        if (seq_dir / name).exists():
+            return load_rig(seq_dir / name)
+    raise CalibrationError(f"{seq_dir}: no calibration found (expected intri.yml + extri.yml, rig.json or rig.toml)")
+
+
+def estimate_up(cameras: dict[str, Camera] | list[Camera], snap_deg: float = 20.0) -> np.ndarray:
+    """World up direction (3,) from the cameras' image-up vectors (cameras are mounted roughly upright).
+
+    Snapped to the nearest world axis when it lies within ``snap_deg`` of it.
+    """
+    cams = list(cameras.values()) if isinstance(cameras, dict) else list(cameras)
+    up = -np.sum([c.R[1] for c in cams], axis=0)  # image -y axis in world coordinates
+    up /= np.linalg.norm(up)
+    axis = np.zeros(3)
+    k = int(np.argmax(np.abs(up)))
+    axis[k] = math.copysign(1.0, up[k])
+    if np.degrees(np.arccos(np.clip(up @ axis, -1.0, 1.0))) <= snap_deg:
+        return axis
+    return up
+
+
+def look_at(centre: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> tuple[np.ndarray, np.ndarray]:
+    """World-to-camera (R, T) of a camera at ``centre`` (3,) looking at ``target`` (3,), image up ~ ``up``."""
+    z = np.asarray(target, float) - np.asarray(centre, float)
+    z /= np.linalg.norm(z)
+    x = np.cross(z, np.asarray(up, float))
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    return R, -R @ np.asarray(centre, float)

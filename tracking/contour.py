@@ -1,0 +1,137 @@
+"""Contour generators of a posed mesh seen from a camera, and which of them lie on the outline.
+
+A contour-generator edge joins a front-facing and a back-facing triangle (seen from the camera centre);
+its end vertices project onto the mesh's image outline or onto an interior fold (a limb in front of the
+torso). ``outline_mask`` keeps the ones on the outer outline by rasterising the model's projection (OpenCV
+``fillPoly``) and testing a point just outside each vertex along its projected normal.
+Edge-face adjacency is precomputed once per topology (``EdgeTopology``); everything per frame is vectorised.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import scipy.sparse
+
+
+@dataclass(frozen=True)
+class EdgeTopology:
+    """Edges of a triangle mesh with their adjacent faces.
+
+    faces: (m, 3) int64; edges: (E, 2) vertex indices (i < j); edge_faces: (E, 2) the two faces of each
+    edge (second = first for a boundary edge); vertex_faces: (k, m) sparse incidence (vertex normals).
+    """
+
+    faces: np.ndarray
+    edges: np.ndarray
+    edge_faces: np.ndarray
+    boundary: np.ndarray
+    vertex_faces: scipy.sparse.csr_matrix
+    n_vertices: int
+
+
+def edge_topology(faces: np.ndarray, n_vertices: int) -> EdgeTopology:
+    """Edge-face adjacency of ``faces`` (m, 3); edges shared by more than two faces keep their first two."""
+    faces = np.asarray(faces, dtype=np.int64)
+    m = faces.shape[0]
+    half = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    face_of = np.tile(np.arange(m), 3)
+    key = np.sort(half, axis=1)
+    code = key[:, 0] * n_vertices + key[:, 1]
+    order = np.argsort(code, kind="stable")
+    code_s = code[order]
+    start = np.flatnonzero(np.r_[True, code_s[1:] != code_s[:-1]])
+    count = np.diff(np.r_[start, code_s.size])
+    first = face_of[order[start]]
+    second = np.where(count >= 2, face_of[order[np.minimum(start + 1, code_s.size - 1)]], first)
+    edges = key[order[start]]
+    inc = scipy.sparse.csr_matrix((np.ones(3 * m), (faces.T.reshape(-1), np.repeat(np.arange(m)[None], 3, 0).reshape(-1))),
+                                  shape=(n_vertices, m))
+    return EdgeTopology(faces, edges, np.stack([first, second], axis=1), count < 2, inc, n_vertices)
+
+
+def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Unnormalised face normals (m, 3) (area-weighted, counter-clockwise = outward)."""
+    x, y, z = vertices[:, 0], vertices[:, 1], vertices[:, 2]
+    f0, f1, f2 = faces[:, 0], faces[:, 1], faces[:, 2]
+    ax, ay, az = x[f1] - x[f0], y[f1] - y[f0], z[f1] - z[f0]
+    bx, by, bz = x[f2] - x[f0], y[f2] - y[f0], z[f2] - z[f0]
+    return np.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=1)
+
+
+def contour_generators(vertices: np.ndarray, normals: np.ndarray, topo: EdgeTopology, centre: np.ndarray) -> np.ndarray:
+    """Indices (n,) of the vertices on contour-generator edges seen from camera ``centre`` (3,).
+
+    ``normals`` (m, 3) face normals of ``vertices`` (k, 3). Boundary edges of open meshes count when
+    their face is front-facing.
+    """
+    f0 = topo.faces[:, 0]
+    view = vertices[f0] - centre
+    front = np.einsum("ij,ij->i", view, normals) < 0.0
+    fa = front[topo.edge_faces[:, 0]]
+    fb = front[topo.edge_faces[:, 1]]
+    on = (fa != fb) | (topo.boundary & fa)
+    flags = np.zeros(topo.n_vertices, dtype=bool)
+    flags[topo.edges[on].reshape(-1)] = True
+    return np.flatnonzero(flags)
+
+
+def vertex_normals(topo: EdgeTopology, normals: np.ndarray, vids: np.ndarray) -> np.ndarray:
+    """Unit vertex normals (n, 3) of vertices ``vids`` from face normals (m, 3) (area-weighted mean)."""
+    n = topo.vertex_faces[vids] @ normals
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def rasterise(uv: np.ndarray, faces: np.ndarray, shape: tuple[int, int], origin=(0, 0), scale: float = 1.0) -> np.ndarray:
+    """(h, w) uint8 mask of the triangles ``faces`` with vertex pixels ``uv`` (k, 2) (exact, OpenCV
+    ``fillPoly``; for overlays and evaluation), in an image of ``shape`` whose pixel (0, 0) is image
+    point ``origin``, at ``scale``."""
+    shift = 4
+    pts = np.round((uv - np.asarray(origin, float)) * (scale * (1 << shift))).astype(np.int32)
+    out = np.zeros(shape, dtype=np.uint8)
+    cv2.fillPoly(out, list(pts[faces]), 255, lineType=cv2.LINE_8, shift=shift)
+    return out
+
+
+_CLOSE = cv2.getStructuringElement(cv2.MORPH_RECT, (3, 3))
+
+
+def coverage_grid(uv: np.ndarray, faces: np.ndarray, box, cell: float) -> np.ndarray:
+    """Coarse (h, w) uint8 occupancy of the projected mesh over ``box`` (x0, y0, x1, y1): every vertex
+    and face centre splatted into cells of ``cell`` pixels, then closed (one cell)."""
+    x0, y0, x1, y1 = box
+    w = max(1, int(np.ceil((x1 - x0) / cell)) + 1)
+    h = max(1, int(np.ceil((y1 - y0) / cell)) + 1)
+    cen = (uv[faces[:, 0]] + uv[faces[:, 1]] + uv[faces[:, 2]]) * (1.0 / 3.0)
+    pts = np.concatenate([uv, cen])
+    ix = ((pts[:, 0] - x0) * (1.0 / cell)).astype(np.intp)
+    iy = ((pts[:, 1] - y0) * (1.0 / cell)).astype(np.intp)
+    ok = (ix >= 0) & (iy >= 0) & (ix < w) & (iy < h)
+    grid = np.zeros((h, w), dtype=np.uint8)
+    grid[iy[ok], ix[ok]] = 255
+    return cv2.morphologyEx(grid, cv2.MORPH_CLOSE, _CLOSE)
+
+
+def on_outline(uv_vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, outward: np.ndarray,
+               cell: float = 4.0, probe: float = 2.0) -> np.ndarray:
+    """(n,) bool: which contour points ``uv`` (n, 2) lie on the model's outer outline.
+
+    A point is on the outline when the cell ``probe`` cells beyond it along its projected outward normal
+    ``outward`` (n, 2, unit) is not covered by the projected model (``coverage_grid`` of all vertices
+    ``uv_vertices`` (k, 2) and ``faces``). Folds shallower than about ``probe * cell`` pixels are not
+    detected; this replaces exact rasterisation, which costs ~100x more.
+    """
+    lo = uv.min(axis=0) - 2 * probe * cell
+    hi = uv.max(axis=0) + 2 * probe * cell
+    box = (lo[0], lo[1], hi[0], hi[1])
+    grid = coverage_grid(uv_vertices, faces, box, cell)
+    p = uv + (probe * cell) * outward
+    ix = ((p[:, 0] - box[0]) * (1.0 / cell)).astype(np.intp)
+    iy = ((p[:, 1] - box[1]) * (1.0 / cell)).astype(np.intp)
+    h, w = grid.shape
+    inside = (ix >= 0) & (iy >= 0) & (ix < w) & (iy < h)
+    covered = np.zeros(uv.shape[0], dtype=bool)
+    covered[inside] = grid[iy[inside], ix[inside]] > 0
+    return ~covered

@@ -1,0 +1,118 @@
+"""Signed 2D distance fields to a silhouette's contour, and their bilinear sampling with gradients.
+
+Values are pixels, negative inside the silhouette and positive outside; the zero level lies half-way
+between the last person pixel and the first background pixel. Two methods:
+
+- ``edt``: exact Euclidean distance transform (OpenCV ``distanceTransform``, ``DIST_MASK_PRECISE``) to
+  the silhouette's boundary pixels, signed by the mask (one transform per camera);
+- ``fmm``: the Fast Marching Method (scikit-fmm), the seed's choice, with sub-pixel interpolation of the
+  zero level; optionally limited to a narrow band.
+
+The field is computed inside the person's box plus ``margin`` pixels (a crop); beyond the crop a sample
+is clamped to it and the remaining Euclidean offset added, which is exact for distances growing away
+from the person and keeps the cost proportional to the person's size, not the image's.
+A silhouette reaching the image border gets no contour along that border (the body continues outside).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+METHODS = ("edt", "fmm")
+_CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+
+
+@dataclass
+class DistanceField:
+    """A signed distance field (h, w) float32 in pixels covering image pixels [x0, x0 + w) x [y0, y0 + h)."""
+
+    values: np.ndarray
+    x0: int = 0
+    y0: int = 0
+
+    def sample(self, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Bilinear distance (N,) and its gradient (N, 2) (d/du, d/dv) at image points ``uv`` (N, 2)."""
+        h, w = self.values.shape
+        x = uv[:, 0] - self.x0
+        y = uv[:, 1] - self.y0
+        xc = np.clip(x, 0.0, w - 1.000001)
+        yc = np.clip(y, 0.0, h - 1.000001)
+        ix = xc.astype(np.intp)
+        iy = yc.astype(np.intp)
+        fx = xc - ix
+        fy = yc - iy
+        flat = self.values.reshape(-1)
+        i00 = iy * w + ix
+        d00 = flat[i00]
+        d10 = flat[i00 + 1]
+        d01 = flat[i00 + w]
+        d11 = flat[i00 + w + 1]
+        top = d00 + fx * (d10 - d00)
+        bottom = d01 + fx * (d11 - d01)
+        d = top + fy * (bottom - top)
+        grad = np.empty((uv.shape[0], 2))
+        grad[:, 0] = (d10 - d00) + fy * ((d11 - d01) - (d10 - d00))
+        grad[:, 1] = bottom - top
+        ox = x - xc
+        oy = y - yc
+        outside = (ox != 0.0) | (oy != 0.0)
+        if outside.any():
+            off = np.hypot(ox[outside], oy[outside])
+            d[outside] += off
+            grad[outside, 0] = ox[outside] / off
+            grad[outside, 1] = oy[outside] / off
+        return d, grad
+
+
+def crop_box(bbox, shape, margin: int) -> tuple[int, int, int, int]:
+    """(x0, y0, x1, y1) of ``bbox`` grown by ``margin`` and clipped to an image of ``shape`` (H, W)."""
+    h, w = shape[:2]
+    x0, y0, x1, y1 = bbox
+    return max(0, x0 - margin), max(0, y0 - margin), min(w, x1 + margin), min(h, y1 + margin)
+
+
+def signed_edt(mask: np.ndarray) -> np.ndarray:
+    """Signed exact Euclidean distance (H, W) float32 to the boundary of ``mask`` (uint8, 255 = inside)."""
+    inner = cv2.erode(mask, _CROSS, borderType=cv2.BORDER_REPLICATE)
+    seeds = cv2.bitwise_not(cv2.subtract(mask, inner))  # 0 on the boundary pixels, 255 elsewhere
+    d = cv2.distanceTransform(seeds, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    out = d - 0.5
+    inside = mask > 0
+    out[inside] = -(d[inside] + 0.5)
+    return out
+
+
+def signed_fmm(mask: np.ndarray, narrow: float | None = None) -> np.ndarray:
+    """Signed distance (H, W) float32 by the Fast Marching Method (scikit-fmm); ``narrow`` limits it to a
+    band of that many pixels (values beyond are set to +-(narrow + 1))."""
+    import skfmm
+
+    phi = np.where(mask > 0, -0.5, 0.5)
+    if not narrow:
+        return np.asarray(skfmm.distance(phi, dx=1.0), dtype=np.float32)
+    d = skfmm.distance(phi, dx=1.0, narrow=float(narrow))
+    beyond = np.where(mask > 0, -(narrow + 1.0), narrow + 1.0)
+    return np.where(np.ma.getmaskarray(d), beyond, np.ma.getdata(d)).astype(np.float32)
+
+
+def distance_field(mask: np.ndarray, bbox, method: str = "edt", margin: int = 48, narrow: float | None = None) -> DistanceField | None:
+    """Signed distance field of ``mask`` (H, W) uint8 around ``bbox`` (x0, y0, x1, y1); None when empty.
+
+    ``method`` is ``edt`` or ``fmm``; ``margin`` pixels of background are kept around the person.
+    """
+    if method not in METHODS:
+        raise ValueError(f"unknown distance method {method!r}; expected one of {', '.join(METHODS)}")
+    if bbox is None:
+        return None
+    x0, y0, x1, y1 = crop_box(bbox, mask.shape, margin)
+    crop = mask[y0:y1, x0:x1]
+    values = signed_edt(crop) if method == "edt" else signed_fmm(crop, narrow)
+    return DistanceField(values, x0, y0)
+
+
+def full_frame_distance(mask: np.ndarray, method: str = "edt") -> np.ndarray:
+    """The bare signed distance transform of a whole frame (H, W) float32 (reference timing)."""
+    return signed_edt(mask) if method == "edt" else signed_fmm(mask)
