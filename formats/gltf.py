@@ -14,7 +14,7 @@ position, direction and transform is converted from the asset frame (+Z up, faci
 from __future__ import annotations
 
 import struct
-from importlib.metadata import version as package_version
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 import numpy as np
@@ -54,6 +54,13 @@ class _Blob:
         return len(self.gltf.accessors) - 1
 
 
+def _generator() -> str:
+    try:
+        return f"statbody {version('statbody')}"
+    except PackageNotFoundError:  # running from a source tree that is not installed
+        return "statbody"
+
+
 def joint_world_frames(asset: BodyAsset) -> np.ndarray:
     """Rest world transforms (J, 4, 4) of the joints in glTF axes: orientation and centre, column convention."""
     w = np.zeros((asset.n_joints, 4, 4))
@@ -74,7 +81,7 @@ def gltf_document(asset: BodyAsset) -> pygltflib.GLTF2:
     t, k, J = asset.n_components, asset.n_vertices, asset.n_joints
     names = [f"pc{i:02d}" for i in range(t)]
     gltf = pygltflib.GLTF2(
-        asset=pygltflib.Asset(version="2.0", generator=f"statbody {package_version('statbody')}", copyright=asset.metadata.get("license")),
+        asset=pygltflib.Asset(version="2.0", generator=_generator(), copyright=asset.metadata.get("license")),
         scene=0,
     )
     blob = _Blob(gltf)

@@ -299,9 +299,10 @@ def layer_problems(layer) -> list[str]:
     from pxr import Sdf
 
     problems = [f"sublayer {p!r}" for p in layer.subLayerPaths]
-    arcs = {
-        "references": "hasReferences", "payloads": "hasPayloads", "inherits": "hasInheritPaths",
-        "specializes": "hasSpecializes", "value clips": "hasClipSets",
+    arcs = {  # prim metadata field -> what it is
+        "references": "references", "payload": "payloads", "inheritPaths": "inherits",
+        "specializes": "specializes", "variantSetNames": "variant sets", "clips": "value clips",
+        "clipSets": "value clips",
     }
     asset_types = (Sdf.ValueTypeNames.Asset, Sdf.ValueTypeNames.AssetArray)
 
@@ -310,13 +311,8 @@ def layer_problems(layer) -> list[str]:
             spec = layer.GetPrimAtPath(path)
             if spec is None:
                 return
-            for what, flag in arcs.items():
-                if getattr(spec, flag):
-                    problems.append(f"{what} on <{path}>")
-            if "clips" in spec.ListInfoKeys():
-                problems.append(f"value clips on <{path}>")
-            if spec.variantSetNameList.GetAddedOrExplicitItems():
-                problems.append(f"variant sets on <{path}>")
+            found = sorted({arcs[key] for key in spec.ListInfoKeys() if key in arcs})
+            problems.extend(f"{what} on <{path}>" for what in found)
         elif path.IsPropertyPath():
             spec = layer.GetPropertyAtPath(path)
             if isinstance(spec, Sdf.AttributeSpec) and spec.typeName in asset_types:
@@ -599,37 +595,50 @@ def read_usd(path: str | Path) -> BodyAsset:
     return asset
 
 
-def usd_validation_errors(path: str | Path) -> list[str]:
-    """Errors from USD's own validation of the file: every registered ``pxr.UsdValidation`` validator,
-    and ``UsdUtils.ComplianceChecker`` where the installed usd-core has it. Empty list = valid.
+def usd_validation_report(path: str | Path) -> dict:
+    """USD's own validation of the file: ``{"errors", "warnings", "validators", "unloadable"}``.
 
-    The file is opened with ``open_untrusted`` first (AssetError if it composes other files).
+    Runs every registered ``pxr.UsdValidation`` validator (``validators``: how many ran; ``unloadable``:
+    names whose plugin library is missing, as in the broken usd-core 25.5 wheel) and, where the installed
+    usd-core still has it, ``UsdUtils.ComplianceChecker``. The file is opened with ``open_untrusted``
+    first (AssetError if it composes other files).
     """
+    from pxr import Tf, UsdUtils
+
     stage = open_untrusted(path)
-    errors: list[str] = []
+    report = {"errors": [], "warnings": [], "validators": 0, "unloadable": []}
     try:
         from pxr import UsdValidation
-    except ImportError:
+    except ImportError:  # usd-core before 25.2
         UsdValidation = None
     if UsdValidation is not None:
-        validators = UsdValidation.ValidationRegistry().GetOrLoadAllValidators()
-        context = UsdValidation.ValidationContext(validators)
-        for err in context.Validate(stage):
-            if err.GetType() == UsdValidation.ValidationErrorType.Error:
-                errors.append(err.GetErrorAsString())
-    from pxr import UsdUtils
-
+        registry = UsdValidation.ValidationRegistry()
+        validators = []
+        for meta in registry.GetAllValidatorMetadata():
+            try:
+                validators.append(registry.GetOrLoadValidatorByName(meta.name))
+            except Tf.ErrorException:
+                report["unloadable"].append(str(meta.name))
+        report["validators"] = len(validators)
+        kinds = UsdValidation.ValidationErrorType
+        for err in UsdValidation.ValidationContext(validators).Validate(stage):
+            if err.GetType() == kinds.Error:
+                report["errors"].append(err.GetErrorAsString())
+            elif err.GetType() == kinds.Warn:
+                report["warnings"].append(err.GetErrorAsString())
     if hasattr(UsdUtils, "ComplianceChecker"):
         checker = UsdUtils.ComplianceChecker()
         checker.CheckCompliance(str(path))
-        errors += [str(e) for e in checker.GetErrors()] + [str(e) for e in checker.GetFailedChecks()]
-    return errors
+        report["errors"] += [str(e) for e in checker.GetErrors()] + [f"failed check: {c}" for c in checker.GetFailedChecks()]
+        report["warnings"] += [str(w) for w in checker.GetWarnings()]
+    return report
+
+
+def usd_validation_errors(path: str | Path) -> list[str]:
+    """The errors of ``usd_validation_report`` (empty list = valid)."""
+    return usd_validation_report(path)["errors"]
 
 
 def usd_validation_warnings(path: str | Path) -> list[str]:
-    """Warnings (not errors) from the registered ``pxr.UsdValidation`` validators."""
-    from pxr import UsdValidation
-
-    stage = open_untrusted(path)
-    context = UsdValidation.ValidationContext(UsdValidation.ValidationRegistry().GetOrLoadAllValidators())
-    return [e.GetErrorAsString() for e in context.Validate(stage) if e.GetType() == UsdValidation.ValidationErrorType.Warn]
+    """The warnings of ``usd_validation_report``."""
+    return usd_validation_report(path)["warnings"]
