@@ -62,6 +62,8 @@ class RegistrationConfig:
     # normal projection
     projection_max_mm: float = 10.0
     projection_normal_agreement: float = 0.5
+    surface_fit_weight: float = 20.0  # least-squares fit to the scan points (0 = off), see fit_surface
+    surface_fit_max_mm: float = 5.0
     # quality assurance (a scan beyond any limit fails QA)
     qa_max_mean_mm: float = 2.0
     qa_max_p95_mm: float = 8.0
@@ -200,35 +202,82 @@ def project_onto_scan(template: Template, warped: np.ndarray, scan: Scan, config
     tf = template.faces
     vn = geometry.vertex_normals(warped, tf)
     closest = scan.query.closest(warped).distance
+    rim_face = scan.boundary[scan.faces].any(axis=1)
+    max_t = np.minimum(config.projection_max_mm * MM, 3.0 * closest + 2 * MM)
     best_t = np.full(len(warped), np.inf)
     best_pt = np.zeros_like(warped)
-    reasons = {"too_far": 0, "wrong_facing": 0, "hole_rim": 0, "no_hit": 0}
-    rim_face = scan.boundary[scan.faces].any(axis=1)
-    max_t = config.projection_max_mm * MM
+    nearest_t = np.full(len(warped), np.inf)  # nearest hit in either direction, accepted or not ...
+    nearest_reason = np.zeros(len(warped), dtype=np.int8)  # ... and why it was rejected (0 = accepted)
     for sign in (1.0, -1.0):
         hits = scan.query.cast(warped, sign * vn)
         hit = hits.hit
         fid = np.where(hit, hits.face_ids, 0)
-        facing = np.einsum("ij,ij->i", hits.normals, vn) > config.projection_normal_agreement
-        far = hits.distance > np.minimum(max_t, 3.0 * closest + 2 * MM)
-        rim = rim_face[fid] & hit
-        good = hit & facing & ~far & ~rim & (hits.distance < best_t)
+        reason = np.select(
+            [rim_face[fid], np.einsum("ij,ij->i", hits.normals, vn) <= config.projection_normal_agreement,
+             hits.distance > max_t], [1, 2, 3], 0).astype(np.int8)
+        good = hit & (reason == 0) & (hits.distance < best_t)
         best_t[good] = hits.distance[good]
         best_pt[good] = hits.points[good]
+        nearer = hit & (hits.distance < nearest_t)
+        nearest_t[nearer] = hits.distance[nearer]
+        nearest_reason[nearer] = reason[nearer]
     projected = np.isfinite(best_t)
-    # rejection reasons for the report (evaluated along the nearer of the two directions)
-    missing = ~projected
-    reasons["no_hit"] = int(missing.sum())
+    rejected = ~projected
+    reasons = {"no_hit": int((rejected & ~np.isfinite(nearest_t)).sum())}
+    for code, name in ((1, "hole_rim"), (2, "wrong_facing"), (3, "too_far")):
+        reasons[name] = int((rejected & np.isfinite(nearest_t) & (nearest_reason == code)).sum())
     displacement = np.where(projected[:, None], best_pt - warped, 0.0)
-    for _ in range(3):  # projection must not flip triangles: refill the vertices of flipped faces
+    for _ in range(5):  # projection must not flip triangles: refill the vertices of flipped faces
         displacement = geometry.harmonic_fill(template.laplacian, projected, displacement, order=2)
         result = warped + displacement
         flipped = geometry.flipped_faces(geometry.face_normals(warped, tf), geometry.face_normals(result, tf))
         if not flipped.any():
             break
         projected[tf[flipped].ravel()] = False
-    info = {"rejected": reasons, "refilled_for_flips": int((~projected).sum() - reasons["no_hit"])}
+    info = {"rejected": reasons, "refilled_for_flips": int((~projected).sum() - rejected.sum())}
     return result, ~projected, info
+
+
+def fit_surface(template: Template, vertices: np.ndarray, scan: Scan, reference_normals: np.ndarray,
+                config: RegistrationConfig) -> tuple[np.ndarray, dict]:
+    """Least-squares fit of the registration's triangles to the scan points around them.
+
+    Projected vertices sit on single noisy scan points and the flat triangles between them cut through
+    curved surface. Here each vertex moves along its normal by ``t`` minimising
+    ``sum_p ((sum_k b_pk (v_k + t_k n_k) - p) . n_p)^2 + w sum_k t_k^2`` over the scan points ``p`` within
+    ``surface_fit_max_mm`` of the registration (``b_pk`` = barycentrics of ``p``'s closest point,
+    ``n_p`` = that face's normal, ``w`` = ``surface_fit_weight``, which keeps vertices near the scan).
+    Moves that would flip a triangle relative to ``reference_normals`` (m, 3) are dropped for that
+    triangle's vertices (repeatedly, until nothing flips).
+    """
+    import scipy.sparse
+    import scipy.sparse.linalg
+
+    tf = template.faces
+    if config.surface_fit_weight <= 0:
+        return vertices, {"max_move_mm": 0.0}
+    hits = geometry.SurfaceQuery(vertices, tf, config.threads).closest(scan.vertices)
+    ok = hits.distance < config.surface_fit_max_mm * MM
+    vn = geometry.vertex_normals(vertices, tf)
+    nf = hits.normals[ok]
+    corners = tf[hits.face_ids[ok]]
+    residual = np.einsum("ij,ij->i", scan.vertices[ok] - hits.points[ok], nf)
+    coef = hits.barycentrics[ok] * np.einsum("pkj,pj->pk", vn[corners], nf)
+    rows = np.repeat(np.arange(len(residual)), 3)
+    a = scipy.sparse.csr_matrix((coef.ravel(), (rows, corners.ravel())), shape=(len(residual), len(vertices)))
+    normal_matrix = (a.T @ a + config.surface_fit_weight * scipy.sparse.identity(len(vertices))).tocsc()
+    t = scipy.sparse.linalg.splu(normal_matrix).solve(a.T @ residual)
+    keep = np.ones(len(vertices), dtype=bool)
+    for _ in range(10):
+        fitted = np.where(keep[:, None], vertices + t[:, None] * vn, vertices)
+        flipped = geometry.flipped_faces(reference_normals, geometry.face_normals(fitted, tf))
+        if not flipped.any():
+            break
+        keep[tf[flipped].ravel()] = False
+    else:
+        fitted = vertices
+    return fitted, {"max_move_mm": round(float(np.abs(t[keep]).max(initial=0.0) / MM), 3),
+                    "reverted_vertices": int((~keep).sum())}
 
 
 # ------------------------------------------------------------------ QA
@@ -291,18 +340,22 @@ def register_scan(template: Template, scan_path: str | Path, config: Registratio
     if tuple(template.landmark_names) != tuple(config.scheme.names):
         raise ValueError("the template's landmarks and the configured landmark scheme differ; "
                          "prepare the template with the same scheme")
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     scan = load_scan(scan_path, config, landmark_path)
     t1 = time.perf_counter()
     warped, fit_info = fit_warp(template, scan, config)
     t2 = time.perf_counter()
-    vertices, filled, proj_info = project_onto_scan(template, warped, scan, config)
+    projected, filled, proj_info = project_onto_scan(template, warped, scan, config)
+    vertices, surface_info = fit_surface(template, projected, scan, geometry.face_normals(warped, template.faces), config)
     t3 = time.perf_counter()
     qa, distance_mm = qa_metrics(template, vertices, warped, scan, filled)
+    t4 = time.perf_counter()
     qa.update({
-        "time_s": round(t3 - t0, 4),
-        "time_load_s": round(t1 - t0, 4), "time_fit_s": round(t2 - t1, 4), "time_project_s": round(t3 - t2, 4),
-        "fit": fit_info, "projection": proj_info, "frame": scan.frame.to_dict(), "cleaning": scan.cleaning,
+        "time_s": round(t4 - t0, 4), "cpu_time_s": round(time.process_time() - c0, 4),
+        "time_load_s": round(t1 - t0, 4), "time_warp_s": round(t2 - t1, 4), "time_project_s": round(t3 - t2, 4),
+        "time_qa_s": round(t4 - t3, 4),
+        "warp": fit_info, "projection": {**proj_info, "surface_fit": surface_info}, "frame": scan.frame.to_dict(),
+        "cleaning": scan.cleaning,
         "scan_vertices": len(scan.vertices),
     })
     problems = qa_problems(qa, config)
