@@ -18,6 +18,7 @@ With these, BVH forward kinematics gives exactly the joints of ``BodyAsset.evalu
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -51,7 +52,7 @@ def end_site_lengths(asset: BodyAsset, rest_vertices: np.ndarray, rest_joints: n
     """(J,) length (m) of an End Site along each joint's local +Y: how far the vertices the joint
     mainly moves (skin weight >= 0.5) reach beyond it; half the parent bone where there are none."""
     w = asset.skin_weight_matrix.toarray()
-    y = asset.joint_orientations[:, :, 1].astype(np.float64)
+    y = asset.rest_frames[:, :, 1]
     lengths = np.zeros(asset.n_joints)
     for j in range(asset.n_joints):
         mine = w[:, j] >= 0.5
@@ -76,7 +77,9 @@ def bvh_text(asset: BodyAsset, translations, poses, shape, fps: float, units: st
     ends = end_site_lengths(asset, v_rest, rest)
     orient = asset.rest_frames
     world_local = rodrigues(np.einsum("jxy,fjy->fjx", orient, poses))  # O R(pose) O^T, (F, J, 3, 3) asset axes
-    euler = Rotation.from_matrix((TO_BVH @ world_local @ TO_BVH.T).reshape(-1, 3, 3)).as_euler(EULER_ORDER)
+    with warnings.catch_warnings():  # at +-90 deg about X the angles are not unique but still exact
+        warnings.filterwarnings("ignore", message="Gimbal lock detected")
+        euler = Rotation.from_matrix((TO_BVH @ world_local @ TO_BVH.T).reshape(-1, 3, 3)).as_euler(EULER_ORDER)
     euler = np.degrees(np.unwrap(euler.reshape(len(poses), asset.n_joints, 3), axis=0))
     root_pos = (rest[0] + translations) @ TO_BVH.T * scale
 

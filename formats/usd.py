@@ -231,8 +231,7 @@ def animation_transforms(asset: BodyAsset, translations, poses, shapes, bind_sha
     ``-rot_j (rest_j(shape_f) - rest_j(bind_shape))`` so that UsdSkel (and Blender) reproduce
     ``BodyAsset.evaluate`` exactly; with ``shape_f == bind_shape`` every joint sits at its posed centre.
     """
-    F = len(poses)
-    rest = asset.joints_of(asset.shaped_vertices(np.broadcast_to(shapes, (F, shapes.shape[-1]))))
+    rest = asset.joints_of(asset.shaped_vertices(shapes))  # (F, J, 3)
     bind_rest = asset.joints_of(asset.shaped_vertices(bind_shape))
     g = asset.forward_kinematics(rest, poses)  # (F, J, 4, 4) rotation in asset axes, posed centre
     g[..., :3, 3] += translations[:, None, :] - np.einsum("fjxy,fjy->fjx", g[..., :3, :3], rest - bind_rest)
@@ -253,7 +252,8 @@ def write_usd_animation(asset: BodyAsset, path: str | Path, translations, poses,
         bind_shape: (t',) shape of the skeleton's bind pose; default the last frame's shape (the
             converged estimate), so the bones sit on the posed joints.
     The file is also a full asset (``read_usd`` loads it). Posed points equal ``asset.evaluate`` of each
-    frame to float32 round-off.
+    frame to float32 round-off in UsdSkel and in Blender (whose shape-key slider range, [0, 1] on import,
+    must be widened for negative sigma weights; see docs/asset-format.md).
     """
     from pxr import Sdf, UsdSkel, Vt
     from scipy.spatial.transform import Rotation
