@@ -25,6 +25,8 @@ Rules (``rule_joints``):
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import scipy.optimize
 import scipy.sparse
@@ -93,8 +95,8 @@ class MeshSections:
         _, comp = scipy.sparse.csgraph.connected_components(graph, directed=False)
         return p, q, comp[local[:, 0]]
 
-    def centroid(self, vertices: np.ndarray, origin: np.ndarray, normal: np.ndarray, hint: np.ndarray) -> np.ndarray:
-        """Area centroid (3,) of a closed cross-section loop in the plane (origin, normal).
+    def loop(self, vertices: np.ndarray, origin: np.ndarray, normal: np.ndarray, hint: np.ndarray) -> SectionLoop:
+        """The cross-section loop in the plane (origin, normal) that ``hint`` selects.
 
         The largest loop whose polygon contains ``hint`` (projected into the plane) is used, so inner loops
         (a mouth cavity, a fold) never replace the outer contour; if no loop contains it, the loop passing
@@ -130,11 +132,36 @@ class MeshSections:
             best = int(np.argmax(np.where(inside & big, np.abs(area), -1.0)))
         else:
             best = int(np.argmin(np.where(big, dist, np.inf))) if big.any() else int(np.argmin(dist))
+        mine = label == best
         if abs(area[best]) > 1e-12:
             c = np.array([cx[best], cy[best]]) / (6.0 * area[best])
         else:
-            c = mid[label == best].mean(axis=0)
-        return origin + c[0] * e1 + c[1] * e2
+            c = mid[mine].mean(axis=0)
+        return SectionLoop(centroid=origin + c[0] * e1 + c[1] * e2, area=float(abs(area[best])),
+                           points_2d=p2[mine], perimeter=float(np.linalg.norm(q2[mine] - p2[mine], axis=1).sum()))
+
+    def centroid(self, vertices: np.ndarray, origin: np.ndarray, normal: np.ndarray, hint: np.ndarray) -> np.ndarray:
+        """Area centroid (3,) of the cross-section loop that ``hint`` selects (see :meth:`loop`)."""
+        return self.loop(vertices, origin, normal, hint).centroid
+
+
+@dataclass(frozen=True)
+class SectionLoop:
+    """One closed cross-section loop: area centroid (3,), area (m^2), perimeter (m) and its points in the
+    plane's 2-D coordinates (s, 2) (for a convex-hull "tape measure" girth)."""
+
+    centroid: np.ndarray
+    area: float
+    perimeter: float
+    points_2d: np.ndarray
+
+    @property
+    def girth(self) -> float:
+        """Perimeter of the loop's convex hull: what a tape measure around the body reads (m)."""
+        from scipy.spatial import ConvexHull
+
+        hull = self.points_2d[ConvexHull(self.points_2d).vertices]
+        return float(np.linalg.norm(hull - np.roll(hull, 1, axis=0), axis=1).sum())
 
 
 def rule_joints(vertices: np.ndarray, faces: np.ndarray | MeshSections, landmarks: dict[str, np.ndarray]) -> tuple[np.ndarray, dict]:

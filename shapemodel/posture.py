@@ -56,8 +56,8 @@ class PostureConfig:
     symmetric: bool = True
     twist: bool = True
     max_twist_deg: float = 45.0
-    tolerance_deg: float = 0.02
-    max_iterations: int = 6
+    tolerance_deg: float = 0.1
+    max_iterations: int = 3
 
 
 # ----------------------------------------------------------------------------- joint functions
@@ -320,6 +320,18 @@ def normalise_posture(vertices: np.ndarray, joint_fn, rest: RestPosture, config:
         joints, tips = joint_fn(x)
         it += 1
     return PostureFit(vertices=x, rotations=total, residual_deg=residual, initial_deg=initial, iterations=it, joints=joints)
+
+
+def heading_transform(landmarks: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation about +Z (3, 3) and translation (3,) putting a body (canonical metres, +Z up) so that its
+    left (the sum of the left-minus-right landmark pairs acromion, ASIS, trochanterion) is +X, the ASIS
+    midpoint at x = y = 0 (z untouched): apply as ``x @ R.T + t``."""
+    left = sum(landmarks[f"{n}_l"] - landmarks[f"{n}_r"] for n in ("acromion", "asis", "trochanterion"))
+    a = np.arctan2(left[1], left[0])
+    c, s = np.cos(-a), np.sin(-a)
+    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    mid = rot @ ((landmarks["asis_l"] + landmarks["asis_r"]) / 2.0)
+    return rot, np.array([-mid[0], -mid[1], 0.0])
 
 
 def place_on_floor(vertices: np.ndarray, root: np.ndarray) -> np.ndarray:

@@ -3,8 +3,14 @@
 For each joint j the weights w_j solve ``(-L + M H) w_j = M H p_j`` on the template surface, where L is
 the cotangent Laplacian, M the mass matrix, H_vv = 1 / d_v^2 with d_v the distance of vertex v to its
 nearest bone, and p_j(v) = 1 where joint j's bone is the nearest one. The diffusion makes the weights
-smooth across joints; the result is cut to the strongest ``max_influences`` per vertex and renormalised.
-A joint's bone runs from the joint to each of its children (or to its bone end for leaf joints).
+smooth across joints. The weights are then diffused once more along the surface, implicitly,
+``(M - l^2 L) w' = M w`` with ``l = smoothing_length``: bone heat alone changes from one bone to the next
+within about one limb radius, and linear blend skinning folds the inside of an elbow or knee bent by
+120 degrees when the weight changes faster than about ``cot(angle / 2) / (2 r)`` per metre (r: the limb
+radius); a 5 cm diffusion length keeps the limbs free of inverted triangles at those poses (measured by
+``shapemodel.evaluation.pose_inversions``). The result is cut to the strongest ``max_influences`` per
+vertex and renormalised. A joint's bone runs from the joint to each of its children (or to its bone end
+for leaf joints).
 """
 
 from __future__ import annotations
@@ -39,7 +45,7 @@ def bone_distances(vertices: np.ndarray, joints: np.ndarray, parents: np.ndarray
 
 def heat_weights(
     vertices: np.ndarray, faces: np.ndarray, joints: np.ndarray, parents: np.ndarray, ends: dict[int, np.ndarray],
-    max_influences: int = 4,
+    max_influences: int = 4, smoothing_length: float = 0.05,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Skin weights of a rest-posture mesh.
 
@@ -48,6 +54,7 @@ def heat_weights(
         joints: (J, 3) joint centres; parents: (J,) with -1 for the root.
         ends: joint index -> (3,) bone end for joints without children.
         max_influences: influences kept per vertex.
+        smoothing_length: surface diffusion length of the final smoothing, metres (0: none).
     Returns:
         (k, n) int32 joint indices and (k, n) float32 weights (rows sum to 1), n = max_influences.
     """
@@ -64,6 +71,8 @@ def heat_weights(
     P = np.zeros((len(v), J))
     P[np.arange(len(v)), nearest] = 1.0
     W = scipy.sparse.linalg.splu(A).solve(mh[:, None] * P)
+    if smoothing_length > 0:
+        W = scipy.sparse.linalg.splu((M - smoothing_length**2 * L).tocsc()).solve(M @ W)
     W = np.clip(W, 0.0, None)
     order = np.argsort(-W, axis=1)[:, :max_influences]
     top = np.take_along_axis(W, order, axis=1)

@@ -1,0 +1,501 @@
+"""``statbody build``: body scans -> a riggable statistical body asset, in one call.
+
+    from statbody.jobs import make_mapper
+    result = build_model("scans/", "out/", BuildConfig(components=11), mapper=make_mapper(2))
+
+Stages (``docs/model.md``):
+
+1. **Registration** (``shapemodel.batch.register_dir``): every scan onto one template, in parallel through
+   ``mapper``, with a per-scan cache. Scans with unusable input or failing registration QA are left out and
+   named; the build goes on with the rest.
+2. **Heading**: each registration is turned about +Z so that the subject's left is +X (it faces -Y),
+   centred on the pelvis and put on the floor.
+3. **Posture normalisation** (``shapemodel.posture``): joint rotations fitted against the rest skeleton and
+   removed by inverse skinning, first with the anatomical joint rules, then with the fitted regressor.
+4. **PCA** (``shapemodel.pca``) on the rest-posture shapes; t from ``components`` or ``variance``.
+5. **Rig**: joint regressor (``shapemodel.joints``), rest frames and rotation limits
+   (``shapemodel.skeleton``), bone-heat skin weights (``shapemodel.skinning``) on the mean.
+6. **Evaluation** (``shapemodel.evaluation``, ``posture.bone_direction_drift``) -> ``metrics.json``.
+7. **Outputs**: ``body.npz`` (+ ``body.usda``/``.usdc``), ``registrations/``, ``metrics.json``, ``report/``,
+   ``build.log``, ``cache/``.
+
+Everything is written into a hidden sibling folder ``.<OUT_DIR name>.partial`` that becomes ``OUT_DIR``
+only when the build has succeeded, so OUT_DIR never holds a half-written asset. A build that is
+interrupted keeps that folder (its registration cache), and the next run with the same OUT_DIR resumes
+from it. An existing OUT_DIR is refused unless ``overwrite``; its registration cache is then reused.
+The same inputs and options give a bit-identical ``body.npz`` apart from ``metadata.created``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import shutil
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from formats.asset import BodyAsset
+from formats.atomic import OutputError, write_bytes, write_json
+
+from . import evaluation, joints as jr, posture as ps, skeleton as sk
+from .batch import Mapper, file_digest, find_scans, register_dir, serial_mapper
+from .pca import METHODS, fit_pca
+from .registration import RegistrationConfig
+from .skinning import heat_weights
+
+DEFAULT_COMPONENTS = 11
+POSTURE_PARALLEL_MIN = 64  # posture fitting goes through the mapper from this many scans on
+
+
+@dataclass(frozen=True)
+class BuildConfig:
+    """Every option of a model build.
+
+    registration: registration options (template size, units, up axis, landmark scheme, QA limits).
+    components / variance: how many PCA components to keep (exactly one, or neither for 11).
+    name, asset_version, license, description: asset metadata.
+    reference / template_mesh / template_landmarks: template choice (see ``register_dir``).
+    exclude: scan ids to leave out.
+    posture: posture-normalisation options; pca_method: ``auto|exact|randomized|incremental``.
+    max_influences: skin weights kept per vertex (4..8); skin_smoothing_m: skin-weight diffusion length.
+    max_eval_components: largest t for the generalisation / specificity curves.
+    specificity_samples, measurement_samples: random model shapes for those measures.
+    usd: also write ``body.usda`` or ``body.usdc`` (or ``none``). report: write ``report/``.
+    seed: seed of every random choice (the builds are deterministic).
+    """
+
+    registration: RegistrationConfig = RegistrationConfig()
+    components: int | None = None
+    variance: float | None = None
+    name: str = "statbody-body"
+    asset_version: str = "1.0.0"
+    license: str = "CC-BY-4.0"
+    description: str = "statistical body model built with statbody"
+    reference: str | None = None
+    template_mesh: str | None = None
+    template_landmarks: str | None = None
+    exclude: tuple[str, ...] = ()
+    posture: ps.PostureConfig = ps.PostureConfig()
+    regressor_posture: ps.PostureConfig = ps.PostureConfig(max_iterations=4, tolerance_deg=0.02)
+    pca_method: str = "auto"
+    max_influences: int = 4
+    skin_smoothing_m: float = 0.05
+    max_eval_components: int = 20
+    specificity_samples: int = 100
+    measurement_samples: int = 100
+    usd: str = "usda"
+    report: bool = True
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.components is not None and self.variance is not None:
+            raise ValueError("give either components or variance, not both")
+        if self.components is not None and self.components < 1:
+            raise ValueError(f"components must be at least 1, got {self.components}")
+        if self.variance is not None and not 0 < self.variance <= 1:
+            raise ValueError(f"variance must be in (0, 1], got {self.variance}")
+        if self.usd not in ("usda", "usdc", "none"):
+            raise ValueError(f"usd must be usda, usdc or none, got {self.usd!r}")
+        if self.pca_method not in METHODS:
+            raise ValueError(f"pca_method must be one of {', '.join(METHODS)}, got {self.pca_method!r}")
+        if not 1 <= self.max_influences <= 8:
+            raise ValueError(f"max_influences must be 1..8, got {self.max_influences}")
+
+    @property
+    def n_components(self) -> int | None:
+        """t asked for (None when chosen by variance)."""
+        if self.variance is not None:
+            return None
+        return DEFAULT_COMPONENTS if self.components is None else self.components
+
+    def to_dict(self) -> dict:
+        """JSON-ready options (what the asset records as its build parameters)."""
+        d = dataclasses.asdict(self)
+        d["registration"] = self.registration.to_dict()
+        d["exclude"] = list(self.exclude)
+        d["n_components"] = self.n_components
+        for key in ("template_mesh", "template_landmarks"):
+            if d[key] is not None:
+                d[key] = Path(d[key]).name
+        return d
+
+
+@dataclass
+class BuildResult:
+    """What a build produced: the output folder, its files, the asset and the metrics."""
+
+    out_dir: Path
+    files: dict[str, Path]
+    asset: BodyAsset
+    metrics: dict
+    excluded: dict[str, str] = field(default_factory=dict)
+
+
+class BuildLog:
+    """Status lines to ``build.log`` in the staging folder and to an optional callback (e.g. stderr)."""
+
+    def __init__(self, path: Path, echo: Callable[[str], None] | None = None):
+        self.path = path
+        self.echo = echo
+        self.t0 = time.perf_counter()
+        self.lines: list[str] = []
+
+    def __call__(self, msg: str) -> None:
+        line = f"[{time.perf_counter() - self.t0:7.1f} s] {msg}"
+        self.lines.append(line)
+        with open(self.path, "a", encoding="utf-8") as fh:
+            fh.write(line + "\n")
+        if self.echo:
+            self.echo(msg)
+
+
+# ------------------------------------------------------------------------------------ folders
+def staging_dir(out_dir: Path) -> Path:
+    """The hidden folder a build of ``out_dir`` works in: ``<parent>/.<name>.partial``."""
+    return out_dir.parent / f".{out_dir.name}.partial"
+
+
+def check_out_dir(out_dir: Path, overwrite: bool) -> None:
+    """Refuse an existing, non-empty OUT_DIR unless ``overwrite``; check the parent folder is writable."""
+    if out_dir.exists():
+        if not out_dir.is_dir():
+            raise OutputError(f"{out_dir} exists and is not a folder")
+        if any(out_dir.iterdir()) and not overwrite:
+            raise OutputError(f"{out_dir} already exists; refusing to overwrite it (pass --overwrite to replace it)")
+    parent = out_dir.parent
+    if not parent.is_dir():
+        raise OutputError(f"cannot write {out_dir}: folder {parent} does not exist")
+    import os
+
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise OutputError(f"cannot write {out_dir}: folder {parent} is not writable")
+
+
+def _publish(stage: Path, out_dir: Path) -> None:
+    """Move the finished staging folder onto ``out_dir`` (replacing an existing one, already allowed)."""
+    old = None
+    if out_dir.exists():
+        old = out_dir.parent / f".{out_dir.name}.old-{uuid.uuid4().hex[:8]}"
+        out_dir.rename(old)
+    try:
+        stage.rename(out_dir)
+    except OSError:
+        if old is not None:
+            old.rename(out_dir)
+        raise
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+# ------------------------------------------------------------------------------------ stages
+def _posture_job(args):
+    """Worker entry point: phase-1 posture normalisation of one registration (picklable)."""
+    vertices, joint_fn, rest, config = args
+    return ps.normalise_posture(vertices, joint_fn, rest, config)
+
+
+def _required_landmarks(names) -> None:
+    missing = [n for n in jr.REQUIRED_LANDMARKS if n not in names]
+    if missing:
+        raise ValueError(
+            f"the landmark scheme lacks {', '.join(missing)}, which the joint rules of statbody build need "
+            f"(a scheme for building a model must include {', '.join(jr.REQUIRED_LANDMARKS)})"
+        )
+
+
+def build_model(scans_dir: str | Path, out_dir: str | Path, config: BuildConfig = BuildConfig(),
+                mapper: Mapper = serial_mapper, overwrite: bool = False, progress: bool = True,
+                log: Callable[[str], None] | None = None) -> BuildResult:
+    """Build the body asset from the scans in ``scans_dir`` into ``out_dir`` (see the module docstring).
+
+    Raises (before anything is written) OutputError for an existing OUT_DIR without ``overwrite``,
+    ScanError / LandmarkError for a folder without usable scans, ValueError when fewer scans remain than
+    the components asked for need (naming the maximum).
+    """
+    scans_dir, out_dir = Path(scans_dir), Path(out_dir).absolute()
+    check_out_dir(out_dir, overwrite)
+    _required_landmarks(config.registration.scheme.names)
+    scans = find_scans(scans_dir)
+    usable = [s for s in scans if s not in set(config.exclude)]
+    _check_count(len(usable), config, "scans found")
+
+    stage = staging_dir(out_dir)
+    resumed = stage.is_dir()
+    stage.mkdir(exist_ok=True)
+    if overwrite and (out_dir / "cache").is_dir() and not (stage / "cache").exists():
+        shutil.copytree(out_dir / "cache", stage / "cache")  # reuse the earlier build's registrations
+    (stage / "build.log").unlink(missing_ok=True)
+    say = BuildLog(stage / "build.log", log)
+    say(f"statbody build {scans_dir} -> {out_dir}" + (" (resuming)" if resumed else ""))
+    try:
+        result = _build(scans_dir, out_dir, stage, config, mapper, progress, say)
+    except BaseException:
+        cached = list((stage / "cache").glob("*.npz")) if (stage / "cache").is_dir() else []
+        if cached:
+            say(f"build stopped; {len(cached)} cached registration(s) kept in {stage} for resuming")
+        else:
+            shutil.rmtree(stage, ignore_errors=True)
+        raise
+    _publish(stage, out_dir)
+    result.out_dir = out_dir
+    result.files = {k: out_dir / p.relative_to(stage) for k, p in result.files.items()}
+    return result
+
+
+def _check_count(n: int, config: BuildConfig, what: str) -> None:
+    t = config.n_components
+    if n < 3:
+        raise ValueError(f"a model needs at least 3 scans ({what}: {n})")
+    if t is not None and t > n - 1:
+        raise ValueError(f"asked for {t} components but {n} {what} allow at most {n - 1} "
+                         f"(use --components {n - 1} or fewer, or add scans)")
+
+
+def _build(scans_dir: Path, out_dir: Path, stage: Path, config: BuildConfig, mapper: Mapper, progress: bool,
+           say: BuildLog) -> BuildResult:
+    timings: dict[str, float] = {}
+    clock = time.perf_counter()
+
+    def lap(name: str) -> None:
+        nonlocal clock
+        now = time.perf_counter()
+        timings[name] = round(now - clock, 3)
+        clock = now
+
+    # ---- 1. registration
+    run = register_dir(scans_dir, stage, config.registration, mapper, reference=config.reference,
+                       template_mesh=config.template_mesh, template_landmarks=config.template_landmarks,
+                       exclude=config.exclude, qa_strict=True, overwrite=True, progress=progress, log=say)
+    lap("registration")
+    excluded = {**{sid: f"not registered: {msg}" for sid, msg in run.errors.items()}, **dict(run.excluded)}
+    for sid, reason in sorted(excluded.items()):
+        say(f"left out {sid}: {reason}")
+    template = run.template
+    ids = run.used_ids()
+    say(f"registered {len(run.results)} scan(s); {len(ids)} used for the model, {len(excluded)} left out")
+    _check_count(len(ids), config, "usable scans (after leaving out the ones named above)")
+    faces = np.asarray(template.faces, np.int64)
+    marks = ps.SurfacePoints(tuple(template.landmark_names), faces, np.asarray(template.landmark_faces, np.int64),
+                             np.asarray(template.landmark_barycentrics, np.float64))
+    sections = jr.MeshSections(faces)
+    rule_fn = ps.RuleJoints(marks)
+
+    # ---- 2. heading, 3. posture (phase 1: joint rules)
+    shapes = []
+    for sid in ids:
+        v = run.results[sid].vertices_canonical
+        rot, shift = ps.heading_transform(marks.as_dict(v))
+        v = v @ rot.T + shift
+        shapes.append(v - np.array([0.0, 0.0, v[:, 2].min()]))
+    shapes = np.stack(shapes)
+    first, ok_ids = [], []
+    for sid, v in zip(ids, shapes):
+        try:
+            first.append(rule_fn(v))
+            ok_ids.append(sid)
+        except ValueError as exc:
+            excluded[sid] = f"joint rules failed on the registration: {exc}"
+            say(f"left out {sid}: {excluded[sid]}")
+    if len(ok_ids) < len(ids):
+        keep = [ids.index(s) for s in ok_ids]
+        shapes, ids = shapes[keep], ok_ids
+        _check_count(len(ids), config, "usable scans")
+    directions = np.stack([sk.bone_directions(j, t) for j, t in first])
+    reference = shapes.mean(axis=0)
+    ref_joints, ref_tips = rule_fn(reference)
+    rest = ps.rest_posture(reference, faces, ref_joints, ref_tips, directions, config.posture)
+    jobs = [(v, rule_fn, rest, config.posture) for v in shapes]
+    run_map = mapper if len(jobs) >= POSTURE_PARALLEL_MIN else serial_mapper
+    fits: list = [None] * len(jobs)
+    for i, out in run_map(_posture_job, jobs):
+        if isinstance(out, BaseException):
+            raise RuntimeError(f"posture normalisation of {ids[i]} failed: {out}") from out
+        fits[i] = out
+    lap("posture_rules")
+    say(f"posture, joint rules: initial bone deviation up to {max(f.initial_deg.max() for f in fits):.1f} deg, "
+        f"residual up to {max(f.residual_deg for f in fits):.2f} deg")
+
+    # ---- regressor, posture phase 2 (the model's own joints)
+    rest1 = np.stack([f.vertices for f in fits])
+    rule1 = np.stack([f.joints for f in fits])
+    indptr, indices, weights = jr.fit_regressor(rest1, rule1)
+    regressor = jr.regressor_matrix(indptr, indices, weights, template.n_vertices)
+    reg_fn = ps.RegressorJoints(regressor, marks)
+    fits = [ps.normalise_posture(f.vertices, reg_fn, rest, config.regressor_posture, f.rotations) for f in fits]
+    train = np.stack([ps.place_on_floor(f.vertices, f.joints[0]) for f in fits])
+    lap("posture_regressor")
+    say(f"posture, regressor joints: residual up to {max(f.residual_deg for f in fits):.3f} deg")
+
+    # ---- 4. PCA
+    pca = fit_pca(train, n_components=config.n_components, variance=config.variance, method=config.pca_method,
+                  seed=config.seed)
+    t = pca.components.shape[0]
+    lap("pca")
+    say(f"PCA ({pca.method}): {t} components explain {pca.explained_variance_ratio.sum():.4f} of the variance")
+
+    # ---- 5. rig on the mean
+    mean = pca.mean
+    mean_joints, mean_tips = reg_fn(mean)
+    ends = {sk.JOINT_NAMES[j]: mean_tips[j] for j in range(len(sk.JOINT_NAMES)) if sk.BONE_CHILD[j] < 0}
+    orientations = sk.rest_orientations(mean_joints, ends)
+    skin_idx, skin_w = heat_weights(mean, faces, mean_joints, sk.JOINT_PARENTS,
+                                    {sk.JOINT_NAMES.index(n): p for n, p in ends.items()},
+                                    max_influences=config.max_influences, smoothing_length=config.skin_smoothing_m)
+    lap("rig")
+
+    sources = _sources(run, ids, scans_dir)
+    created = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    asset = BodyAsset(
+        mean_vertices=mean.astype(np.float32), faces=faces.astype(np.int32),
+        components=pca.components.astype(np.float32), variances=pca.variances.astype(np.float64),
+        explained_variance_ratio=pca.explained_variance_ratio.astype(np.float64), total_variance=pca.total_variance,
+        joint_names=np.array(sk.JOINT_NAMES), joint_parents=sk.JOINT_PARENTS,
+        joint_orientations=orientations.astype(np.float32), joint_dof_limits=sk.dof_limits(),
+        regressor_indptr=indptr, regressor_indices=indices, regressor_weights=weights,
+        skin_joint_indices=skin_idx, skin_joint_weights=skin_w,
+        landmark_names=np.array(template.landmark_names), landmark_faces=marks.face_ids.astype(np.int32),
+        landmark_barycentrics=marks.barycentrics.astype(np.float32),
+        metadata={},
+    )
+
+    # ---- 6. evaluation
+    metrics = _evaluate(asset, pca, train, fits, ids, rest, reg_fn, rule_fn, marks, sections, config, say)
+    lap("evaluation")
+    asset.metadata.update(_metadata(config, sources, created, metrics, pca))
+
+    # ---- 7. outputs
+    from formats.io import load_asset, save_asset
+
+    files = {"npz": stage / "body.npz"}
+    save_asset(asset, files["npz"], overwrite=True)
+    if config.usd != "none":
+        files["usd"] = stage / f"body.{config.usd}"
+        save_asset(asset, files["usd"], overwrite=True)
+    for path in files.values():
+        load_asset(path)  # the reader's full validation, on what was written
+    written = load_asset(files["npz"])
+    lap("asset")
+    summary = {
+        "scans_found": len(run.results) + len(run.errors) + len([s for s in run.excluded if s not in run.results]),
+        "scans_used": len(ids), "used": ids, "left_out": excluded,
+        "timings_s": timings,
+    }
+    metrics = {"summary": summary, **metrics, "registration": run.metrics}
+    if config.report:
+        from .report import write_report
+
+        files["report"] = write_report(stage / "report", written, pca, train, run, ids, metrics, marks)
+        lap("report")
+    timings["total"] = round(sum(v for k, v in timings.items()), 3)
+    files["metrics"] = write_json(stage / "metrics.json", metrics, overwrite=True)
+    say(f"wrote {', '.join(sorted(p.name for p in files.values()))}; total {timings['total']:.1f} s")
+    files["log"] = stage / "build.log"
+    return BuildResult(out_dir=out_dir, files=files, asset=written, metrics=metrics, excluded=excluded)
+
+
+def _sources(run, ids, scans_dir: Path) -> list[dict]:
+    out = []
+    for sid in ids:
+        r = run.results[sid]
+        scan, marks = Path(r.scan_path), Path(r.landmark_path)
+        out.append({"id": sid, "file": _relative(scan, scans_dir), "sha256": file_digest(scan),
+                    "landmarks": _relative(marks, scans_dir), "landmarks_sha256": file_digest(marks)})
+    return out
+
+
+def _relative(path: Path, root: Path) -> str:
+    try:
+        return str(path.resolve().relative_to(root.resolve()))
+    except ValueError:
+        return path.name
+
+
+def _metadata(config: BuildConfig, sources: list[dict], created: str, metrics: dict, pca) -> dict:
+    from importlib import metadata as im
+
+    try:
+        version = im.version("statbody")
+    except im.PackageNotFoundError:
+        version = "0+unknown"
+    q = metrics["quality"]
+    return {
+        "name": config.name, "asset_version": config.asset_version, "license": config.license,
+        "description": config.description, "created": created, "creator": f"statbody {version}",
+        "sources": sources, "build_parameters": config.to_dict(),
+        "training": {"n_scans": len(sources), "pca_method": pca.method},
+        "quality": q,
+    }
+
+
+def _evaluate(asset: BodyAsset, pca, train, fits, ids, rest, reg_fn, rule_fn, marks, sections, config: BuildConfig,
+              say) -> dict:
+    N, t = len(train), pca.components.shape[0]
+    t_max = min(config.max_eval_components, N - 2)
+    comp = pca.cumulative_ratio
+    gen = evaluation.generalisation(train, t_max, method=config.pca_method)
+    spec_pca = fit_pca(train, n_components=min(t_max, N - 1), method=config.pca_method, seed=config.seed)
+    spec = evaluation.specificity(spec_pca, train, t_max, config.specificity_samples, config.seed)
+    drift = ps.bone_direction_drift(pca.mean, pca.basis, reg_fn)
+    rule_final = np.stack([rule_fn(x)[0] for x in train])
+    reg_final = reg_fn(train)[0]
+    dist = 1000.0 * np.linalg.norm(reg_final - rule_final, axis=-1)  # (N, J) mm
+    inversions = evaluation.pose_inversions(asset)
+    ranges = evaluation.measurement_ranges(pca, train, marks.as_dict, sections, min(t, 5), config.measurement_samples,
+                                           config.seed)
+    names = sk.JOINT_NAMES
+    worst = np.unravel_index(np.argmax(drift), drift.shape)
+    limb_total = sum(s["limb"] for p in inversions.values() for s in p.values())
+    n95 = int(np.searchsorted(comp, 0.95 - 1e-12) + 1) if comp[-1] >= 0.95 - 1e-12 else None
+    gen_at = {str(tt): round(m, 3) for tt, m in zip(gen["t"], gen["mean_mm"])}
+    quality = {
+        "components": t, "explained_variance": round(float(pca.explained_variance_ratio.sum()), 6),
+        "components_for_95_percent": n95,
+        "generalisation_mm": {k: gen_at[k] for k in (str(t), "11") if k in gen_at},
+        "max_bone_direction_drift_deg": round(float(drift.max()), 4),
+        "regressor_vs_rules_mm": {"mean": round(float(dist.mean()), 3), "max": round(float(dist.max()), 3)},
+        "inverted_limb_triangles": int(limb_total),
+    }
+    say(f"evaluation: 95% variance in {n95} components; LOO generalisation at t={t}: "
+        f"{gen['mean_mm'][min(t, t_max) - 1]:.2f} mm; max bone drift {drift.max():.3f} deg "
+        f"({names[worst[1]]}, component {worst[0]}); regressor vs rules mean {dist.mean():.2f} mm, max "
+        f"{dist.max():.2f} mm; inverted limb triangles at the test poses {limb_total}")
+    orient = asset.joint_orientations.astype(np.float64)
+    per_scan = {}
+    for sid, f, b in zip(ids, fits, evaluation.training_parameters(pca, train)):
+        local = np.degrees(np.linalg.norm(ps.local_pose(f.rotations, orient), axis=1))
+        per_scan[sid] = {
+            "initial_max_deg": round(float(f.initial_deg.max()), 3),
+            "initial_worst_bone": names[int(np.argmax(f.initial_deg))],
+            "residual_deg": round(float(f.residual_deg), 4),
+            "correction_deg": {n: round(float(a), 2) for n, a in zip(names, local)},
+            "shape_parameters": [round(float(x), 4) for x in b],
+        }
+    return {
+        "quality": quality,
+        "compactness": {"t": list(range(1, len(comp) + 1)), "cumulative_variance": [float(c) for c in comp],
+                        "eigenvalues_m2": [float(v) for v in pca.spectrum], "total_variance_m2": pca.total_variance},
+        "generalisation": gen,
+        "specificity": spec,
+        "posture": {
+            "rest_bone_directions": {n: [round(float(c), 6) for c in d] for n, d in zip(names, rest.directions)},
+            "drift_deg_per_component": [{n: round(float(a), 4) for n, a in zip(names, row)} for row in drift],
+            "max_drift_deg": float(drift.max()),
+            "max_drift_at": {"component": int(worst[0]), "bone": names[worst[1]]},
+            "per_scan": per_scan,
+        },
+        "joints": {
+            "regressor_vs_rules_mm": {n: {"mean": round(float(dist[:, j].mean()), 3), "max": round(float(dist[:, j].max()), 3)}
+                                      for j, n in enumerate(names)},
+            "regressor_vs_rules_mean_mm": float(dist.mean()), "regressor_vs_rules_max_mm": float(dist.max()),
+            "regressor_nonzeros": int(len(asset.regressor_indices)),
+        },
+        "skinning": {"max_influences": int(asset.skin_joint_indices.shape[1]), "pose_inversions": inversions,
+                     "inverted_limb_triangles_total": int(limb_total)},
+        "measurements": ranges,
+    }
