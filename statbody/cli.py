@@ -163,6 +163,85 @@ def run_register(args) -> int:
     return 0 if not run.errors and not run.qa_failures else 1
 
 
+# --------------------------------------------------------------------- build
+def add_build(sub) -> None:
+    p = sub.add_parser(
+        "build",
+        help="build a riggable statistical body asset from a folder of scans (locally or on Dask)",
+        description="Register the scans (as `statbody register` does), bring every registration into one rest "
+        "posture, fit the shape model (PCA), the joint regressor and the skin weights, evaluate the model and "
+        "write OUT_DIR/body.npz and body.usda (asset format v1), registrations/, metrics.json, report/index.html "
+        "and build.log. Scans with unusable input or failing registration QA are left out and named. OUT_DIR "
+        "appears only when the build has succeeded; an interrupted build resumes from its cache when run again. "
+        "Exit status 0 when the asset was built, 2 on unusable input.",
+    )
+    p.add_argument("scans_dir", metavar="SCANS_DIR", help="folder of scans (or a folder with scans/ and landmarks/)")
+    p.add_argument("--out", required=True, metavar="OUT_DIR", help="output folder (refused if it exists, unless --overwrite)")
+    n = p.add_mutually_exclusive_group()
+    n.add_argument("--components", type=int, metavar="T", help="number of shape components to keep (default: 11)")
+    n.add_argument("--variance", type=float, metavar="F", help="keep the fewest components explaining this share of the variance, e.g. 0.95")
+    p.add_argument("--name", default="statbody-body", help="asset name (default: %(default)s)")
+    p.add_argument("--asset-version", default="1.0.0", metavar="X.Y.Z", help="semantic version of the model (default: %(default)s)")
+    p.add_argument("--license", default="CC-BY-4.0", help="license recorded in the asset (default: %(default)s)")
+    p.add_argument("--reference", metavar="ID", help="scan id to build the template from (default: the scan closest to the Procrustes mean landmark configuration)")
+    p.add_argument("--template", metavar="MESH", help="use this template mesh instead of building one (needs --template-landmarks)")
+    p.add_argument("--template-landmarks", metavar="FILE", help="landmark file of --template")
+    p.add_argument("--template-vertices", type=int, default=3000, metavar="N", help="template size when built from a reference scan (default: %(default)s)")
+    p.add_argument("--units", choices=["auto", "mm", "cm", "m"], default="auto", help="scan units (default: detected from the stature)")
+    p.add_argument("--up", choices=["auto", "x", "y", "z", "-x", "-y", "-z"], default="auto", help="scan up axis (default: detected from the head-top and heel landmarks)")
+    p.add_argument("--landmark-scheme", metavar="FILE", help="TOML/JSON landmark scheme; it must include the landmarks the joint rules use (default: the 25 statbody dev landmarks)")
+    p.add_argument("--exclude", nargs="+", default=[], metavar="ID", help="scan ids to leave out")
+    p.add_argument("--pca", choices=["auto", "exact", "randomized", "incremental"], default="auto",
+                   help="PCA solver (default: exact SVD up to 2000 scans, then randomized, incremental when the data exceed 2 GB)")
+    p.add_argument("--max-influences", type=int, default=4, metavar="N", help="skin influences per vertex, 1-8 (default: %(default)s)")
+    p.add_argument("--usd", choices=["usda", "usdc", "none"], default="usda", help="USD file written beside body.npz (default: %(default)s)")
+    p.add_argument("--no-report", action="store_true", help="skip report/ (the figures take a few seconds)")
+    p.add_argument("--workers", type=int, default=None, metavar="N", help="local worker processes (default: one per core; 1 = in this process)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="run the per-scan jobs on a Dask cluster (tcp://HOST:PORT) instead of local processes")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing OUT_DIR (its registration cache is reused)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run_build)
+
+
+def run_build(args) -> int:
+    from shapemodel.build import BuildConfig, build_model
+    from shapemodel.landmarks import load_scheme
+    from shapemodel.registration import RegistrationConfig
+
+    from .jobs import make_mapper
+
+    if args.template and args.reference:
+        raise ValueError("give either --reference or --template, not both")
+    registration = RegistrationConfig(scheme=load_scheme(args.landmark_scheme), units=args.units, up=args.up,
+                                      template_vertices=args.template_vertices)
+    config = BuildConfig(registration=registration, components=args.components, variance=args.variance,
+                         name=args.name, asset_version=args.asset_version, license=args.license,
+                         reference=args.reference, template_mesh=args.template, template_landmarks=args.template_landmarks,
+                         exclude=tuple(args.exclude), pca_method=args.pca, max_influences=args.max_influences,
+                         usd=args.usd, report=not args.no_report)
+    try:
+        mapper = make_mapper(args.workers, args.scheduler)
+    except ConnectionError as exc:
+        raise ValueError(str(exc)) from None
+    try:
+        result = build_model(args.scans_dir, args.out, config, mapper, overwrite=args.overwrite,
+                             progress=not args.no_progress, log=lambda msg: print(msg, file=sys.stderr))
+    finally:
+        client = getattr(mapper, "client", None)
+        if client is not None:
+            client.close()
+    q = result.metrics["quality"]
+    s = result.metrics["summary"]
+    print(f"built {result.files['npz']}: {s['scans_used']} scans, {q['components']} components "
+          f"({100 * q['explained_variance']:.2f}% of the variance), max posture drift {q['max_bone_direction_drift_deg']:.2f} deg")
+    for sid, reason in sorted(result.excluded.items()):
+        print(f"LEFT OUT {sid}: {reason}")
+    for key in ("usd", "report", "metrics"):
+        if key in result.files:
+            print(f"{key}: {result.files[key]}")
+    return 0
+
+
 # ---------------------------------------------------------------------- main
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -172,7 +251,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"statbody {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for add in (add_validate, add_info, add_export, add_register):
+    for add in (add_validate, add_info, add_export, add_register, add_build):
         add(sub)
     return parser
 
