@@ -179,6 +179,8 @@ def farthest_point_order(points: np.ndarray, k: int, start: int = 0) -> np.ndarr
     """Indices of ``k`` well-spread points by farthest-point sampling (Euclidean), starting at ``start``."""
     k = min(k, len(points))
     order = np.empty(k, dtype=np.int64)
+    if k == 0:
+        return order
     order[0] = start
     d = np.linalg.norm(points - points[start], axis=1)
     for i in range(1, k):  # k iterations of an O(n) vectorised update

@@ -49,8 +49,8 @@ class RegistrationConfig:
     min_component_fraction: float = 0.01  # floaters: components below this share of the largest's area
     landmark_tolerance_mm: float = 10.0  # landmarks farther than this from the scan surface are an error
     # thin-plate spline and iterative control points
-    landmark_smoothing: float = 1e-5
-    control_smoothing: float = 1e-3
+    landmark_smoothing: float = 3e-3
+    control_smoothing: float = 1e-2
     control_points: int = 300  # template control points (farthest-point spread)
     scan_samples: int = 300  # scan points pulling the template (farthest-point spread)
     start_distance_mm: float = 80.0  # correspondences farther than this are ignored at first ...
