@@ -163,6 +163,233 @@ def run_register(args) -> int:
     return 0 if not run.errors and not run.qa_failures else 1
 
 
+# --------------------------------------------------------------------- track
+def add_track(sub) -> None:
+    p = sub.add_parser(
+        "track",
+        help="track motion and body shape from calibrated multi-camera silhouettes",
+        description="Fit a statbody asset to the person's silhouettes in every camera, frame by frame: background "
+        "subtraction, signed distance fields, contour-generator vertices, Levenberg-Marquardt over pose and "
+        "shape with hierarchical shape gating. SEQ_DIR holds intri.yml/extri.yml (EasyMocap) or a rig.json/"
+        "rig.toml, images/<cam>/*.jpg|png or <cam>.mp4 and optionally background/<cam>.jpg; a folder of such "
+        "sequences runs them as parallel jobs (OUT_DIR/<name>). Writes OUT_DIR/track.npz, metrics.json, "
+        "motion.bvh, motion.usda, stature.png (and overlays/, contour_error.png on request). Exit status 0 "
+        "when every sequence was tracked, 1 when some failed, 2 on unusable input.",
+    )
+    p.add_argument("seq_dir", metavar="SEQ_DIR", help="sequence folder, or a folder of sequence folders")
+    p.add_argument("--out", required=True, metavar="OUT_DIR", help="output folder")
+    p.add_argument("--asset", default="default", help="body asset (.npz/.usda/.usdc) or 'default' (default: %(default)s)")
+    p.add_argument("--rig", metavar="FILE", help="JSON/TOML rig file instead of the sequence's intri.yml/extri.yml")
+    p.add_argument("--iterations", type=int, default=5, help="solver iterations per frame (default: %(default)s)")
+    p.add_argument("--dof", default="paper", help="DOF preset: paper (22 joint DOF + 6 global), full (adds spine, "
+                   "neck, head, ankles) or a comma list of joint names (default: %(default)s)")
+    p.add_argument("--no-shape", action="store_true", help="keep the shape at its initial estimate (pose only)")
+    p.add_argument("--freeze-shape-after", type=int, metavar="N", help="stop updating the shape after N frames")
+    p.add_argument("--solver", choices=["lm", "seed"], default="lm",
+                   help="lm: Levenberg-Marquardt over pose and shape; seed: LM on pose + the seed's delta b = sum F_j e_j (default: %(default)s)")
+    p.add_argument("--distance", choices=["edt", "fmm"], default="edt", help="distance transform: exact EDT (OpenCV) or fast marching (scikit-fmm) (default: %(default)s)")
+    p.add_argument("--contour", choices=["silhouette", "levelset"], default="silhouette", help="silhouette outline, or refined by a level set (default: %(default)s)")
+    p.add_argument("--background", choices=["auto", "median", "mog2"], default="auto",
+                   help="auto: background/<cam>.* images if present, else temporal median; or force an estimate (default: %(default)s)")
+    p.add_argument("--cameras", metavar="CAMS", help="comma-separated camera names to use (default: all)")
+    p.add_argument("--refresh", type=int, default=2, help="re-select contour vertices every N iterations, 0 = once per frame (default: %(default)s)")
+    p.add_argument("--gate-translation-m", type=float, default=0.02, help="no shape update while the global step exceeds this (m) (default: %(default)s)")
+    p.add_argument("--gate-rotation-deg", type=float, default=4.0, help="... or the global rotation step this (deg) (default: %(default)s)")
+    p.add_argument("--gate-joint-deg", type=float, default=4.0, help="body parts whose joint moves more than this (deg) do not inform the shape (default: %(default)s)")
+    p.add_argument("--max-frames", type=int, metavar="N", help="track only the first N frames")
+    p.add_argument("--fps", type=float, help="capture frame rate for the BVH/USD exports (default: the videos' rate, else 30)")
+    p.add_argument("--overlays", action="store_true", help="write OUT_DIR/overlays/<cam>/*.jpg with the model's outline")
+    p.add_argument("--compare-no-shape", action="store_true", help="also track without shape estimation (OUT_DIR/no_shape) and plot both contour errors")
+    p.add_argument("--workers", type=int, default=None, metavar="N", help="local worker processes for several sequences (default: one per core)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="run the sequences on a Dask cluster (tcp://HOST:PORT)")
+    p.add_argument("--overwrite", action="store_true", help="replace existing outputs in OUT_DIR")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run_track)
+
+
+def run_track(args) -> int:
+    from tracking.fit import FitConfig
+    from tracking.sequence import TrackConfig, track
+
+    from .jobs import make_mapper
+
+    fit = FitConfig(iterations=args.iterations, solver=args.solver, shape=not args.no_shape, refresh=args.refresh,
+                    gate_translation_m=args.gate_translation_m, gate_rotation_deg=args.gate_rotation_deg,
+                    gate_joint_deg=args.gate_joint_deg)
+    cams = tuple(c.strip() for c in args.cameras.split(",") if c.strip()) if args.cameras else None
+    config = TrackConfig(dof=args.dof, shape=not args.no_shape, distance=args.distance, contour=args.contour,
+                         cameras=cams, background=args.background, freeze_shape_after=args.freeze_shape_after,
+                         max_frames=args.max_frames, fps=args.fps, overlays=args.overlays, fit=fit)
+    try:
+        mapper = make_mapper(args.workers, args.scheduler)
+    except ConnectionError as exc:
+        raise ValueError(str(exc)) from None
+    results = track(args.seq_dir, args.out, args.asset, config, args.rig, args.overwrite, args.compare_no_shape,
+                    mapper, progress=not args.no_progress)
+    failed = 0
+    for r in results:
+        if "error" in r:
+            failed += 1
+            print(f"FAILED   {r['sequence']}: {r['error']}")
+            continue
+        ce = r["contour_error_px"]
+        line = (f"tracked  {r['sequence']}: {r['frames']} frames, {r['fps']:.1f} fps, contour error "
+                f"{ce['mean'] if ce['mean'] is not None else float('nan'):.2f} px, stature "
+                f"{r['stature_m'] if r['stature_m'] is not None else float('nan'):.3f} m")
+        if r["lost_frames"]:
+            line += f", lost frames {len(r['lost_frames'])}"
+        if "no_shape" in r:
+            ns = r["no_shape"]["contour_error_px"]["mean"]
+            line += f"; without shape estimation {ns if ns is not None else float('nan'):.2f} px"
+        print(line + f" -> {r.get('out_dir')}")
+        for w in r["warnings"]:
+            print(f"warning: {w}")
+    return 1 if failed else 0
+
+
+# --------------------------------------------------------------------- synth
+def add_synth(sub) -> None:
+    p = sub.add_parser(
+        "synth",
+        help="simulate test data with ground truth (camera sequences, ...)",
+        description="Simulators that make realistic test data with known ground truth from a statbody asset.",
+    )
+    what = p.add_subparsers(dest="synth_command", metavar="WHAT", required=True)
+    for add in (add_synth_sequence, add_synth_scans):
+        add(what)
+    p.set_defaults(func=run_synth)
+
+
+def run_synth(args) -> int:
+    return int(args.synth_func(args) or 0)
+
+
+def add_synth_sequence(what) -> None:
+    p = what.add_parser(
+        "sequence",
+        help="render a calibrated multi-camera sequence of the body with known motion and shape",
+        description="Render a statbody asset with a random shape (b ~ N(0, I)) and a motion (walk, wave, squat or "
+        "a BVH file retargeted onto the asset's skeleton) into calibrated cameras around it: ray-cast images "
+        "over a cluttered background with lens distortion, sensor noise and JPEG, empty-scene backgrounds, "
+        "true masks, EasyMocap intri.yml/extri.yml, gt.npz and meta.json. Deterministic for a seed.",
+    )
+    p.add_argument("--asset", default="default", help="body asset or 'default' (default: %(default)s)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (new or empty)")
+    p.add_argument("--cams", type=int, default=2, help="number of cameras (default: %(default)s)")
+    p.add_argument("--frames", type=int, default=60, help="number of frames (default: %(default)s)")
+    p.add_argument("--res", default="640x480", help="image size WxH (default: %(default)s)")
+    p.add_argument("--fps", type=float, default=30.0, help="frame rate (default: %(default)s)")
+    p.add_argument("--motion", default="walk", help="walk, wave, squat or a .bvh file (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
+    p.add_argument("--no-distortion", action="store_true", help="ideal lenses (no distortion)")
+    p.add_argument("--overwrite", action="store_true", help="write into a non-empty DIR, replacing files")
+    p.set_defaults(synth_func=run_synth_sequence)
+
+
+def run_synth_sequence(args) -> int:
+    from formats import load_asset
+    from tracking.synthetic import SynthConfig, synth_sequence
+
+    try:
+        w, h = (int(v) for v in args.res.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"--res must look like 640x480, got {args.res!r}") from None
+    config = SynthConfig(cams=args.cams, frames=args.frames, res=(w, h), fps=args.fps, motion=args.motion,
+                         seed=args.seed, distortion=not args.no_distortion)
+    out = synth_sequence(load_asset(args.asset), args.out, config, overwrite=args.overwrite, progress=True)
+    print(f"wrote {out} ({args.cams} cameras, {args.frames} frames)")
+    return 0
+
+
+def add_synth_scans(what) -> None:
+    p = what.add_parser(
+        "scans",
+        help="simulate raw body scans (new dense topology, holes, noise, floaters) with landmarks and ground truth",
+        description="Sample bodies from a statbody asset (shape b ~ N(0, I), small posture changes of the neck, "
+        "shoulders, elbows and wrists) and make them look like multi-head line-laser scanner output: a new dense "
+        "marching-cubes topology, occlusion and grazing-angle holes (soles, crown, armpits, crotch), noise along "
+        "the normals, a few floating blobs, a random placement (offset, rotation about the vertical), in the "
+        "requested units and up axis. Writes the layout of the statbody dev scans: scans/<id>.ply (binary PLY), "
+        "landmarks/<id>.pp and .csv (the asset's landmarks with annotation noise, snapped to the scan), "
+        "gt/<id>.npz (the noiseless body in the asset's topology, landmarks, parameters, stature) and "
+        "manifest.json. Deterministic for a seed (scan i is the same whatever --n is).",
+    )
+    p.add_argument("--asset", default="default", help="body asset or 'default' (default: %(default)s)")
+    p.add_argument("--n", type=int, default=10, help="number of scans (default: %(default)s)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (new, or without an earlier scan set)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
+    p.add_argument("--units", choices=["mm", "cm", "m"], default="mm", help="units of the written files (default: %(default)s)")
+    p.add_argument("--up", choices=["z", "y"], default="z",
+                   help="up axis of the written files; y = +Y up with the subject facing +Z (default: %(default)s)")
+    p.add_argument("--vertices", type=int, default=120_000, help="about this many vertices per scan (default: %(default)s)")
+    p.add_argument("--noise-mm", type=float, default=0.7, help="sigma of the noise along the normals, mm (default: %(default)s)")
+    p.add_argument("--posture-deg", type=float, default=4.0,
+                   help="posture variation of each neck/shoulder/elbow/wrist degree of freedom, +- degrees (default: %(default)s)")
+    p.add_argument("--landmark-noise-mm", type=float, default=2.5,
+                   help="annotation noise sigma per axis before snapping to the scan, mm (default: %(default)s)")
+    p.add_argument("--prefix", default="syn", help="scan id prefix: <prefix>000, <prefix>001, ... (default: %(default)s)")
+    p.add_argument("--workers", type=int, default=None, metavar="N", help="local worker processes (default: one per core; 1 = in this process)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="run on a Dask cluster (tcp://HOST:PORT) instead of local processes")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier scan set in DIR")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(synth_func=run_synth_scans)
+
+
+def run_synth_scans(args) -> int:
+    import json as _json
+    import os
+
+    from shapemodel.synthetic_scans import ScanSimConfig, simulate_scans
+
+    from .jobs import make_mapper
+
+    config = ScanSimConfig(n=args.n, seed=args.seed, units=args.units, up=args.up, vertices=args.vertices,
+                           noise_mm=args.noise_mm, posture_deg=args.posture_deg,
+                           landmark_noise_mm=args.landmark_noise_mm, prefix=args.prefix)
+    workers = args.workers if args.workers is not None else min(os.cpu_count() or 1, config.n)
+    try:
+        mapper = make_mapper(workers, args.scheduler)
+    except ConnectionError as exc:
+        raise ValueError(str(exc)) from None
+    path = simulate_scans(args.asset, args.out, config, mapper=mapper, overwrite=args.overwrite,
+                          progress=not args.no_progress)
+    manifest = _json.loads(path.read_text())
+    subjects = manifest["subjects"]
+    print(f"wrote {len(subjects)} scans to {path.parent} ({args.units}, {args.up} up): "
+          f"{min(s['n_vertices'] for s in subjects)}-{max(s['n_vertices'] for s in subjects)} vertices, statures "
+          f"{min(s['stature_mm'] for s in subjects):.0f}-{max(s['stature_mm'] for s in subjects):.0f} mm, "
+          f"{sum(s['seconds'] for s in subjects) / len(subjects):.1f} s per scan")
+    return 0
+
+
+# ---------------------------------------------------------------------- view
+def add_view(sub) -> None:
+    p = sub.add_parser(
+        "view",
+        help="write a self-contained interactive HTML viewer of an asset (WebGL, opens from file://)",
+        description="Write one HTML file that shows the body model in any browser without a server or network: "
+        "one slider per shape component (+-3 sigma), pose presets and joint sliders (linear blend skinning in "
+        "the page, the same math as the Python model), the skeleton and landmarks, and stature, girths and arm "
+        "length updating live.",
+    )
+    _asset_arg(p)
+    p.add_argument("-o", "--out", metavar="OUT", help="output .html (default: <asset name>-viewer.html in the current folder)")
+    p.add_argument("--overwrite", action="store_true", help="replace the output file if it exists")
+    p.set_defaults(func=run_view)
+
+
+def run_view(args) -> int:
+    from formats import load_asset
+
+    from .viewer import write_viewer
+
+    asset = load_asset(args.asset)
+    out = args.out or f"{asset.metadata.get('name', 'body')}-viewer.html"
+    path = write_viewer(asset, out, overwrite=args.overwrite)
+    print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB); open it in a browser")
+    return 0
+
+
 # --------------------------------------------------------------------- build
 def add_build(sub) -> None:
     p = sub.add_parser(
@@ -251,7 +478,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"statbody {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for add in (add_validate, add_info, add_export, add_register, add_build):
+    for add in (add_validate, add_info, add_export, add_register, add_build, add_track, add_synth, add_view):
         add(sub)
     return parser
 

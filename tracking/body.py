@@ -116,6 +116,33 @@ def dof_set(asset: BodyAsset, preset: str = "paper") -> DofSet:
                   tuple(f"{asset.joint_names[j]}.{AXES[a]}" for j, a in rows))
 
 
+def stature(asset: BodyAsset, shape: np.ndarray | None = None) -> float:
+    """Standing height (m) of shape ``shape``: the vertical (+Z) extent of the rest-posture body."""
+    v = asset.shaped_vertices(None if shape is None else np.asarray(shape, dtype=np.float64))
+    return float(v[:, 2].max() - v[:, 2].min())
+
+
+def standing_pose(asset: BodyAsset, shape: np.ndarray | None = None, arm_deg: float = 20.0) -> np.ndarray:
+    """(J, 3) a neutral standing pose: the rest posture with each upper arm turned (about its local z)
+    to ``arm_deg`` from vertical; legs and trunk as in the rest posture."""
+    roles = skeleton_roles(asset)
+    pose = np.zeros((asset.n_joints, 3))
+    _, j0 = asset.evaluate(shape)
+    for chain in roles.arms:
+        if len(chain) < 2:
+            continue
+        s, e = chain[0], chain[1]
+        d = j0[e] - j0[s]
+        ang = np.arccos(np.clip(-d[2] / np.linalg.norm(d), -1.0, 1.0)) - np.radians(arm_deg)
+        trial = np.zeros_like(pose)
+        trial[s, 2] = 0.1
+        _, j1 = asset.evaluate(shape, trial)
+        sign = 1.0 if j1[e, 2] < j0[e, 2] else -1.0  # the direction that lowers the arm
+        lo, hi = asset.joint_dof_limits[s, 2]
+        pose[s, 2] = np.clip(sign * ang, lo, hi)
+    return pose
+
+
 # ------------------------------------------------------------------ small vector helpers
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Row-wise cross product of (..., 3) arrays (faster than np.cross for small batches)."""

@@ -85,13 +85,20 @@ def vertex_normals(topo: EdgeTopology, normals: np.ndarray, vids: np.ndarray) ->
 
 
 def rasterise(uv: np.ndarray, faces: np.ndarray, shape: tuple[int, int], origin=(0, 0), scale: float = 1.0) -> np.ndarray:
-    """(h, w) uint8 mask of the triangles ``faces`` with vertex pixels ``uv`` (k, 2) (exact, OpenCV
-    ``fillPoly``; for overlays and evaluation), in an image of ``shape`` whose pixel (0, 0) is image
-    point ``origin``, at ``scale``."""
+    """(h, w) uint8 mask of the union of the triangles ``faces`` with vertex pixels ``uv`` (k, 2) (exact,
+    one OpenCV ``fillConvexPoly`` per triangle: ~10 ms for 6000 triangles; for overlays, evaluation and
+    the ``raster`` visibility option), in an image of ``shape`` whose pixel (0, 0) is image point
+    ``origin``, at ``scale``. (A single ``fillPoly`` call would cancel overlapping triangles out.)"""
     shift = 4
     pts = np.round((uv - np.asarray(origin, float)) * (scale * (1 << shift))).astype(np.int32)
+    tri = pts[faces]
     out = np.zeros(shape, dtype=np.uint8)
-    cv2.fillPoly(out, list(pts[faces]), 255, lineType=cv2.LINE_8, shift=shift)
+    lo = tri.min(axis=1)
+    hi = tri.max(axis=1)
+    h, w = shape
+    ok = (hi[:, 0] >= 0) & (hi[:, 1] >= 0) & (lo[:, 0] < (w << shift)) & (lo[:, 1] < (h << shift))
+    for t in tri[ok]:
+        cv2.fillConvexPoly(out, t, 255, lineType=cv2.LINE_8, shift=shift)
     return out
 
 

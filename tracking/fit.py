@@ -412,28 +412,28 @@ class Fitter:
             out[cols] = -np.linalg.solve(H, g)
             return out
 
-        step = solve(Jr, active)
         info = None
-        if do_shape:
-            vids = ev.corr.vids[ev.corr.row_vertex]
-            rows = self.shape_row_mask(step, vids)
-            if cfg.solver == "lm":
-                if rows is None:
-                    step = solve(Jr, self.pose_cols)
-                    rows = np.zeros(ev.r.size, dtype=bool)
-                elif not rows.all():
-                    Jg = Jr.copy()
-                    Jg[np.ix_(~rows, sc)] = 0.0
-                    step = solve(Jg, active)
-                Jb = Jr[rows][:, sc]
-                info = Jb.T @ (Jb * w[rows, None])
-            else:
-                step[sc] = 0.0
-                if rows is not None and rows.any():
-                    Jb = Jr[rows][:, sc]
-                    wr = w[rows]
-                    force_proj = Jb.T @ (wr * ev.r[rows])  # sum_j F_j . e_j with F_j = -w_j r_j n_j
-                    curv = np.einsum("ni,ni,n->i", Jb, Jb, wr) + lam
-                    step[sc] = -(force_proj + lam * b) / curv
-                    info = Jb.T @ (Jb * wr[:, None])
+        if not do_shape:
+            return solve(Jr, self.pose_cols), None
+        # the pose correction with the shape held decides which rows may inform the shape (gating)
+        pose_step = solve(Jr, self.pose_cols)
+        rows = self.shape_row_mask(pose_step, ev.corr.vids[ev.corr.row_vertex])
+        if rows is None or not rows.any():
+            return pose_step, None
+        if cfg.solver == "lm":
+            Jg = Jr
+            if not rows.all():
+                Jg = Jr.copy()
+                Jg[np.ix_(~rows, sc)] = 0.0
+            step = solve(Jg, active)
+            Jb = Jr[rows][:, sc]
+            info = Jb.T @ (Jb * w[rows, None])
+        else:
+            step = pose_step
+            Jb = Jr[rows][:, sc]
+            wr = w[rows]
+            force_proj = Jb.T @ (wr * ev.r[rows])  # sum_j F_j . e_j with F_j = -w_j r_j n_j
+            curv = np.einsum("ni,ni,n->i", Jb, Jb, wr) + lam
+            step[sc] = -(force_proj + lam * b) / curv
+            info = Jb.T @ (Jb * wr[:, None])
         return step, info

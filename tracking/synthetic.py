@@ -22,7 +22,7 @@ import numpy as np
 from formats import BodyAsset, rodrigues
 from formats.atomic import OutputError, atomic_path, write_bytes, write_json
 
-from .body import skeleton_roles
+from .body import skeleton_roles, stature
 from .cameras import Camera, look_at, write_easymocap
 
 MOTIONS = ("walk", "wave", "squat")
@@ -278,12 +278,6 @@ class Renderer:
 def sample_shape(asset: BodyAsset, rng: np.random.Generator, sigma: float = 1.0) -> np.ndarray:
     """(t,) shape parameters b ~ N(0, sigma^2) clipped to +-2.5 sigma."""
     return np.clip(rng.normal(0.0, sigma, asset.n_components), -2.5, 2.5)
-
-
-def stature(asset: BodyAsset, shape: np.ndarray | None) -> float:
-    """Standing height (m): vertical extent of the rest-posture body of ``shape``."""
-    v = asset.shaped_vertices(shape)
-    return float(v[:, 2].max() - v[:, 2].min())
 
 
 # ------------------------------------------------------------------ the sequence

@@ -1,0 +1,139 @@
+"""Accuracy of `statbody track` against ground truth (dev sequences or synthetic ones).
+
+For each sequence: tracks it with and without shape estimation (or reads existing runs), then compares
+with the sequence's evaluation-only files:
+- contour error (px): symmetric mean distance between the outline of the fitted mesh (rasterised) and
+  the outline of the true mask (masks/<cam>/*.png), per camera and frame; also the tracker's own
+  metric (model outline -> observed silhouette);
+- surface error (mm): mean distance from the true body surface (gt.npz vertices) to the fitted mesh;
+- stature error (mm): final estimated stature vs gt.npz stature_m;
+- lost: frames whose symmetric contour error exceeds 5 px after the shape has converged.
+
+Usage:
+    python scripts/eval_tracking.py [SEQ_DIR ...] [--out DIR] [--asset default] [--frames N] [--json FILE]
+Default sequences: ../shared/sequences/dev-2cam and dev-4cam.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from formats import load_asset  # noqa: E402
+from tracking.cameras import load_calibration  # noqa: E402
+from tracking.contour import rasterise  # noqa: E402
+from tracking.fit import FitConfig  # noqa: E402
+from tracking.sequence import TrackConfig, track_sequence  # noqa: E402
+
+
+def surface_error_mm(true_vertices: np.ndarray, verts: np.ndarray, faces: np.ndarray) -> float:
+    """Mean distance (mm) from the true vertices (n, 3) to the triangle mesh (verts, faces)."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(verts.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
+    d = scene.compute_distance(o3d.core.Tensor(true_vertices.astype(np.float32))).numpy()
+    return float(d.mean() * 1000.0)
+
+
+def outline_distance(mask_a: np.ndarray, mask_b: np.ndarray) -> float:
+    """Symmetric mean distance (px) between the outlines (boundary pixels) of two masks (H, W) uint8."""
+    k = np.ones((3, 3), np.uint8)
+    ea = cv2.subtract(mask_a, cv2.erode(mask_a, k))
+    eb = cv2.subtract(mask_b, cv2.erode(mask_b, k))
+    if not ea.any() or not eb.any():
+        return float("nan")
+    da = cv2.distanceTransform(cv2.bitwise_not(ea), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    db = cv2.distanceTransform(cv2.bitwise_not(eb), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return float(0.5 * (db[ea > 0].mean() + da[eb > 0].mean()))
+
+
+def evaluate_run(seq: Path, run_dir: Path) -> dict:
+    gt = np.load(seq / "gt.npz", allow_pickle=False)
+    tr = np.load(run_dir / "track.npz", allow_pickle=False)
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    cams = load_calibration(seq)
+    names = [str(n) for n in tr["camera_names"]]
+    F = tr["vertices"].shape[0]
+    faces = tr["faces"]
+    surf, cont = [], []
+    for f in range(F):
+        surf.append(surface_error_mm(gt["vertices"][f], tr["vertices"][f], faces))
+        row = []
+        for n in names:
+            m = cv2.imread(str(seq / "masks" / n / f"{f:06d}.png"), cv2.IMREAD_GRAYSCALE)
+            cam = cams[n]
+            if m is None:
+                row.append(np.nan)
+                continue
+            uv, front = cam.with_size(m.shape[1], m.shape[0]).project(tr["vertices"][f].astype(np.float64))
+            model = rasterise(uv, faces, m.shape) if front.all() else np.zeros_like(m)
+            row.append(outline_distance((m > 127).astype(np.uint8) * 255, model))
+        cont.append(row)
+    cont = np.array(cont)
+    frame_c = np.nanmean(cont, axis=1)
+    conv = metrics.get("shape_converged_frame") or 0
+    true_stature = float(gt["stature_m"])
+    est = metrics["stature_m"]
+    return {
+        "frames": F,
+        "contour_error_px": float(np.nanmean(frame_c)),
+        "contour_error_px_per_camera": {n: float(np.nanmean(cont[:, i])) for i, n in enumerate(names)},
+        "contour_error_px_after_convergence": float(np.nanmean(frame_c[conv:])),
+        "contour_error_px_max_after_convergence": float(np.nanmax(frame_c[conv:])),
+        "tracker_contour_error_px": metrics["contour_error_px"]["mean"],
+        "surface_error_mm": float(np.mean(surf)),
+        "surface_error_mm_after_convergence": float(np.mean(surf[conv:])),
+        "stature_true_m": true_stature,
+        "stature_est_m": est,
+        "stature_error_mm": None if est is None else 1000.0 * (est - true_stature),
+        "shape_converged_frame": conv,
+        "lost_frames_after_convergence": int(np.sum(frame_c[conv:] > 5.0)),
+        "fps": metrics["fps"],
+        "per_frame_contour_px": [float(v) for v in frame_c],
+        "per_frame_surface_mm": [float(v) for v in surf],
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("sequences", nargs="*", help="sequence folders with gt.npz and masks/")
+    ap.add_argument("--out", default="/tmp/statbody-eval-tracking", help="folder for the tracking runs")
+    ap.add_argument("--asset", default="default")
+    ap.add_argument("--frames", type=int, default=None, help="only the first N frames")
+    ap.add_argument("--dof", default="paper")
+    ap.add_argument("--solver", default="lm")
+    ap.add_argument("--json", help="write the results here")
+    args = ap.parse_args(argv)
+    seqs = [Path(s) for s in args.sequences] or [REPO.parent / "shared" / "sequences" / n for n in ("dev-2cam", "dev-4cam")]
+    asset = load_asset(args.asset)
+    results = {}
+    for seq in seqs:
+        results[seq.name] = {}
+        for label, shape in (("shape", True), ("no_shape", False)):
+            run = Path(args.out) / seq.name / label
+            config = TrackConfig(dof=args.dof, shape=shape, max_frames=args.frames, fit=FitConfig(solver=args.solver, shape=shape))
+            track_sequence(seq, run, asset, config, overwrite=True, progress=False)
+            r = evaluate_run(seq, run)
+            results[seq.name][label] = r
+            print(f"{seq.name:10s} {label:8s} contour {r['contour_error_px']:.2f} px (after conv. {r['contour_error_px_after_convergence']:.2f}, "
+                  f"max {r['contour_error_px_max_after_convergence']:.2f}; tracker's own {r['tracker_contour_error_px']:.2f}) | "
+                  f"surface {r['surface_error_mm']:.1f} mm (after conv. {r['surface_error_mm_after_convergence']:.1f}) | "
+                  f"stature {r['stature_est_m']:.3f} m vs {r['stature_true_m']:.3f} ({r['stature_error_mm']:+.0f} mm) | "
+                  f"lost after conv. {r['lost_frames_after_convergence']} | converged frame {r['shape_converged_frame']} | {r['fps']:.1f} fps",
+                  flush=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
