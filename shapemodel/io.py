@@ -213,7 +213,7 @@ class ScanFrame:
         return {"units": self.units, "up": self.up, "to_canonical": self.matrix().tolist(), **self.detected}
 
 
-def detect_up(landmarks: np.ndarray, scheme: LandmarkScheme, source: str = "scan", min_cos: float = 0.7) -> tuple[str, float]:
+def detect_up(landmarks: np.ndarray, scheme: LandmarkScheme, source: str = "scan", min_cos: float = 0.9) -> tuple[str, float]:
     """The scan axis closest to heels -> head top, and the cosine between them (ScanError if ambiguous)."""
     heels = landmarks[[scheme.index(n) for n in scheme.heels]].mean(axis=0)
     up = landmarks[scheme.index(scheme.head_top)] - heels
