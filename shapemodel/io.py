@@ -98,7 +98,7 @@ class CleanReport:
 
 
 def _unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """First index of each distinct row of ``a`` (n, 3) and the (n,) inverse (like np.unique(axis=0))."""
+    """First index of each distinct row of ``a`` (n, 3), in order of appearance, and the (n,) inverse."""
     a = np.ascontiguousarray(a)
     if a.dtype.kind == "i" and len(a) and int(a.max()) < 2_000_000 and int(a.min()) >= 0:
         n = int(a.max()) + 1
@@ -106,7 +106,10 @@ def _unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     else:
         keys = a.view(np.dtype((np.void, a.dtype.itemsize * a.shape[1]))).ravel()
     _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
-    return first, inverse.reshape(-1)
+    order = np.argsort(first)  # distinct rows in order of first appearance (keeps a mesh's vertex order)
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    return first[order], rank[inverse.reshape(-1)]
 
 
 def clean_mesh(vertices: np.ndarray, faces: np.ndarray, min_component_fraction: float = 0.01,
@@ -138,7 +141,6 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, min_component_fraction: 
     f, area = f[~degenerate], area[~degenerate]
     keep, _ = _unique_rows(np.sort(f, axis=1))
     duplicates = len(f) - len(keep)
-    keep = np.sort(keep)
     f, area = f[keep], area[keep]
     if len(f) == 0:
         raise ScanError(f"{source}: no valid triangles left after removing degenerate faces")
