@@ -88,7 +88,7 @@ class BuildConfig:
     skin_smoothing_m: float = 0.05
     max_eval_components: int = 20
     specificity_samples: int = 100
-    measurement_samples: int = 100
+    measurement_samples: int = 50
     usd: str = "usda"
     report: bool = True
     seed: int = 0
@@ -194,12 +194,6 @@ def _publish(stage: Path, out_dir: Path) -> None:
 
 
 # ------------------------------------------------------------------------------------ stages
-def _posture_job(args):
-    """Worker entry point: phase-1 posture normalisation of one registration (picklable)."""
-    vertices, joint_fn, rest, config = args
-    return ps.normalise_posture(vertices, joint_fn, rest, config)
-
-
 def _required_landmarks(names) -> None:
     missing = [n for n in jr.REQUIRED_LANDMARKS if n not in names]
     if missing:
@@ -284,7 +278,6 @@ def _build(scans_dir: Path, out_dir: Path, stage: Path, config: BuildConfig, map
     marks = ps.SurfacePoints(tuple(template.landmark_names), faces, np.asarray(template.landmark_faces, np.int64),
                              np.asarray(template.landmark_barycentrics, np.float64))
     sections = jr.MeshSections(faces)
-    rule_fn = ps.RuleJoints(marks)
 
     # ---- 2. heading, 3. posture (phase 1: joint rules)
     shapes = []
@@ -294,43 +287,19 @@ def _build(scans_dir: Path, out_dir: Path, stage: Path, config: BuildConfig, map
         v = v @ rot.T + shift
         shapes.append(v - np.array([0.0, 0.0, v[:, 2].min()]))
     shapes = np.stack(shapes)
-    first, ok_ids = [], []
-    for sid, v in zip(ids, shapes):
-        try:
-            first.append(rule_fn(v))
-            ok_ids.append(sid)
-        except ValueError as exc:
-            excluded[sid] = f"joint rules failed on the registration: {exc}"
-            say(f"left out {sid}: {excluded[sid]}")
-    if len(ok_ids) < len(ids):
-        keep = [ids.index(s) for s in ok_ids]
-        shapes, ids = shapes[keep], ok_ids
-        _check_count(len(ids), config, "usable scans")
-    directions = np.stack([sk.bone_directions(j, t) for j, t in first])
-    reference = shapes.mean(axis=0)
-    ref_joints, ref_tips = rule_fn(reference)
-    rest = ps.rest_posture(reference, faces, ref_joints, ref_tips, directions, config.posture)
-    jobs = [(v, rule_fn, rest, config.posture) for v in shapes]
-    run_map = mapper if len(jobs) >= POSTURE_PARALLEL_MIN else serial_mapper
-    fits: list = [None] * len(jobs)
-    for i, out in run_map(_posture_job, jobs):
-        if isinstance(out, BaseException):
-            raise RuntimeError(f"posture normalisation of {ids[i]} failed: {out}") from out
-        fits[i] = out
-    lap("posture_rules")
-    say(f"posture, joint rules: initial bone deviation up to {max(f.initial_deg.max() for f in fits):.1f} deg, "
-        f"residual up to {max(f.residual_deg for f in fits):.2f} deg")
-
-    # ---- regressor, posture phase 2 (the model's own joints)
-    rest1 = np.stack([f.vertices for f in fits])
-    rule1 = np.stack([f.joints for f in fits])
-    indptr, indices, weights = jr.fit_regressor(rest1, rule1)
-    regressor = jr.regressor_matrix(indptr, indices, weights, template.n_vertices)
-    reg_fn = ps.RegressorJoints(regressor, marks)
-    fits = [ps.normalise_posture(f.vertices, reg_fn, rest, config.regressor_posture, f.rotations) for f in fits]
-    train = np.stack([ps.place_on_floor(f.vertices, f.joints[0]) for f in fits])
-    lap("posture_regressor")
-    say(f"posture, regressor joints: residual up to {max(f.residual_deg for f in fits):.3f} deg")
+    pset = ps.normalise_set(shapes, marks, config.posture, config.regressor_posture,
+                            mapper if len(ids) >= POSTURE_PARALLEL_MIN else None)
+    for i, reason in pset.failed.items():
+        excluded[ids[i]] = reason
+        say(f"left out {ids[i]}: {reason}")
+    ids = [ids[i] for i in pset.kept]
+    _check_count(len(ids), config, "usable scans")
+    fits, rest, train = pset.fits, pset.rest, pset.shapes
+    rule_fn, reg_fn = pset.rule_fn, pset.regressor_fn
+    indptr, indices, weights = pset.regressor
+    lap("posture")
+    say(f"posture: initial bone deviation up to {max(f.initial_deg.max() for f in fits):.1f} deg; after un-posing "
+        f"up to {max(f.residual_deg for f in fits):.3f} deg (by the regressor's joints)")
 
     # ---- 4. PCA
     pca = fit_pca(train, n_components=config.n_components, variance=config.variance, method=config.pca_method,

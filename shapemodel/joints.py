@@ -29,8 +29,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.optimize
-import scipy.sparse
-import scipy.sparse.csgraph
 
 from .skeleton import JOINT_NAMES, UP
 
@@ -60,7 +58,14 @@ class MeshSections:
         self.faces = np.asarray(faces, np.int64)
         e = np.sort(self.faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
         self.edges, inverse = np.unique(e, axis=0, return_inverse=True)
+        inverse = inverse.reshape(-1)
         self.face_edges = inverse.reshape(-1, 3)  # edge ids of (v0v1, v1v2, v2v0)
+        # the (up to two) faces of every edge, -1 where an edge has only one (open boundary)
+        order = np.argsort(inverse, kind="stable")
+        first = np.searchsorted(inverse[order], np.arange(len(self.edges)))
+        count = np.bincount(inverse, minlength=len(self.edges))
+        face_of = order // 3
+        self.edge_faces = np.stack([face_of[first], np.where(count > 1, face_of[np.minimum(first + 1, len(order) - 1)], -1)], axis=1)
 
     def loops(self, vertices: np.ndarray, origin: np.ndarray, normal: np.ndarray):
         """Segments of the section and their loop labels.
@@ -71,29 +76,29 @@ class MeshSections:
         """
         v = np.asarray(vertices, np.float64)
         d = (v - origin) @ normal
-        d = np.where(d == 0.0, 1e-12, d)  # no vertex exactly on the plane
+        d[d == 0.0] = 1e-12  # no vertex exactly on the plane
         pos = d > 0
         ev = self.edges
         crossed = pos[ev[:, 0]] != pos[ev[:, 1]]
-        fe = self.face_edges
-        fc = crossed[fe]
-        faces_hit = np.flatnonzero(fc.sum(axis=1) == 2)
-        if faces_hit.size == 0:
+        cut = np.flatnonzero(crossed)
+        if cut.size == 0:
             return np.empty((0, 3)), np.empty((0, 3)), np.empty(0, np.int64)
-        t = d[ev[:, 0]] / (d[ev[:, 0]] - d[ev[:, 1]])
-        points = v[ev[:, 0]] + t[:, None] * (v[ev[:, 1]] - v[ev[:, 0]])  # (only crossed edges are used)
-        sel = fc[faces_hit]
-        pair = fe[faces_hit][sel].reshape(-1, 2)  # the two crossed edges of each crossed face
-        p, q = points[pair[:, 0]], points[pair[:, 1]]
+        faces_hit = np.unique(self.edge_faces[cut])
+        faces_hit = faces_hit[faces_hit >= 0]
+        fe = self.face_edges[faces_hit]
+        pair = fe[crossed[fe]].reshape(-1, 2)  # the two crossed edges of each crossed face
+        a, b = ev[cut, 0], ev[cut, 1]
+        t = d[a] / (d[a] - d[b])
+        points = v[a] + t[:, None] * (v[b] - v[a])  # one point per crossed edge
+        local = np.searchsorted(cut, pair)
+        p, q = points[local[:, 0]], points[local[:, 1]]
         tri = v[self.faces[faces_hit]]
-        fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        flip = np.einsum("sx,sx->s", q - p, np.cross(normal, fn)) < 0
+        fn = _cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        flip = np.einsum("sx,sx->s", q - p, _cross(np.broadcast_to(normal, fn.shape), fn)) < 0
         p, q = np.where(flip[:, None], q, p), np.where(flip[:, None], p, q)
-        used, local = np.unique(pair, return_inverse=True)
-        local = local.reshape(-1, 2)
-        graph = scipy.sparse.coo_matrix((np.ones(len(local)), (local[:, 0], local[:, 1])), shape=(len(used), len(used)))
-        _, comp = scipy.sparse.csgraph.connected_components(graph, directed=False)
-        return p, q, comp[local[:, 0]]
+        src = np.where(flip, local[:, 1], local[:, 0])
+        dst = np.where(flip, local[:, 0], local[:, 1])
+        return p, q, _cycle_labels(src, dst, len(cut))
 
     def loop(self, vertices: np.ndarray, origin: np.ndarray, normal: np.ndarray, hint: np.ndarray) -> SectionLoop:
         """The cross-section loop in the plane (origin, normal) that ``hint`` selects.
@@ -143,6 +148,29 @@ class MeshSections:
     def centroid(self, vertices: np.ndarray, origin: np.ndarray, normal: np.ndarray, hint: np.ndarray) -> np.ndarray:
         """Area centroid (3,) of the cross-section loop that ``hint`` selects (see :meth:`loop`)."""
         return self.loop(vertices, origin, normal, hint).centroid
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (n, 3) arrays (cheaper than np.cross for many small calls)."""
+    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
+
+
+def _cycle_labels(src: np.ndarray, dst: np.ndarray, n: int) -> np.ndarray:
+    """Loop label (s,) of each directed segment src -> dst (node ids < n) by pointer jumping.
+
+    Around a closed section every node starts one segment and ends one, so the segments form directed
+    cycles; after ceil(log2 n) doublings every node holds the smallest node id of its cycle (an open chain
+    at a mesh boundary stops at its end).
+    """
+    succ = np.arange(n)
+    succ[src] = dst
+    label = np.arange(n)
+    for _ in range(max(1, int(np.ceil(np.log2(n))))):
+        label = np.minimum(label, label[succ])
+        succ = succ[succ]
+    _, compact = np.unique(label, return_inverse=True)
+    return compact[src]
 
 
 @dataclass(frozen=True)

@@ -28,6 +28,7 @@ All positions in metres in the canonical frame (+Z up, subject facing -Y).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 import scipy.sparse
@@ -36,7 +37,7 @@ from scipy.spatial.transform import Rotation
 from formats.asset import rodrigues
 
 from . import skeleton as sk
-from .joints import LEAF_ENDS, rule_joints
+from .joints import LEAF_ENDS, MeshSections, rule_joints
 
 
 @dataclass(frozen=True)
@@ -93,8 +94,12 @@ class RuleJoints:
 
     landmarks: SurfacePoints
 
+    @cached_property
+    def sections(self) -> MeshSections:
+        return MeshSections(self.landmarks.faces)
+
     def __call__(self, vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        joints, ends = rule_joints(vertices, self.landmarks.faces, self.landmarks.as_dict(vertices))
+        joints, ends = rule_joints(vertices, self.sections, self.landmarks.as_dict(vertices))
         return joints, sk.bone_tips(joints, ends)
 
 
@@ -228,17 +233,22 @@ def swing_vectors(directions: np.ndarray, rest_directions: np.ndarray) -> np.nda
 
 
 def world_rotations(vertices: np.ndarray, joints: np.ndarray, tips: np.ndarray, rest: RestPosture,
-                    config: PostureConfig) -> tuple[np.ndarray, np.ndarray]:
+                    config: PostureConfig, coupling: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Rotation of every segment from the rest posture to this registration's posture.
 
     Args:
         vertices: (k, 3) registration; joints, tips: (J, 3) its joints and bone tips.
+        coupling: (3J, 3J) from :func:`coupling_matrix`: the swing rotation vectors are ``coupling @ e``
+            for the bone errors e, instead of e itself.
     Returns:
-        (J, 3, 3) world rotations Q with ``Q_j @ rest.directions[j]`` = the registration's bone direction,
-        and (J,) the fitted twist angles in degrees.
+        (J, 3, 3) world rotations Q (without ``coupling``: ``Q_j @ rest.directions[j]`` = the
+        registration's bone direction), and (J,) the fitted twist angles in degrees.
     """
     d_rest = rest.directions
-    swing = rodrigues(swing_vectors(sk.bone_directions(joints, tips), d_rest))
+    error = swing_vectors(sk.bone_directions(joints, tips), d_rest)
+    if coupling is not None:
+        error = (coupling @ error.reshape(-1)).reshape(error.shape)
+    swing = rodrigues(error)
     J = len(d_rest)
     twist = np.zeros(J)
     if config.twist:
@@ -255,6 +265,32 @@ def world_rotations(vertices: np.ndarray, joints: np.ndarray, tips: np.ndarray, 
         twist = np.where(cos > 0, np.clip(np.arctan2(sin, cos), -limit, limit), 0.0)
     q = swing @ rodrigues(d_rest * twist[:, None])
     return q, np.degrees(twist)
+
+
+def coupling_matrix(vertices: np.ndarray, joint_fn, rest: RestPosture, step_deg: float = 0.5,
+                    rcond: float = 1e-2) -> np.ndarray:
+    """(3J, 3J) map from bone-direction errors to the segment rotations that remove them, at ``vertices``.
+
+    Joints are not exactly carried by their own segment under inverse skinning (a joint regressed from
+    vertices skinned to the neighbouring segments moves with those), so turning segment j back by its
+    bone's error also changes its neighbours' bones, and the plain fit/un-pose iteration converges slowly
+    along such coupled modes. This measures the response A (change of every bone error per small rotation
+    of every segment, by finite differences of ``step_deg``) on one mesh near the rest posture; its
+    pseudo-inverse turns the errors into rotations that cancel them together (a chord-Newton step; the
+    twist directions, which bones do not see, are left to the twist fit).
+    """
+    n = len(rest.directions)
+    joints, tips = joint_fn(vertices)
+    e0 = swing_vectors(sk.bone_directions(joints, tips), rest.directions).reshape(-1)
+    h = np.radians(step_deg)
+    response = np.zeros((3 * n, 3 * n))
+    for col in range(3 * n):
+        c = np.zeros((n, 3))
+        c[col // 3, col % 3] = h
+        v, _ = unpose(vertices, joints, rodrigues(c), rest.weights)
+        e = swing_vectors(sk.bone_directions(*joint_fn(v)), rest.directions).reshape(-1)
+        response[:, col] = (e0 - e) / h
+    return np.linalg.pinv(response, rcond=rcond)
 
 
 def unpose(vertices: np.ndarray, joints: np.ndarray, rotations: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -296,12 +332,12 @@ class PostureFit:
 
 
 def normalise_posture(vertices: np.ndarray, joint_fn, rest: RestPosture, config: PostureConfig,
-                      rotations: np.ndarray | None = None) -> PostureFit:
+                      rotations: np.ndarray | None = None, coupling: np.ndarray | None = None) -> PostureFit:
     """Fit and un-pose ``vertices`` (k, 3) until its bones (by ``joint_fn``) point along the rest directions.
 
     Stops when the largest bone-direction deviation and twist are below ``config.tolerance_deg`` or after
     ``config.max_iterations`` passes. ``rotations`` (J, 3, 3): rotations already removed by an earlier
-    call, accumulated into the result.
+    call, accumulated into the result. ``coupling``: see :func:`coupling_matrix` (None: plain iteration).
     """
     x = np.asarray(vertices, np.float64)
     n_joints = len(rest.directions)
@@ -310,7 +346,7 @@ def normalise_posture(vertices: np.ndarray, joint_fn, rest: RestPosture, config:
     initial = angle_between_deg(sk.bone_directions(joints, tips), rest.directions)
     it = 0
     while True:
-        q, twist = world_rotations(x, joints, tips, rest, config)
+        q, twist = world_rotations(x, joints, tips, rest, config, coupling)
         swing = angle_between_deg(sk.bone_directions(joints, tips), rest.directions)
         residual = max(float(swing.max()), float(np.abs(twist).max()))
         if residual <= config.tolerance_deg or it >= config.max_iterations:
@@ -332,6 +368,87 @@ def heading_transform(landmarks: dict[str, np.ndarray]) -> tuple[np.ndarray, np.
     rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     mid = rot @ ((landmarks["asis_l"] + landmarks["asis_r"]) / 2.0)
     return rot, np.array([-mid[0], -mid[1], 0.0])
+
+
+def _posture_job(args):
+    """Worker entry point: :func:`normalise_posture` on one registration (picklable)."""
+    vertices, joint_fn, rest, config, coupling = args
+    return normalise_posture(vertices, joint_fn, rest, config, coupling=coupling)
+
+
+def _serial_map(fn, items):
+    for i, item in enumerate(items):
+        try:
+            yield i, fn(item)
+        except Exception as exc:  # reported per item, like statbody.jobs mappers do
+            yield i, exc
+
+
+@dataclass
+class PostureSet:
+    """A training set brought into the common rest posture (``normalise_set``).
+
+    shapes: (N', k, 3) rest-posture shapes, root at x = y = 0, lowest vertex at z = 0.
+    kept: (N',) indices of the input shapes they come from; failed: {input index: reason}.
+    fits: the per-shape :class:`PostureFit` (rotations: rest -> the scan's posture).
+    rest: the rest posture; regressor: CSR arrays (indptr, indices, weights) of the joint regressor fitted
+    on the rule joints of the rest-posture shapes; rule_fn / regressor_fn: the two joint functions.
+    """
+
+    shapes: np.ndarray
+    kept: np.ndarray
+    failed: dict
+    fits: list
+    rest: RestPosture
+    regressor: tuple
+    rule_fn: RuleJoints
+    regressor_fn: RegressorJoints
+
+
+def normalise_set(shapes: np.ndarray, landmarks: SurfacePoints, config: PostureConfig = PostureConfig(),
+                  regressor_config: PostureConfig = PostureConfig(max_iterations=4, tolerance_deg=0.02),
+                  mapper=None) -> PostureSet:
+    """Bring N registrations (N, k, 3) (canonical frame, heading-aligned) into one rest posture.
+
+    1. rule joints of every shape (a shape whose rules fail, e.g. a plane missing a limb, is reported in
+       ``failed`` and left out); rest posture around their mean (``rest_posture``);
+    2. per shape, fit/un-pose with the rule joints (``mapper(fn, items)`` may run this in parallel), plain
+       iteration (the rules' section centroids are not smooth enough for finite-difference coupling);
+    3. the joint regressor fitted on the rest-posture shapes and their rule joints;
+    4. per shape, fit/un-pose again with the regressor's joints and their measured coupling
+       (:func:`coupling_matrix`), so the model's own bones have the rest directions in every training
+       shape; then root at x = y = 0 and the floor at z = 0.
+    """
+    from .joints import fit_regressor, regressor_matrix
+
+    rule_fn = RuleJoints(landmarks)
+    first, kept, failed = [], [], {}
+    for i, v in enumerate(shapes):
+        try:
+            first.append(rule_fn(v))
+            kept.append(i)
+        except ValueError as exc:
+            failed[i] = f"joint rules failed on the registration: {exc}"
+    if len(kept) < 2:
+        raise ValueError(f"posture normalisation needs at least 2 shapes whose joint rules work; {len(kept)} remain")
+    shapes = np.asarray(shapes, np.float64)[kept]
+    directions = np.stack([sk.bone_directions(j, t) for j, t in first])
+    reference = shapes.mean(axis=0)
+    ref_joints, ref_tips = rule_fn(reference)
+    rest = rest_posture(reference, landmarks.faces, ref_joints, ref_tips, directions, config)
+    fits: list = [None] * len(shapes)
+    jobs = [(v, rule_fn, rest, config, None) for v in shapes]
+    for i, out in (mapper or _serial_map)(_posture_job, jobs):
+        if isinstance(out, BaseException):
+            raise RuntimeError(f"posture normalisation of shape {kept[i]} failed: {out}") from out
+        fits[i] = out
+    regressor = fit_regressor(np.stack([f.vertices for f in fits]), np.stack([f.joints for f in fits]))
+    reg_fn = RegressorJoints(regressor_matrix(*regressor, shapes.shape[1]), landmarks)
+    reg_coupling = coupling_matrix(np.mean([f.vertices for f in fits], axis=0), reg_fn, rest)
+    fits = [normalise_posture(f.vertices, reg_fn, rest, regressor_config, f.rotations, reg_coupling) for f in fits]
+    rest_shapes = np.stack([place_on_floor(f.vertices, f.joints[0]) for f in fits])
+    return PostureSet(shapes=rest_shapes, kept=np.asarray(kept), failed=failed, fits=fits, rest=rest,
+                      regressor=regressor, rule_fn=rule_fn, regressor_fn=reg_fn)
 
 
 def place_on_floor(vertices: np.ndarray, root: np.ndarray) -> np.ndarray:

@@ -38,11 +38,21 @@ def _pyvista():
     return pv
 
 
+def _plotter(pv, shape: tuple[int, int], size: tuple[int, int]):
+    """An offscreen plotter with a grid of viewports; no multisampling (software rendering is slow)."""
+    theme = pv.themes.Theme()
+    theme.multi_samples = 1
+    theme.background = "white"
+    theme.font.color = "black"
+    return pv.Plotter(off_screen=True, shape=shape, window_size=size, border=False, lighting="three lights",
+                      theme=theme)
+
+
 def _png(image: np.ndarray) -> bytes:
     from PIL import Image
 
     buf = io.BytesIO()
-    Image.fromarray(np.asarray(image, np.uint8)).save(buf, format="PNG", optimize=True)
+    Image.fromarray(np.asarray(image, np.uint8)).save(buf, format="PNG")
     return buf.getvalue()
 
 
@@ -119,7 +129,7 @@ def figure_components(asset, n: int) -> bytes:
     pv = _pyvista()
     n = min(n, asset.n_components)
     tile = (190, 330)
-    pl = pv.Plotter(off_screen=True, shape=(n, 6), window_size=(6 * tile[0], n * tile[1]), border=False)
+    pl = _plotter(pv, (n, 6), (6 * tile[0], n * tile[1]))
     eye = np.eye(asset.n_components)
     shapes = {(i, b): asset.shaped_vertices(eye[i] * b) for i in range(n) for b in (-3, 0, 3)}
     height = max(float(np.ptp(v[:, 2])) for v in shapes.values())
@@ -143,7 +153,7 @@ def figure_heatmaps(run, ids: list[str], marks: ps.SurfacePoints, faces: np.ndar
     cols = min(10, n)
     rows = int(np.ceil(n / cols))
     tile = (150, 300)
-    pl = pv.Plotter(off_screen=True, shape=(rows, cols), window_size=(cols * tile[0], rows * tile[1]), border=False)
+    pl = _plotter(pv, (rows, cols), (cols * tile[0], rows * tile[1]))
     for k, sid in enumerate(ids):
         r = run.results[sid]
         rot, shift = ps.heading_transform(marks.as_dict(r.vertices_canonical))
@@ -184,7 +194,7 @@ def figure_skeleton(asset) -> bytes:
     marks = ps.SurfacePoints(tuple(str(x) for x in asset.landmark_names), asset.faces, asset.landmark_faces,
                              asset.landmark_barycentrics.astype(np.float64))
     tips = sk.bone_tips(joints, marks.leaf_ends(v))
-    pl = pv.Plotter(off_screen=True, shape=(1, 2), window_size=(900, 820), border=False)
+    pl = _plotter(pv, (1, 2), (900, 820))
     for c, side in enumerate((False, True)):
         pl.subplot(0, c)
         pl.add_mesh(_polydata(pv, v, asset.faces), color=SKIN, opacity=0.25, smooth_shading=True)
@@ -210,7 +220,7 @@ def figure_poses(asset) -> bytes:
     pv = _pyvista()
     names = list(asset.joint_names)
     n = len(POSE_TESTS)
-    pl = pv.Plotter(off_screen=True, shape=(1, n), window_size=(n * 230, 420), border=False)
+    pl = _plotter(pv, (1, n), (n * 230, 420))
     for c, (label, joint, axis, degrees) in enumerate(POSE_TESTS):
         pose = np.zeros((asset.n_joints, 3))
         pose[names.index(f"{joint}_l"), axis] = np.radians(degrees)
