@@ -20,7 +20,8 @@ the statbody dev scans (``scans/<id>.ply``, ``landmarks/<id>.pp|.csv``, ``gt/<id
    is measured when, for some column, the laser and at least one camera see it unoccluded and at an
    incidence below ``max_incidence_deg``; faces with an unmeasured corner are removed. This opens the
    soles and crown (grazing light) and parts of the armpits and crotch (occlusion), as on real scanners.
-   Components smaller than ``min_patch_faces`` faces are dropped.
+   Faces around non-manifold ("bow-tie") vertices and components smaller than ``min_patch_faces`` faces
+   are dropped, so the scan is a manifold surface with boundaries.
 5. **Noise and clutter**: every vertex moves along its normal by ``N(0, noise_mm)``; a few small noisy
    blobs float 3-15 cm away from the body.
 6. **Landmarks**: the asset's landmarks on the posed body, moved by ``N(0, landmark_noise_mm)`` per
@@ -274,8 +275,23 @@ def measured_vertices(vertices: np.ndarray, normals: np.ndarray, scene, config: 
 
 
 def keep_faces(vertices: np.ndarray, faces: np.ndarray, face_mask: np.ndarray, min_faces: int) -> tuple[np.ndarray, np.ndarray]:
-    """The sub-mesh of the faces in ``face_mask`` without components of fewer than ``min_faces`` faces."""
+    """The manifold sub-mesh of the faces in ``face_mask``, as scanner software delivers it.
+
+    Cutting holes leaves "bow-tie" vertices where two fans of faces meet in one vertex; the faces around
+    them are removed (twice, for bow-ties that the first pass creates). Components of fewer than
+    ``min_faces`` faces are dropped last.
+    """
     f = faces[face_mask]
+    for _ in range(2):
+        e = geometry.edges(f)
+        key = np.sort(e, axis=1) @ np.array([len(vertices), 1], dtype=np.int64)
+        _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+        boundary = e[counts[inverse.reshape(-1)] == 1]
+        per_vertex = np.bincount(boundary.ravel(), minlength=len(vertices)) // 2  # boundary fans at a vertex
+        bowtie = per_vertex > 1
+        if not bowtie.any():
+            break
+        f = f[~bowtie[f].any(axis=1)]
     if len(f) == 0:
         raise ValueError("the virtual scanner measured no part of the body")
     n_comp, labels = geometry.vertex_components(f, len(vertices))
