@@ -12,11 +12,13 @@ API::
 Method (docs/registration.md): (1) load and clean the scan, detect units/up axis, validate the
 landmarks; (2) thin-plate spline from the template's landmarks to the scan's (smoothed); (3) iterate:
 control points spread over the template (farthest-point order) are moved to their closest scan points
-and scan samples pull the closest template points, the spline is re-solved with all of them; stop when
-the mean distance no longer improves or the iteration budget is spent; a step that flips triangles is
+and scan samples pull the closest template points, the spline is re-solved with all of them, and new
+control points are added where the warp is still far from the scan (kept well spread); stop when the
+mean distance no longer improves or the iteration budget is spent; a step that flips triangles is
 retried smoother, then rejected; (4) each vertex moves along its normal (both directions) onto the scan;
 hits too far, facing the wrong way, at a hole's rim or much farther than the closest point are rejected
-and those vertices get the displacement of their neighbours by biharmonic interpolation; (5) QA.
+and those vertices get the displacement of their neighbours by biharmonic interpolation; (5) a sparse
+least-squares step fits the triangles to the scan points around them; (6) QA.
 
 All computation happens in the canonical frame (metres, +Z up); options are in millimetres.
 """
@@ -59,6 +61,9 @@ class RegistrationConfig:
     max_iterations: int = 30
     tolerance_mm: float = 0.02  # stop when the mean distance improves by less than this
     normal_agreement: float = 0.5  # cos of the largest normal angle for a correspondence
+    add_control_points: int = 30  # per iteration, where the warp is farther than add_distance_mm ...
+    add_distance_mm: float = 3.0
+    control_spacing_mm: float = 20.0  # ... and at least this far from every other control point
     # normal projection
     projection_max_mm: float = 10.0
     projection_normal_agreement: float = 0.5
@@ -145,6 +150,24 @@ def _spread_sample(points: np.ndarray, k: int, rng: np.random.Generator, pool: i
     return candidates[geometry.farthest_point_order(points[candidates], k)]
 
 
+def _add_controls(points: np.ndarray, controls: np.ndarray, dist: np.ndarray, min_dist: float, spacing: float,
+                  k: int) -> np.ndarray:
+    """``controls`` plus up to ``k`` of the vertices farthest from the scan (beyond ``min_dist``), worst
+    first, each at least ``spacing`` from every control point (so the set stays well spread)."""
+    far = np.flatnonzero(dist > min_dist)
+    far = far[np.argsort(-dist[far])][: 20 * k]
+    if far.size == 0:
+        return controls
+    gap = np.linalg.norm(points[far, None, :] - points[None, controls, :], axis=2).min(axis=1)
+    added: list[int] = []
+    for i in far[gap > spacing]:  # greedy, at most k picks among at most 20 k candidates
+        if len(added) == k:
+            break
+        if not added or np.linalg.norm(points[added] - points[i], axis=1).min() > spacing:
+            added.append(int(i))
+    return np.concatenate([controls, np.asarray(added, dtype=np.int64)])
+
+
 def fit_warp(template: Template, scan: Scan, config: RegistrationConfig) -> tuple[np.ndarray, dict]:
     """Landmark TPS, then iterative control points (module docstring). Returns warped vertices (k, 3)."""
     rng = np.random.default_rng(config.seed)
@@ -152,6 +175,7 @@ def fit_warp(template: Template, scan: Scan, config: RegistrationConfig) -> tupl
     t_lm = template.landmark_positions
     t_ctrl = geometry.farthest_point_order(tv, config.control_points)
     s_ctrl = _spread_sample(scan.vertices, config.scan_samples, rng)
+    spacing = config.control_spacing_mm * MM
     n_lm = len(t_lm)
 
     warped = fit_tps(t_lm, scan.landmarks, config.landmark_smoothing)(tv)
@@ -183,7 +207,10 @@ def fit_warp(template: Template, scan: Scan, config: RegistrationConfig) -> tupl
             rejected_steps += 1
             break
         warped, normals = accepted
-        history.append(float(scan.query.closest(warped).distance.mean()))
+        dist = scan.query.closest(warped).distance
+        history.append(float(dist.mean()))
+        if config.add_control_points:  # seed step 6: new controls where the warp is still far from the scan
+            t_ctrl = _add_controls(tv, t_ctrl, dist, config.add_distance_mm * MM, spacing, config.add_control_points)
         dmax = max(dmax * config.distance_shrink, config.min_distance_mm * MM)
         if dmax <= config.min_distance_mm * MM and history[-2] - history[-1] < config.tolerance_mm * MM:
             break

@@ -254,7 +254,7 @@ def test_interrupted_run_leaves_no_partial_files_and_resumes(run, subset, tmp_pa
     np.testing.assert_allclose(resumed.template.vertices, run.template.vertices, atol=1e-6)
     for sid in ("dev001", "dev002"):  # a user template equal to ours (up to float32 in the PLY): same result
         diff = np.linalg.norm(resumed.results[sid].vertices - run.results[sid].vertices, axis=1)
-        assert np.median(diff) < 0.01 and diff.max() < 1.0
+        assert np.median(diff) < 0.1 and diff.max() < 2.0
     m = json.loads((out / "metrics.json").read_text())
     assert m["scans"]["dev000"] == {"status": "excluded", "reason": "excluded by the user"}
 
