@@ -217,9 +217,10 @@ class BodyModel:
         # basis per vertex as (k, 3, t) and joint basis as (J, 3, t) for Jacobian gathers
         self.basis_vt = np.ascontiguousarray(np.moveaxis(self.basis, 0, -1))
         self.joint_basis_jt = np.ascontiguousarray(np.moveaxis(self.joint_basis, 0, -1))
-        self.weights = asset.skin_weight_matrix  # (k, J)
         self.skin_idx = asset.skin_joint_indices.astype(int)
         self.skin_w = asset.skin_joint_weights.astype(np.float64)
+        self.weights = np.zeros((k, J))  # (k, J) dense skin weights
+        np.add.at(self.weights, (np.arange(k)[:, None], self.skin_idx), self.skin_w)
         self.dominant_joint = self.skin_idx[np.arange(k), np.argmax(self.skin_w, axis=1)]
         # descendant mask: desc[a, j] = j is a or below a
         desc = np.eye(J, dtype=bool)
@@ -231,6 +232,15 @@ class BodyModel:
         self.descendants = desc
         self.dof_membership = desc[self.dofs.joints].T.astype(np.float64)  # (J, D): joint j moves with DOF d
         self.faces = asset.faces.astype(np.int64)
+        # precomputed pieces of the kinematics
+        self._all_ids = np.arange(k)
+        self.frames_t = np.ascontiguousarray(np.swapaxes(self.frames, -1, -2))
+        self.level_parents = [(lv, self.parents[lv]) for lv in self.levels[1:]]
+        self.dof_unit = np.eye(3)[self.dofs.axes]
+        self.dof_parents = self.parents[self.dofs.joints]
+        self.dof_frames = self.frames[self.dofs.joints]
+        jb = self.joint_basis_jt
+        self.joint_basis_offsets = jb - jb[np.maximum(self.parents, 0)]
 
     # ------------------------------------------------------------- layout
     @property
@@ -277,49 +287,60 @@ class BodyModel:
 
         See ``PosedBody`` for what is returned; its vertex arrays follow ``PosedBody.vids``.
         """
-        t, w, angles, b = self.split(np.asarray(params, dtype=np.float64))
+        params = np.asarray(params, dtype=np.float64)
+        D = self.n_dof
+        t, w, angles, b = params[:3], params[3:6], params[6:6 + D], params[6 + D:]
         J = self.n_joints
-        sub = vids is not None
-        ids = np.arange(self.n_vertices) if not sub else np.asarray(vids)
+        ids = self._all_ids if vids is None else np.asarray(vids)
         if self.n_shape:
-            if sub:
-                v_rest = self.mean[ids] + np.einsum("t,kxt->kx", b, self.basis_vt[ids])
-            else:
+            if vids is None:
                 v_rest = self.mean + (b @ self.basis_flat).reshape(-1, 3)
+            else:
+                v_rest = self.mean[ids] + self.basis_vt[ids] @ b
             j_rest = self.joint_mean + (b @ self.joint_basis_flat).reshape(J, 3)
         else:
             v_rest, j_rest = self.mean[ids], self.joint_mean
-        pose = self.asset_pose(w, angles)
-        local = self.frames @ rodrigues(pose) @ np.swapaxes(self.frames, -1, -2)
+        pose = np.zeros((J, 3))
+        pose[self.root] = self.frames[self.root].T @ w
+        pose[self.dofs.joints, self.dofs.axes] = angles
+        local = self.frames @ rodrigues(pose) @ self.frames_t
         rot = np.empty((J, 3, 3))
         pos = np.empty((J, 3))
         par = self.parents
         r = self.root
         rot[r] = local[r]
         pos[r] = j_rest[r] + t
-        for level in self.levels[1:]:
-            p = par[level]
-            rot[level] = rot[p] @ local[level]
-            off = j_rest[level] - j_rest[p]
-            pos[level] = np.einsum("jxy,jy->jx", rot[p], off) + pos[p]
+        off = (j_rest - j_rest[np.maximum(par, 0)])[:, :, None]
+        for level, p in self.level_parents:
+            rp = rot[p]
+            rot[level] = rp @ local[level]
+            pos[level] = (rp @ off[level])[:, :, 0] + pos[p]
         A = np.empty((J, 3, 4))
         A[:, :, :3] = rot
-        A[:, :, 3] = pos - np.einsum("jxy,jy->jx", rot, j_rest)
-        blended = (self.weights[ids] @ A.reshape(J, 12)).reshape(-1, 3, 4)
-        v = blended[:, :, 0] * v_rest[:, 0:1] + blended[:, :, 1] * v_rest[:, 1:2] + blended[:, :, 2] * v_rest[:, 2:3] + blended[:, :, 3]
-        # world axes of the DOFs: rot[parent] @ frame @ J_l(theta) e_axis
-        dj = self.dofs.joints
-        jl = left_jacobian(pose[dj])  # (D, 3, 3)
-        col = jl[np.arange(dj.size), :, self.dofs.axes]  # (D, 3) = J_l e_a
-        dof_axes = np.einsum("dxy,dy->dx", rot[par[dj]] @ self.frames[dj], col)
+        A[:, :, 3] = pos - (rot @ j_rest[:, :, None])[:, :, 0]
+        weights = self.weights if vids is None else self.weights[ids]
+        blended = (weights @ A.reshape(J, 12)).reshape(-1, 3, 4)
+        v = (blended[:, :, :3] @ v_rest[:, :, None])[:, :, 0] + blended[:, :, 3]
+        # world axes of the DOFs: rot[parent] @ frame @ J_l(theta) e_axis, with
+        # J_l(theta) e = e + c1 theta x e + c2 theta x (theta x e)
+        th = pose[self.dofs.joints]
+        phi = np.sqrt((th * th).sum(axis=1))[:, None]
+        small = phi < 1e-6
+        ps = np.where(small, 1.0, phi)
+        c1 = np.where(small, 0.5, (1.0 - np.cos(ps)) / ps**2)
+        c2 = np.where(small, 1.0 / 6.0, (ps - np.sin(ps)) / ps**3)
+        e = self.dof_unit
+        te = cross(th, e)
+        col = e + c1 * te + c2 * cross(th, te)
+        dof_axes = ((rot[self.dof_parents] @ self.dof_frames) @ col[:, :, None])[:, :, 0]
         rot_axes = left_jacobian(w).T  # rows: world axis for each rotation parameter
         term = None
         if shape_jacobian and self.n_shape:
             dpos = np.empty((J, 3, self.n_shape))
             dpos[r] = self.joint_basis_jt[r]
-            for level in self.levels[1:]:
-                p = par[level]
-                dpos[level] = rot[p] @ (self.joint_basis_jt[level] - self.joint_basis_jt[p]) + dpos[p]
+            doff = self.joint_basis_offsets
+            for level, p in self.level_parents:
+                dpos[level] = rot[p] @ doff[level] + dpos[p]
             term = (dpos - rot @ self.joint_basis_jt).reshape(J, -1)
         return PosedBody(ids, v, v_rest, j_rest, rot, pos, A, dof_axes, rot_axes, blended[:, :, :3], term)
 

@@ -79,44 +79,7 @@ class Camera:
         return self._project(points, jacobian=True)
 
     def _project(self, points, jacobian):
-        xc = self.to_camera(points)
-        z = xc[:, 2]
-        valid = z > 1e-6
-        iz = 1.0 / np.where(valid, z, 1.0)
-        x = xc[:, 0] * iz
-        y = xc[:, 1] * iz
-        k1, k2, p1, p2, k3 = self.dist
-        x2, y2, xy = x * x, y * y, x * y
-        r2 = x2 + y2
-        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        xd = x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * x2)
-        yd = y * radial + p1 * (r2 + 2.0 * y2) + 2.0 * p2 * xy
-        K = self.K
-        u = K[0, 0] * xd + K[0, 1] * yd + K[0, 2]
-        v = K[1, 1] * yd + K[1, 2]
-        uv = np.stack([u, v], axis=1)
-        if not jacobian:
-            return uv, None, valid
-        # d(radial)/dr2, then d(xd, yd)/d(x, y)
-        drad = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
-        dxd_dx = radial + 2.0 * x2 * drad + 2.0 * p1 * y + 6.0 * p2 * x
-        dxd_dy = 2.0 * x * y * drad + 2.0 * p1 * x + 2.0 * p2 * y
-        dyd_dx = 2.0 * x * y * drad + 2.0 * p1 * x + 2.0 * p2 * y
-        dyd_dy = radial + 2.0 * y2 * drad + 6.0 * p1 * y + 2.0 * p2 * x
-        # d(u, v)/d(x, y) = K[:2, :2] @ D
-        a00 = K[0, 0] * dxd_dx + K[0, 1] * dyd_dx
-        a01 = K[0, 0] * dxd_dy + K[0, 1] * dyd_dy
-        a10 = K[1, 1] * dyd_dx
-        a11 = K[1, 1] * dyd_dy
-        # d(x, y)/d(xc) = [[iz, 0, -x iz], [0, iz, -y iz]]; then d(xc)/dX = R
-        j = np.empty((xc.shape[0], 2, 3))
-        j[:, 0, 0] = a00 * iz
-        j[:, 0, 1] = a01 * iz
-        j[:, 0, 2] = -(a00 * x + a01 * y) * iz
-        j[:, 1, 0] = a10 * iz
-        j[:, 1, 1] = a11 * iz
-        j[:, 1, 2] = -(a10 * x + a11 * y) * iz
-        return uv, j @ self.R, valid
+        return _project(np.asarray(points, dtype=np.float64), self.K, self.dist, self.R, self.T, jacobian)
 
     def pixel_rays(self, uv: np.ndarray) -> np.ndarray:
         """Unit world-space ray directions (N, 3) through pixels (N, 2), distortion removed."""
@@ -126,6 +89,70 @@ class Camera:
 
     def with_size(self, width: int, height: int) -> Camera:
         return Camera(self.name, self.K, self.dist, self.R, self.T, int(width), int(height))
+
+
+class CameraStack:
+    """Several cameras' parameters stacked, to project many points in any of them with one call.
+
+    Arrays: K (C, 3, 3), dist (C, 5), R (C, 3, 3), T (C, 3), centres (C, 3), sizes (C, 2) (width, height).
+    """
+
+    def __init__(self, cameras: list[Camera]):
+        self.cameras = list(cameras)
+        self.K = np.stack([c.K for c in cameras])
+        self.dist = np.stack([c.dist for c in cameras])
+        self.R = np.stack([c.R for c in cameras])
+        self.T = np.stack([c.T for c in cameras])
+        self.centres = np.stack([c.centre for c in cameras])
+        self.sizes = np.array([[c.width, c.height] for c in cameras], dtype=np.float64)
+
+    def project_rows(self, points: np.ndarray, cam: np.ndarray, jacobian: bool = True):
+        """Pixels (N, 2), d(uv)/dX (N, 2, 3) (None without ``jacobian``) and in-front mask (N,) of world
+        points ``points`` (N, 3), row i seen by camera ``cam[i]``."""
+        return _project(points, self.K[cam], self.dist[cam], self.R[cam], self.T[cam], jacobian)
+
+
+def _project(X, K, dist, R, T, jacobian):
+    """Projection with distortion; K (.., 3, 3), dist (.., 5), R (.., 3, 3), T (.., 3) per row or shared."""
+    xc = (R @ X[:, :, None])[:, :, 0] + T if R.ndim == 3 else X @ R.T + T
+    z = xc[:, 2]
+    valid = z > 1e-6
+    iz = 1.0 / np.where(valid, z, 1.0)
+    x = xc[:, 0] * iz
+    y = xc[:, 1] * iz
+    d = dist.T if dist.ndim == 2 else dist
+    k1, k2, p1, p2, k3 = d[0], d[1], d[2], d[3], d[4]
+    x2, y2, xy = x * x, y * y, x * y
+    r2 = x2 + y2
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * x2)
+    yd = y * radial + p1 * (r2 + 2.0 * y2) + 2.0 * p2 * xy
+    if K.ndim == 3:
+        fx, s, cx, fy, cy = K[:, 0, 0], K[:, 0, 1], K[:, 0, 2], K[:, 1, 1], K[:, 1, 2]
+    else:
+        fx, s, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
+    uv = np.empty((xc.shape[0], 2))
+    uv[:, 0] = fx * xd + s * yd + cx
+    uv[:, 1] = fy * yd + cy
+    if not jacobian:
+        return uv, None, valid
+    drad = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
+    cross_term = 2.0 * xy * drad + 2.0 * p1 * x + 2.0 * p2 * y
+    dxd_dx = radial + 2.0 * x2 * drad + 2.0 * p1 * y + 6.0 * p2 * x
+    dyd_dy = radial + 2.0 * y2 * drad + 6.0 * p1 * y + 2.0 * p2 * x
+    a00 = fx * dxd_dx + s * cross_term
+    a01 = fx * cross_term + s * dyd_dy
+    a10 = fy * cross_term
+    a11 = fy * dyd_dy
+    # d(x, y)/d(xc) = [[iz, 0, -x iz], [0, iz, -y iz]]; then d(xc)/dX = R
+    j = np.empty((xc.shape[0], 2, 3))
+    j[:, 0, 0] = a00 * iz
+    j[:, 0, 1] = a01 * iz
+    j[:, 0, 2] = -(a00 * x + a01 * y) * iz
+    j[:, 1, 0] = a10 * iz
+    j[:, 1, 1] = a11 * iz
+    j[:, 1, 2] = -(a10 * x + a11 * y) * iz
+    return uv, j @ R, valid
 
 
 # ------------------------------------------------------------------ checks

@@ -13,7 +13,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-import scipy.sparse
 
 
 @dataclass(frozen=True)
@@ -21,14 +20,15 @@ class EdgeTopology:
     """Edges of a triangle mesh with their adjacent faces.
 
     faces: (m, 3) int64; edges: (E, 2) vertex indices (i < j); edge_faces: (E, 2) the two faces of each
-    edge (second = first for a boundary edge); vertex_faces: (k, m) sparse incidence (vertex normals).
+    edge (second = first for a boundary edge); boundary: (E,) bool; vertex_faces: (k, v) faces around
+    each vertex, padded with ``m`` (an extra zero-normal face) for vertex normals by one gather.
     """
 
     faces: np.ndarray
     edges: np.ndarray
     edge_faces: np.ndarray
     boundary: np.ndarray
-    vertex_faces: scipy.sparse.csr_matrix
+    vertex_faces: np.ndarray
     n_vertices: int
 
 
@@ -47,9 +47,40 @@ def edge_topology(faces: np.ndarray, n_vertices: int) -> EdgeTopology:
     first = face_of[order[start]]
     second = np.where(count >= 2, face_of[order[np.minimum(start + 1, code_s.size - 1)]], first)
     edges = key[order[start]]
-    inc = scipy.sparse.csr_matrix((np.ones(3 * m), (faces.T.reshape(-1), np.repeat(np.arange(m)[None], 3, 0).reshape(-1))),
-                                  shape=(n_vertices, m))
-    return EdgeTopology(faces, edges, np.stack([first, second], axis=1), count < 2, inc, n_vertices)
+    corner_v = faces.reshape(-1)
+    corner_f = np.repeat(np.arange(m), 3)
+    order = np.argsort(corner_v, kind="stable")
+    valence = np.bincount(corner_v, minlength=n_vertices)
+    slot = np.arange(corner_v.size) - np.repeat(np.cumsum(valence) - valence, valence)
+    vf = np.full((n_vertices, max(int(valence.max(initial=0)), 1)), m, dtype=np.int64)
+    vf[corner_v[order], slot] = corner_f[order]
+    return EdgeTopology(faces, edges, np.stack([first, second], axis=1), count < 2, vf, n_vertices)
+
+
+def decimated_subset(vertices: np.ndarray, faces: np.ndarray, target_faces: int) -> tuple[np.ndarray, np.ndarray]:
+    """A coarser closed mesh on a subset of the original vertices (pymeshlab quadric edge collapse without
+    vertex relocation): (sorted vertex ids (n,) into ``vertices``, faces (f, 3) indexing that id list).
+
+    Posed with the original mesh's skinning, it stands in for it where only the outline matters.
+    """
+    import pymeshlab
+    from scipy.spatial import cKDTree
+
+    faces = np.asarray(faces, dtype=np.int64)
+    if target_faces <= 0 or target_faces >= faces.shape[0]:
+        return np.arange(vertices.shape[0]), faces
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(np.asarray(vertices, dtype=np.float64), faces))
+    ms.meshing_decimation_quadric_edge_collapse(targetfacenum=int(target_faces), optimalplacement=False,
+                                                preservetopology=True, preservenormal=True, qualitythr=0.3)
+    m = ms.current_mesh()
+    dist, ids = cKDTree(vertices).query(m.vertex_matrix())
+    if dist.max() > 1e-9 or np.unique(ids).size != ids.size:  # vertices moved: fall back to the full mesh
+        return np.arange(vertices.shape[0]), faces
+    order = np.argsort(ids)
+    remap = np.empty_like(order)
+    remap[order] = np.arange(order.size)
+    return ids[order].astype(np.int64), remap[m.face_matrix().astype(np.int64)]
 
 
 def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -80,8 +111,9 @@ def contour_generators(vertices: np.ndarray, normals: np.ndarray, topo: EdgeTopo
 
 def vertex_normals(topo: EdgeTopology, normals: np.ndarray, vids: np.ndarray) -> np.ndarray:
     """Unit vertex normals (n, 3) of vertices ``vids`` from face normals (m, 3) (area-weighted mean)."""
-    n = topo.vertex_faces[vids] @ normals
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    padded = np.concatenate([normals, np.zeros((1, 3))])
+    n = padded[topo.vertex_faces[vids]].sum(axis=1)
+    return n / np.maximum(np.sqrt((n * n).sum(axis=1, keepdims=True)), 1e-12)
 
 
 def rasterise(uv: np.ndarray, faces: np.ndarray, shape: tuple[int, int], origin=(0, 0), scale: float = 1.0) -> np.ndarray:

@@ -67,6 +67,63 @@ class DistanceField:
         return d, grad
 
 
+class FieldStack:
+    """Several cameras' distance fields in one flat buffer, sampled for many (point, camera) rows at once.
+
+    ``fields`` (C,) DistanceField or None (a camera without a silhouette; its rows must not be sampled).
+    """
+
+    def __init__(self, fields: list[DistanceField | None]):
+        vals, meta, start = [], [], 0
+        for f in fields:
+            if f is None:
+                meta.append((start, 1, 1, 0, 0))
+                vals.append(np.zeros(1, np.float32))
+                start += 1
+                continue
+            h, w = f.values.shape
+            meta.append((start, w, h, f.x0, f.y0))
+            vals.append(f.values.reshape(-1))
+            start += w * h
+        self.flat = np.concatenate(vals) if vals else np.zeros(1, np.float32)
+        m = np.array(meta, dtype=np.float64).reshape(-1, 5)
+        self.start, self.w, self.h, self.x0, self.y0 = m[:, 0].astype(np.intp), m[:, 1], m[:, 2], m[:, 3], m[:, 4]
+
+    def sample(self, uv: np.ndarray, cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Bilinear distance (N,) and gradient (N, 2) at points ``uv`` (N, 2) of cameras ``cam`` (N,)."""
+        w, h = self.w[cam], self.h[cam]
+        x = uv[:, 0] - self.x0[cam]
+        y = uv[:, 1] - self.y0[cam]
+        xc = np.clip(x, 0.0, w - 1.000001)
+        yc = np.clip(y, 0.0, h - 1.000001)
+        ix = xc.astype(np.intp)
+        iy = yc.astype(np.intp)
+        fx = xc - ix
+        fy = yc - iy
+        wi = w.astype(np.intp)
+        i00 = self.start[cam] + iy * wi + ix
+        flat = self.flat
+        d00 = flat[i00]
+        d10 = flat[i00 + 1]
+        d01 = flat[i00 + wi]
+        d11 = flat[i00 + wi + 1]
+        top = d00 + fx * (d10 - d00)
+        bottom = d01 + fx * (d11 - d01)
+        d = top + fy * (bottom - top)
+        grad = np.empty((uv.shape[0], 2))
+        grad[:, 0] = (d10 - d00) + fy * ((d11 - d01) - (d10 - d00))
+        grad[:, 1] = bottom - top
+        ox = x - xc
+        oy = y - yc
+        outside = (ox != 0.0) | (oy != 0.0)
+        if outside.any():
+            off = np.hypot(ox[outside], oy[outside])
+            d[outside] += off
+            grad[outside, 0] = ox[outside] / off
+            grad[outside, 1] = oy[outside] / off
+        return d, grad
+
+
 def crop_box(bbox, shape, margin: int) -> tuple[int, int, int, int]:
     """(x0, y0, x1, y1) of ``bbox`` grown by ``margin`` and clipped to an image of ``shape`` (H, W)."""
     h, w = shape[:2]

@@ -31,12 +31,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from .body import BodyModel, PosedBody
-from .cameras import Camera
-from .contour import EdgeTopology, contour_generators, edge_topology, face_normals, on_outline, rasterise, vertex_normals
-from .distance import DistanceField
+from .cameras import Camera, CameraStack
+from .contour import EdgeTopology, decimated_subset, edge_topology, face_normals, rasterise, vertex_normals
+from .distance import DistanceField, FieldStack
+
+_CLOSE3 = cv2.getStructuringElement(cv2.MORPH_RECT, (3, 3))
 
 SOLVERS = ("lm", "seed")
 LOSSES = ("huber", "cauchy", "l2")
@@ -58,6 +61,8 @@ class FitConfig:
         image_weight: weight of those rows; match_px: matches farther than this are dropped.
     visibility: how outline points are told from interior folds: ``grid`` (coarse splatted coverage,
         fast), ``raster`` (exact rasterisation, slow), ``none``.
+    proxy_faces: contour generators and visibility come from a decimated copy of the mesh with about this
+        many faces on a subset of its own vertices (0 = the full mesh); residual rows stay exact.
     border_px: points projecting closer than this to the image border are left out.
     gate_*: hierarchical shape gating thresholds (metres, degrees); None disables that gate.
     """
@@ -71,11 +76,12 @@ class FitConfig:
     damping: float = 1e-3
     shape_prior: float = 0.02
     pose_prior: float = 0.5
-    max_points: int = 200
-    image_points: int = 120
+    max_points: int = 100
+    image_points: int = 60
     image_weight: float = 1.0
     match_px: float = 40.0
     visibility: str = "grid"
+    proxy_faces: int = 2000
     border_px: float = 2.0
     gate_translation_m: float | None = 0.02
     gate_rotation_deg: float | None = 4.0
@@ -155,7 +161,7 @@ class Evaluation:
 class FitResult:
     """Outcome of one frame: parameters (P,), per-camera contour error (mean |distance| px of the
     outline points; NaN = camera unused), outline points per camera, accepted steps, final cost, the
-    frame's shape information (t, t) and the final posed body (all vertices)."""
+    frame's shape information (t, t) and the last evaluation (a subset of the vertices)."""
 
     params: np.ndarray
     contour_error: np.ndarray
@@ -172,7 +178,10 @@ class Fitter:
     def __init__(self, model: BodyModel, config: FitConfig = FitConfig()):
         self.model = model
         self.config = config
-        self.topo: EdgeTopology = edge_topology(model.faces, model.n_vertices)
+        self.proxy_vids, proxy_faces = decimated_subset(model.mean, model.faces, config.proxy_faces)
+        self.topo: EdgeTopology = edge_topology(proxy_faces, self.proxy_vids.size)
+        rest = model.mean[self.proxy_vids]
+        self.proxy_rest_normals = vertex_normals(self.topo, face_normals(rest, self.topo.faces), np.arange(rest.shape[0]))
         self.lower, self.upper = model.lower_upper()
         D = model.n_dof
         self.pose_cols = np.arange(6 + D)
@@ -200,98 +209,131 @@ class Fitter:
         return 0.5 * a * a
 
     # ------------------------------------------------------------- correspondences
-    def _outline(self, body: PosedBody, cam: Camera, normals: np.ndarray, vids: np.ndarray):
-        """(keep (n,) bool, uv (n, 2), outward (n, 2)) for contour generators ``vids`` seen by ``cam``."""
-        uv, jp, front = cam.project_jacobian(body.vertices[vids])
-        vn = vertex_normals(self.topo, normals, vids)
-        out2 = np.einsum("nij,nj->ni", jp, vn)
-        out2 /= np.maximum(np.linalg.norm(out2, axis=1, keepdims=True), 1e-12)
-        b = self.config.border_px
-        keep = front & (uv[:, 0] >= b) & (uv[:, 1] >= b) & (uv[:, 0] <= cam.width - 1 - b) & (uv[:, 1] <= cam.height - 1 - b)
-        vis = self.config.visibility
-        if vis != "none" and keep.any():
-            uv_all, front_all = cam.project(body.vertices)
-            if not front_all.all():
-                return np.zeros(vids.size, bool), uv, out2
-            if vis == "grid":
-                keep &= on_outline(uv_all, self.topo.faces, uv, out2)
-            else:
-                lo = np.floor(uv.min(axis=0)) - 8
-                hi = np.ceil(uv.max(axis=0)) + 8
-                shape = (int(hi[1] - lo[1]) + 1, int(hi[0] - lo[0]) + 1)
-                m = rasterise(uv_all, self.topo.faces, shape, (lo[0], lo[1]))
-                p = np.round(uv + 1.5 * out2 - lo).astype(int)
-                p = np.clip(p, 0, [shape[1] - 1, shape[0] - 1])
-                keep &= m[p[:, 1], p[:, 0]] == 0
-        return keep, uv, out2
-
-    def correspondences(self, body: PosedBody, views: list[View]) -> Correspondences:
-        """Rows for the full evaluation ``body`` (all vertices)."""
+    def correspondences(self, body: PosedBody, views: list[View], stack: CameraStack) -> Correspondences:
+        """Rows chosen on ``body``, an evaluation on the proxy vertices (``self.proxy_vids``), for all
+        cameras at once (vectorised over cameras)."""
         cfg = self.config
-        normals = face_normals(body.vertices, self.topo.faces)
+        topo = self.topo
+        active = np.array([c for c, view in enumerate(views) if view.field is not None], dtype=int)
+        if active.size == 0:
+            z = np.zeros(0, int)
+            return Correspondences(z, z, z, z, np.zeros((0, 2)), np.zeros((0, 2)))
+        v = body.vertices
+        normals = face_normals(v, topo.faces)
+        # front-facing triangles per camera, then contour-generator edges and their vertices
+        facing = (np.einsum("ij,ij->i", v[topo.faces[:, 0]], normals)[None, :] - stack.centres[active] @ normals.T) < 0.0
+        fa = facing[:, topo.edge_faces[:, 0]]
+        on = (fa != facing[:, topo.edge_faces[:, 1]]) | (topo.boundary[None, :] & fa)
+        ce, ee = np.nonzero(on)
+        flags = np.zeros((active.size, v.shape[0]), dtype=bool)
+        flags[ce, topo.edges[ee, 0]] = True
+        flags[ce, topo.edges[ee, 1]] = True
+        gc, gv = np.nonzero(flags)  # rows sorted by camera
+        cam = active[gc]
+        uv, jp, front = stack.project_rows(v[gv], cam)
+        vn = (body.blended_rot[gv] @ self.proxy_rest_normals[gv][:, :, None])[:, :, 0]  # skinned rest normals
+        out2 = (jp @ vn[:, :, None])[:, :, 0]
+        out2 /= np.maximum(np.sqrt((out2 * out2).sum(axis=1, keepdims=True)), 1e-12)
+        bpx = cfg.border_px
+        size = stack.sizes[cam]
+        keep = front & (uv >= bpx).all(axis=1) & (uv <= size - 1.0 - bpx).all(axis=1)
+        if cfg.visibility == "grid":
+            keep &= self._outline_grid(v, active, gc, uv, out2, stack)
+        elif cfg.visibility == "raster":
+            keep &= self._outline_raster(v, active, gc, uv, out2, stack)
         cams, rv, kinds, tg, nm = [], [], [], [], []
-        for c, view in enumerate(views):
-            if view.field is None:
-                continue
-            gen = contour_generators(body.vertices, normals, self.topo, view.camera.centre)
-            if gen.size == 0:
-                continue
-            keep, uv, out2 = self._outline(body, view.camera, normals, gen)
-            sel = np.flatnonzero(keep)
+        bounds = np.searchsorted(gc, np.arange(active.size + 1))
+        for i, c in enumerate(active):
+            lo, hi = bounds[i], bounds[i + 1]
+            sel = lo + np.flatnonzero(keep[lo:hi])
             if cfg.max_points and sel.size > cfg.max_points:
                 sel = sel[np.linspace(0, sel.size - 1, cfg.max_points).astype(int)]
             cams.append(np.full(sel.size, c))
-            rv.append(gen[sel])
+            rv.append(self.proxy_vids[gv[sel]])
             kinds.append(np.zeros(sel.size, int))
             tg.append(np.zeros((sel.size, 2)))
             nm.append(np.zeros((sel.size, 2)))
-            q = view.contour
-            if cfg.image_points and q is not None and len(q):
+            q = views[c].contour
+            if cfg.image_points and q is not None and len(q) and hi > lo:
                 if len(q) > cfg.image_points:
                     q = q[np.linspace(0, len(q) - 1, cfg.image_points).astype(int)]
                 # nearest projected contour generator (visible or not) of each observed contour point
-                d2 = ((q[:, None, :] - uv[None, :, :]) ** 2).sum(axis=2)
+                u = uv[lo:hi]
+                d2 = (q * q).sum(axis=1)[:, None] - 2.0 * (q @ u.T) + (u * u).sum(axis=1)[None, :]
                 j = np.argmin(d2, axis=1)
                 ok = d2[np.arange(len(q)), j] <= cfg.match_px ** 2
                 cams.append(np.full(int(ok.sum()), c))
-                rv.append(gen[j[ok]])
+                rv.append(self.proxy_vids[gv[lo + j[ok]]])
                 kinds.append(np.ones(int(ok.sum()), int))
                 tg.append(q[ok].astype(float))
-                nm.append(out2[j[ok]])
-        if not cams:
-            z = np.zeros(0, int)
-            return Correspondences(z, z, z, z, np.zeros((0, 2)), np.zeros((0, 2)))
+                nm.append(out2[lo + j[ok]])
         rows = np.concatenate(rv)
         vids, inv = np.unique(rows, return_inverse=True)
         return Correspondences(vids, np.concatenate(cams), inv, np.concatenate(kinds), np.concatenate(tg), np.concatenate(nm))
 
+    def _outline_grid(self, v, active, gc, uv, out2, stack, cell: float = 4.0, probe: float = 2.0) -> np.ndarray:
+        """(n,) bool: contour rows on the outer outline: the cell ``probe`` cells beyond each point along
+        its projected normal must not be covered by the model's vertices and face centres splatted into
+        ``cell``-pixel cells (closed by one cell; ``contour.on_outline``; folds shallower than ~8 px are
+        missed)."""
+        covered = np.zeros(uv.shape[0], dtype=bool)
+        bounds = np.searchsorted(gc, np.arange(active.size + 1))
+        margin = 2.0 * probe * cell
+        for i, c in enumerate(active):
+            lo_r, hi_r = bounds[i], bounds[i + 1]
+            if hi_r == lo_r:
+                continue
+            u, _ = stack.cameras[c].project(v)
+            f = self.topo.faces
+            u = np.concatenate([u, (u[f[:, 0]] + u[f[:, 1]] + u[f[:, 2]]) * (1.0 / 3.0)])  # + face centres
+            lo = u.min(axis=0) - margin
+            w, h = (np.ceil((u.max(axis=0) + margin - lo) / cell).astype(int) + 1)
+            cells = ((u - lo) * (1.0 / cell)).astype(np.intp)
+            grid = np.zeros((h, w), dtype=np.uint8)
+            grid[cells[:, 1], cells[:, 0]] = 255
+            grid = cv2.morphologyEx(grid, cv2.MORPH_CLOSE, _CLOSE3)
+            p = ((uv[lo_r:hi_r] + (probe * cell) * out2[lo_r:hi_r] - lo) * (1.0 / cell)).astype(np.intp)
+            inside = (p[:, 0] >= 0) & (p[:, 1] >= 0) & (p[:, 0] < w) & (p[:, 1] < h)
+            cov = np.zeros(hi_r - lo_r, dtype=bool)
+            cov[inside] = grid[p[inside, 1], p[inside, 0]] > 0
+            covered[lo_r:hi_r] = cov
+        return ~covered
+
+    def _outline_raster(self, v, active, gc, uv, out2, stack) -> np.ndarray:
+        """(n,) bool: contour rows on the outer outline by exact rasterisation (slow reference)."""
+        keep = np.ones(uv.shape[0], dtype=bool)
+        for i, c in enumerate(active):
+            sel = np.flatnonzero(gc == i)
+            uv_all, _, _ = stack.project_rows(v, np.full(v.shape[0], c), jacobian=False)
+            lo = np.floor(uv[sel].min(axis=0)) - 8
+            hi = np.ceil(uv[sel].max(axis=0)) + 8
+            shape = (int(hi[1] - lo[1]) + 1, int(hi[0] - lo[0]) + 1)
+            m = rasterise(uv_all, self.topo.faces, shape, (lo[0], lo[1]))
+            p = np.clip(np.round(uv[sel] + 1.5 * out2[sel] - lo).astype(int), 0, [shape[1] - 1, shape[0] - 1])
+            keep[sel] = m[p[:, 1], p[:, 0]] == 0
+        return keep
+
     # ------------------------------------------------------------- residuals
-    def residuals(self, params: np.ndarray, body: PosedBody, corr: Correspondences, views: list[View], prior_cost) -> Evaluation:
+    def residuals(self, params: np.ndarray, body: PosedBody, corr: Correspondences, stack: CameraStack,
+                  fields: FieldStack, prior_cost) -> Evaluation:
         """Residuals of ``corr`` for ``body`` (evaluated at ``params`` for at least ``corr.vids``)."""
         cfg = self.config
         N = corr.cam.size
-        r = np.zeros(N)
-        force = np.zeros((N, 3))
         pos = np.searchsorted(body.vids, corr.vids) if body.vids.size != corr.vids.size else np.arange(corr.vids.size)
         rows_body = pos[corr.row_vertex]
-        for c, view in enumerate(views):
-            sel = np.flatnonzero(corr.cam == c)
-            if sel.size == 0:
-                continue
-            uv, jp, _ = view.camera.project_jacobian(body.vertices[rows_body[sel]])
-            k0 = corr.kind[sel] == 0
-            g = np.empty((sel.size, 2))
-            if k0.any():
-                d, gd = view.field.sample(uv[k0])
-                r[sel[k0]] = d
-                g[k0] = gd
-            k1 = ~k0
-            if k1.any():
-                n = corr.normal[sel[k1]]
-                r[sel[k1]] = np.einsum("ni,ni->n", uv[k1] - corr.target[sel[k1]], n)
-                g[k1] = n
-            force[sel] = np.einsum("nij,ni->nj", jp, g)
-        scale = np.where(corr.kind == 0, 1.0, cfg.image_weight)
+        uv, jp, _ = stack.project_rows(body.vertices[rows_body], corr.cam)
+        r = np.empty(N)
+        g = np.empty((N, 2))
+        k0 = corr.kind == 0
+        d, gd = fields.sample(uv[k0], corr.cam[k0])
+        r[k0] = d
+        g[k0] = gd
+        k1 = ~k0
+        n = corr.normal[k1]
+        r[k1] = ((uv[k1] - corr.target[k1]) * n).sum(axis=1)
+        g[k1] = n
+        force = (jp * g[:, :, None]).sum(axis=1)
+        scale = np.where(k0, 1.0, cfg.image_weight)
         w = self.weights(r) * scale / max(N, 1)
         cost = float((self.rho(r) * scale).sum() / max(N, 1)) + prior_cost(params)
         return Evaluation(params, body, corr, rows_body, r, force, w, cost)
@@ -342,22 +384,24 @@ class Fitter:
                     c += 0.5 * float(eb @ memory.info @ eb)
             return c
 
-        body = m.evaluate(x)
-        corr = self.correspondences(body, views)
-        ev = self.residuals(x, body, corr, views, prior_cost)
+        proxy = self.proxy_vids
+        stack = CameraStack([v.camera for v in views])
+        fields = FieldStack([v.field for v in views])
+        body = m.evaluate(x, proxy)
+        corr = self.correspondences(body, views, stack)
+        ev = self.residuals(x, body, corr, stack, fields, prior_cost)
         mu = cfg.damping
         steps = 0
         shape_info = None
-        active = np.concatenate([self.pose_cols, sc]) if (do_shape and cfg.solver == "lm") else self.pose_cols
         for it in range(n_iter):
             if ev.r.size < 8:
                 break
             Jr = m.jacobian(ev.body, ev.rows, ev.force, with_shape=do_shape, seed_shape=cfg.solver == "seed")
-            step, info = self._step(ev, Jr, active, mu, do_shape, memory, pose_w, pred)
+            step, info = self._step(ev, Jr, mu, do_shape, memory, pose_w, pred)
             x_new = np.clip(x + step, self.lower, self.upper)
             refresh = cfg.refresh and (it + 1) % cfg.refresh == 0 and it + 1 < n_iter
-            body_new = m.evaluate(x_new, None if refresh else corr.vids)
-            ev_new = self.residuals(x_new, body_new, corr, views, prior_cost)
+            body_new = m.evaluate(x_new, proxy if refresh else corr.vids)
+            ev_new = self.residuals(x_new, body_new, corr, stack, fields, prior_cost)
             if ev_new.cost <= ev.cost:
                 x, ev, body = x_new, ev_new, body_new
                 mu = max(mu / 3.0, 1e-7)
@@ -366,11 +410,10 @@ class Fitter:
             else:
                 mu *= 8.0
             if refresh:
-                if body.vids.size != m.n_vertices:
-                    body = m.evaluate(x)
-                corr = self.correspondences(body, views)
-                ev = self.residuals(x, body, corr, views, prior_cost)
-        final = m.evaluate(x) if ev.body.vids.size != m.n_vertices else ev.body
+                if body.vids.size != proxy.size:
+                    body = m.evaluate(x, proxy)
+                corr = self.correspondences(body, views, stack)
+                ev = self.residuals(x, body, corr, stack, fields, prior_cost)
         err = np.full(len(views), np.nan)
         pts = np.zeros(len(views), dtype=int)
         for c in range(len(views)):
@@ -378,9 +421,9 @@ class Fitter:
             pts[c] = int(sel.sum())
             if pts[c]:
                 err[c] = float(np.abs(ev.r[sel]).mean())
-        return FitResult(x, err, pts, steps, ev.cost, shape_info if do_shape else None, final)
+        return FitResult(x, err, pts, steps, ev.cost, shape_info if do_shape else None, ev.body)
 
-    def _step(self, ev: Evaluation, Jr: np.ndarray, active: np.ndarray, mu: float, do_shape: bool,
+    def _step(self, ev: Evaluation, Jr: np.ndarray, mu: float, do_shape: bool,
               memory: ShapeMemory | None, pose_w: np.ndarray, pred: np.ndarray):
         """One damped Gauss-Newton step (P,) and this frame's shape information (t, t) (or None)."""
         cfg = self.config
@@ -392,48 +435,51 @@ class Fitter:
         b = x[sc]
         w = ev.weight
 
-        def solve(J, cols):
-            Ja = J[:, cols]
-            H = Ja.T @ (Ja * w[:, None])
-            g = Ja.T @ (w * ev.r)
-            pc = cols[cols < 6 + m.n_dof]
-            H[np.arange(pc.size), np.arange(pc.size)] += pose_w[pc]
-            g[: pc.size] += pose_w[pc] * (x[pc] - pred[pc])
-            if cols.size > self.pose_cols.size:  # shape columns are being solved for
-                s = np.arange(pc.size, cols.size)
-                H[np.ix_(s, s)] += lam * np.eye(s.size)
-                g[s] += lam * b
-                if memory is not None:
-                    H[np.ix_(s, s)] += memory.info
-                    g[s] += memory.info @ (b - memory.mean)
+        # normal equations of all columns once; pose-only and gated systems are derived from them
+        Jw = Jr * w[:, None]
+        H_all = Jr.T @ Jw
+        g_all = Jw.T @ ev.r
+        n_pose = self.pose_cols.size
+
+        def solve(H_data, g_data, with_shape):
+            n = P if with_shape else n_pose
+            H = H_data[:n, :n].copy()
+            g = g_data[:n].copy()
+            H[np.arange(n_pose), np.arange(n_pose)] += pose_w[:n_pose]
+            g[:n_pose] += pose_w[:n_pose] * (x[:n_pose] - pred[:n_pose])
+            if with_shape:
+                H[n_pose:, n_pose:] += lam * np.eye(P - n_pose) + (memory.info if memory is not None else 0.0)
+                g[n_pose:] += lam * b + (memory.info @ (b - memory.mean) if memory is not None else 0.0)
             H[np.diag_indices_from(H)] *= 1.0 + mu
             H[np.diag_indices_from(H)] += 1e-9
             out = np.zeros(P)
-            out[cols] = -np.linalg.solve(H, g)
+            out[:n] = -np.linalg.solve(H, g)
             return out
 
         info = None
         if not do_shape:
-            return solve(Jr, self.pose_cols), None
+            return solve(H_all, g_all, False), None
         # the pose correction with the shape held decides which rows may inform the shape (gating)
-        pose_step = solve(Jr, self.pose_cols)
+        pose_step = solve(H_all, g_all, False)
         rows = self.shape_row_mask(pose_step, ev.corr.vids[ev.corr.row_vertex])
         if rows is None or not rows.any():
             return pose_step, None
+        H, g = H_all, g_all
+        if not rows.all():  # remove the shape columns' share of the gated rows
+            off = ~rows
+            Jo, Jwo = Jr[off], Jw[off]
+            Ho = Jo[:, sc].T @ Jwo
+            H = H_all.copy()
+            H[sc, :] -= Ho
+            H[:, sc] -= Ho.T
+            H[np.ix_(sc, sc)] += Jo[:, sc].T @ Jwo[:, sc]
+            g = g_all.copy()
+            g[sc] -= Jwo[:, sc].T @ ev.r[off]
+        info = H[np.ix_(sc, sc)].copy()
         if cfg.solver == "lm":
-            Jg = Jr
-            if not rows.all():
-                Jg = Jr.copy()
-                Jg[np.ix_(~rows, sc)] = 0.0
-            step = solve(Jg, active)
-            Jb = Jr[rows][:, sc]
-            info = Jb.T @ (Jb * w[rows, None])
+            step = solve(H, g, True)
         else:
             step = pose_step
-            Jb = Jr[rows][:, sc]
-            wr = w[rows]
-            force_proj = Jb.T @ (wr * ev.r[rows])  # sum_j F_j . e_j with F_j = -w_j r_j n_j
-            curv = np.einsum("ni,ni,n->i", Jb, Jb, wr) + lam
-            step[sc] = -(force_proj + lam * b) / curv
-            info = Jb.T @ (Jb * wr[:, None])
+            curv = np.diag(info) + lam
+            step[sc] = -(g[sc] + lam * b) / curv  # sum_j F_j . e_j with F_j = -w_j r_j n_j (Jacobi step)
         return step, info

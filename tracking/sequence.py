@@ -375,6 +375,91 @@ def track_sequence(seq_dir: str | Path, out_dir: str | Path, asset: BodyAsset | 
     return summary
 
 
+@dataclass
+class FrameResult:
+    """One processed frame: status (tracked | initialised | poor | lost), parameters (P,) or None,
+    the fit (None when lost), flags and stage timings (ms)."""
+
+    status: str
+    params: np.ndarray | None
+    fit: object
+    flags: list
+    timings: dict
+    silhouettes: list
+
+
+class Tracker:
+    """The per-frame state machine: observe, predict, fit (or initialise), flag."""
+
+    def __init__(self, asset: BodyAsset, rig: Rig, config: TrackConfig):
+        self.asset = asset
+        self.rig = rig
+        self.config = config
+        self.cams = rig.cameras
+        self.up = estimate_up(self.cams)
+        self.model = BodyModel(asset, config.dof)
+        self.fitter = Fitter(self.model, dataclasses.replace(config.fit, shape=config.shape))
+        self.memory = ShapeMemory.empty(self.model.n_shape, config.shape_memory)
+        self.x = self.prev = self.shape_est = None
+        self.bad_streak = 0
+        self.need_init = True
+        self.frame = 0
+
+    def process(self, images: dict, flags: list | None = None) -> FrameResult:
+        """Track one frame from its images (camera name -> (H, W, 3) uint8 or None)."""
+        config, model, fitter = self.config, self.model, self.fitter
+        D = model.n_dof
+        flags = list(flags or [])
+        timings = {}
+        t1 = time.perf_counter()
+        views, sils, obs_flags = observe(images, self.rig, config, timings)
+        flags += obs_flags
+        t2 = time.perf_counter()
+        f = self.frame
+        self.frame += 1
+        shape_on = config.shape and (config.freeze_shape_after is None or f < config.freeze_shape_after)
+        memory = self.memory if shape_on else None
+        status, res = "tracked", None
+        if all(v.field is None for v in views):
+            status = "lost"
+            flags.append("no camera sees the person; frame marked lost")
+            self.need_init = True
+        elif self.need_init or self.x is None:
+            res = initialise(fitter, model, views, sils, self.cams, self.up, self.shape_est, config, memory)
+            if res is None:
+                status = "lost"
+                flags.append("the silhouettes do not intersect in 3D (no visual hull); frame marked lost")
+            else:
+                status = "initialised"
+                self.prev = res.params
+        else:
+            pred = self.x.copy()
+            if self.prev is not None:
+                pred[: 6 + D] += config.velocity * (self.x[: 6 + D] - self.prev[: 6 + D])
+            pred = np.clip(pred, fitter.lower, fitter.upper)
+            res = fitter.fit(views, pred, memory, shape=shape_on)
+            self.prev = self.x
+        timings["fit"] = 1e3 * (time.perf_counter() - t2)
+        timings["total"] = 1e3 * (time.perf_counter() - t1)
+        if res is not None:
+            self.x = res.params
+            self.need_init = False
+            if shape_on and res.shape_info is not None:
+                self.memory.update(self.x[6 + D:], res.shape_info)
+            self.shape_est = self.x[6 + D:].copy()
+            mean_err = float(np.nanmean(res.contour_error)) if np.isfinite(res.contour_error).any() else math.inf
+            if mean_err > config.lost_px:
+                self.bad_streak += 1
+                flags.append(f"contour error {mean_err:.2f} px exceeds {config.lost_px:g} px")
+                status = "poor"
+                if self.bad_streak >= config.reinit_after:
+                    self.need_init = True
+                    flags.append("re-initialising at the next frame")
+            else:
+                self.bad_streak = 0
+        return FrameResult(status, None if self.x is None else self.x.copy(), res, flags, timings, sils)
+
+
 def _track(seq_dir: Path, out_dir: Path, asset: BodyAsset, config: TrackConfig, rig_file, overwrite: bool, progress: bool) -> dict:
     cv2.setNumThreads(1)  # one core per sequence; run sequences in parallel for more
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -382,22 +467,16 @@ def _track(seq_dir: Path, out_dir: Path, asset: BodyAsset, config: TrackConfig, 
         check_writable(out_dir / name, overwrite)
     rig = open_rig(seq_dir, config, rig_file)
     cams = rig.cameras
-    up = estimate_up(cams)
-    model = BodyModel(asset, config.dof)
-    fitter = Fitter(model, dataclasses.replace(config.fit, shape=config.shape))
-    memory = ShapeMemory.empty(model.n_shape, config.shape_memory)
+    tracker = Tracker(asset, rig, config)
+    model = tracker.model
     n_frames = rig.frames.count if config.max_frames is None else min(rig.frames.count, config.max_frames)
     if n_frames == 0:
         raise ValueError(f"{seq_dir}: the cameras have no frames")
-    P, D, t = model.n_params, model.n_dof, model.n_shape
-    params = np.full((n_frames, P), np.nan)
+    D = model.n_dof
+    params = np.full((n_frames, model.n_params), np.nan)
     contour_err = np.full((n_frames, len(cams)), np.nan)
     lost = np.zeros(n_frames, dtype=bool)
     per_frame = []
-    x = prev = None
-    shape_est = None
-    bad_streak = 0
-    need_init = True
     overlay_dir = out_dir / "overlays"
     iterator = range(n_frames)
     if progress and n_frames > 1:
@@ -405,71 +484,28 @@ def _track(seq_dir: Path, out_dir: Path, asset: BodyAsset, config: TrackConfig, 
 
         iterator = tqdm(iterator, desc=f"track {seq_dir.name}", unit="frame")
     for f in iterator:
-        timings = {}
         t0 = time.perf_counter()
         images, flags = rig.frames.read(f)
-        timings["decode"] = 1e3 * (time.perf_counter() - t0)
-        t1 = time.perf_counter()
-        views, sils, obs_flags = observe(images, rig, config, timings)
-        flags += obs_flags
-        t2 = time.perf_counter()
-        shape_on = config.shape and (config.freeze_shape_after is None or f < config.freeze_shape_after)
-        status = "tracked"
-        res = None
-        if all(v.field is None for v in views):
-            status = "lost"
-            flags.append("no camera sees the person; frame marked lost")
-            need_init = True
-        elif need_init or x is None:
-            res = initialise(fitter, model, views, sils, cams, up, shape_est, config, memory if shape_on else None)
-            if res is None:
-                status = "lost"
-                flags.append("the silhouettes do not intersect in 3D (no visual hull); frame marked lost")
-            else:
-                status = "initialised"
-                prev = res.params
-        else:
-            pred = x.copy()
-            if prev is not None:
-                pred[: 6 + D] += config.velocity * (x[: 6 + D] - prev[: 6 + D])
-            pred = np.clip(pred, fitter.lower, fitter.upper)
-            res = fitter.fit(views, pred, memory if shape_on else None, shape=shape_on)
-            prev = x
-        timings["fit"] = 1e3 * (time.perf_counter() - t2)
-        timings["total"] = 1e3 * (time.perf_counter() - t1)
+        decode = 1e3 * (time.perf_counter() - t0)
+        fr = tracker.process(images, flags)
+        fr.timings["decode"] = decode
+        res = fr.fit
         if res is not None:
-            x = res.params
-            need_init = False
-            if shape_on and res.shape_info is not None:
-                memory.update(x[6 + D:], res.shape_info)
-            shape_est = x[6 + D:].copy()
             contour_err[f] = res.contour_error
-            mean_err = float(np.nanmean(res.contour_error)) if np.isfinite(res.contour_error).any() else math.inf
-            if mean_err > config.lost_px:
-                bad_streak += 1
-                flags.append(f"contour error {mean_err:.2f} px exceeds {config.lost_px:g} px")
-                status = "poor"
-                if bad_streak >= config.reinit_after:
-                    need_init = True
-                    flags.append("re-initialising at the next frame")
-            else:
-                bad_streak = 0
-        if status == "lost":
-            lost[f] = True
-            if x is not None:
-                params[f] = x
-        else:
-            params[f] = x
+        lost[f] = fr.status == "lost"
+        if fr.params is not None:
+            params[f] = fr.params
         if config.overlays and res is not None:
-            write_overlays(overlay_dir, f, images, cams, sils, res.body.vertices, model, overwrite)
+            verts = model.evaluate(res.params, shape_jacobian=False).vertices
+            write_overlays(overlay_dir, f, images, cams, fr.silhouettes, verts, model, overwrite)
         per_frame.append({
-            "frame": f, "status": status,
+            "frame": f, "status": fr.status,
             "contour_error_px": {c.name: _num(contour_err[f, i]) for i, c in enumerate(cams)},
             "contour_error_mean_px": _num(np.nanmean(contour_err[f])) if np.isfinite(contour_err[f]).any() else None,
             "points": {c.name: int(res.points[i]) for i, c in enumerate(cams)} if res is not None else None,
-            "stature_m": _num(stature(asset, x[6 + D:])) if x is not None else None,
-            "timings_ms": {k: round(v, 3) for k, v in timings.items()},
-            "flags": flags,
+            "stature_m": _num(stature(asset, fr.params[6 + D:])) if fr.params is not None else None,
+            "timings_ms": {k: round(v, 3) for k, v in fr.timings.items()},
+            "flags": fr.flags,
         })
     rig.frames.close()
     return _write_outputs(out_dir, seq_dir, asset, model, config, rig, params, contour_err, lost, per_frame, overwrite)
