@@ -32,9 +32,9 @@ from pathlib import Path
 import numpy as np
 
 from . import geometry
-from .io import ScanFrame, clean_mesh, detect_frame, load_mesh
+from .io import ScanError, ScanFrame, clean_mesh, detect_frame, load_mesh
 from .landmarks import DEFAULT_SCHEME, LandmarkScheme, load_scan_landmarks
-from .template import Template, check_landmarks_on_surface
+from .template import Template, check_landmarks_on_surface, layout_residuals
 from .tps import fit_tps
 
 MM = 1e-3  # metres per millimetre
@@ -50,6 +50,8 @@ class RegistrationConfig:
     template_vertices: int = 3000
     min_component_fraction: float = 0.01  # floaters: components below this share of the largest's area
     landmark_tolerance_mm: float = 10.0  # landmarks farther than this from the scan surface are an error
+    max_layout_deviation: float = 0.12  # a landmark farther than this share of the stature from where the
+    #   template's layout (similarity-aligned) puts it is an error: swapped, misnamed, or not a body
     # thin-plate spline and iterative control points
     landmark_smoothing: float = 3e-3
     control_smoothing: float = 1e-2
@@ -141,6 +143,21 @@ def load_scan(scan_path: str | Path, config: RegistrationConfig, landmark_path: 
     d = check_landmarks_on_surface(v, f, lm, config.scheme, config.landmark_tolerance_mm * MM, str(lm_path), query)
     return Scan(v, f, geometry.vertex_normals(v, f), geometry.boundary_vertex_mask(f, len(v)), lm, d, frame, query,
                 report.to_dict(), lm_path)
+
+
+def check_landmark_layout(template: Template, scan: Scan, config: RegistrationConfig) -> None:
+    """ScanError naming landmarks far from where the template's layout puts them (swapped left/right,
+    misnamed, or a scan that is not a standing body); natural variation stays below ~7 % of the stature."""
+    residual = layout_residuals(scan.landmarks, template.landmark_positions)
+    stature = scan.frame.detected.get("stature_m") or float(np.ptp(scan.vertices[:, 2]))
+    limit = config.max_layout_deviation * stature
+    bad = np.flatnonzero(residual > limit)
+    if bad.size:
+        listing = ", ".join(f"{config.scheme.names[i]} {residual[i] / MM:.0f} mm" for i in bad[np.argsort(-residual[bad])])
+        raise ScanError(
+            f"{scan.landmark_path}: landmark(s) far from where the body's landmark layout puts them: {listing} "
+            f"(limit {limit / MM:.0f} mm = {config.max_layout_deviation:.0%} of the stature); swapped left/right, "
+            "misnamed, or not a standing body?")
 
 
 # ------------------------------------------------------------------ TPS refinement
@@ -369,6 +386,7 @@ def register_scan(template: Template, scan_path: str | Path, config: Registratio
                          "prepare the template with the same scheme")
     t0, c0 = time.perf_counter(), time.process_time()
     scan = load_scan(scan_path, config, landmark_path)
+    check_landmark_layout(template, scan, config)
     t1 = time.perf_counter()
     warped, fit_info = fit_warp(template, scan, config)
     t2 = time.perf_counter()

@@ -125,6 +125,15 @@ def procrustes_mean(configs: np.ndarray, iterations: int = 20) -> tuple[np.ndarr
     return mean, np.linalg.norm(aligned - mean, axis=(1, 2))
 
 
+def layout_residuals(points: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """(L,) distances between ``points`` (L, 3) similarity-aligned onto ``reference`` (L, 3) and it, in
+    ``reference``'s units: how far each landmark is from where the reference layout puts it."""
+    a = points - points.mean(axis=0)
+    b = reference - reference.mean(axis=0)
+    size_b = np.linalg.norm(b)
+    return np.linalg.norm(_rotate_onto(a / np.linalg.norm(a), b / size_b) * size_b - b, axis=1)
+
+
 def choose_reference(landmark_sets: dict[str, np.ndarray]) -> tuple[str, dict[str, float]]:
     """The scan id whose landmarks (L, 3), any units/frame) are closest to the Procrustes mean.
 

@@ -193,6 +193,19 @@ def test_unusable_scans_raise_specific_errors(run, dev, tmp_path):
     (tmp_path / "far.json").write_text(json.dumps(lm))
     with pytest.raises(ScanError, match=r"far\.json: landmark\(s\) off the scan surface by more than 10 mm: radiale_r \d+\.\d mm"):
         register_scan(run.template, tmp_path / "far.ply", CONFIG)
+    lm = read_landmarks(dev / "landmarks" / "dev001.pp")
+    lm["acromion_l"], lm["acromion_r"] = lm["acromion_r"], lm["acromion_l"]  # a classic annotation slip
+    (tmp_path / "far.json").write_text(json.dumps(lm))
+    with pytest.raises(ScanError, match=r"far\.json: landmark\(s\) far from where .* acromion_\w \d+ mm, "
+                                        r"acromion_\w \d+ mm .*swapped left/right"):
+        register_scan(run.template, tmp_path / "far.ply", CONFIG)
+    pillar = trimesh.creation.box(extents=[500.0, 300.0, 1660.0]).subdivide().subdivide().subdivide()
+    pillar.apply_translation([80.0, -150.0, 830.0])  # of human size, landmarks snapped onto it
+    pillar.export(tmp_path / "pillar.ply")
+    snapped = geometry.SurfaceQuery(pillar.vertices, pillar.faces).closest(np.array(list(lm.values()))).points
+    (tmp_path / "pillar.json").write_text(json.dumps({n: p.tolist() for n, p in zip(lm, snapped)}))
+    with pytest.raises(ScanError, match=r"pillar\.json: .*hand_tip_r \d+ mm.*not a standing body"):
+        register_scan(run.template, tmp_path / "pillar.ply", CONFIG)
     box = trimesh.creation.box(extents=[400.0, 300.0, 17000.0])  # a 17 m tall 'body'
     box.export(tmp_path / "tower.stl")
     corners = box.vertices
@@ -280,3 +293,14 @@ def test_cli_register(run, subset, capsys):
     assert "ERROR    dev003: no landmark file" in out and "ERROR    dev004:" in out
     assert main(["register", str(subset / "nowhere"), "--out", str(run.out_dir / "x")]) == 2
     assert "scan folder" in capsys.readouterr().err
+
+
+def test_mixed_units_in_one_set_are_reported(run):
+    from shapemodel.batch import _unit_warnings
+    from shapemodel.io import ScanFrame
+
+    results = dict(run.results)
+    results["dev002"] = replace(results["dev002"], frame=ScanFrame("cm", "y"))
+    (warning,) = _unit_warnings(results)
+    assert "mixed units/axes" in warning and "mm, z-up: 2 (dev000, dev001)" in warning and "cm, y-up: 1 (dev002)" in warning
+    assert _unit_warnings(run.results) == []
