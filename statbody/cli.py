@@ -469,6 +469,42 @@ def run_build(args) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------- demo
+def add_demo(sub) -> None:
+    p = sub.add_parser(
+        "demo",
+        help="run the whole system end to end on simulated data (no data or network needed)",
+        description="From the body asset shipped with statbody: simulate raw body scans, build a new body model "
+        "from them (registration, PCA, rig, report), export it as npz, USD and glTF, write the interactive "
+        "viewer, simulate a calibrated multi-camera sequence, track it with and without shape estimation, and "
+        "write OUT_DIR/report/index.html linking everything. Prints a short summary (registration error, "
+        "components for 95%% of the variance, tracking speed, contour error, stature error).",
+    )
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (new or empty)")
+    p.add_argument("--scans", type=int, default=12, help="number of simulated scans (default: %(default)s)")
+    p.add_argument("--scan-vertices", type=int, default=60_000, metavar="N", help="about this many vertices per scan (default: %(default)s)")
+    p.add_argument("--frames", type=int, default=60, help="frames of the simulated sequence (default: %(default)s)")
+    p.add_argument("--cams", type=int, default=2, help="cameras of the simulated sequence (default: %(default)s)")
+    p.add_argument("--motion", default="walk", help="walk, wave, squat or a .bvh file (default: %(default)s)")
+    p.add_argument("--track-asset", choices=["default", "built"], default="default",
+                   help="track with the shipped body or with the model the demo builds (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
+    p.add_argument("--workers", type=int, default=None, metavar="N", help="local worker processes (default: one per core)")
+    p.add_argument("--overwrite", action="store_true", help="write into a non-empty DIR, replacing its files")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars (the step lines stay)")
+    p.set_defaults(func=run_demo)
+
+
+def run_demo(args) -> int:
+    from .demo import DemoConfig, run_demo as demo, summary_lines
+
+    config = DemoConfig(scans=args.scans, scan_vertices=args.scan_vertices, frames=args.frames, cams=args.cams,
+                        motion=args.motion, track_asset=args.track_asset, workers=args.workers, seed=args.seed)
+    summary = demo(args.out, config, overwrite=args.overwrite, progress=not args.no_progress)
+    print("\n".join(summary_lines(summary)))
+    return 0
+
+
 # ---------------------------------------------------------------------- main
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -478,7 +514,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"statbody {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for add in (add_validate, add_info, add_export, add_register, add_build, add_track, add_synth, add_view):
+    for add in (add_validate, add_info, add_export, add_register, add_build, add_track, add_synth, add_view, add_demo):
         add(sub)
     return parser
 
