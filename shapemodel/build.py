@@ -63,7 +63,8 @@ class BuildConfig:
     reference / template_mesh / template_landmarks: template choice (see ``register_dir``).
     exclude: scan ids to leave out.
     posture: posture-normalisation options; pca_method: ``auto|exact|randomized|incremental``.
-    max_influences: skin weights kept per vertex (4..8); skin_smoothing_m: skin-weight diffusion length.
+    max_influences: skin weights kept per vertex (1..8); skin_smoothing: skin-weight diffusion length in
+        units of the local limb radius (``shapemodel.skinning``).
     max_eval_components: largest t for the generalisation / specificity curves.
     specificity_samples, measurement_samples: random model shapes for those measures.
     usd: also write ``body.usda`` or ``body.usdc`` (or ``none``). report: write ``report/``.
@@ -82,10 +83,10 @@ class BuildConfig:
     template_landmarks: str | None = None
     exclude: tuple[str, ...] = ()
     posture: ps.PostureConfig = ps.PostureConfig()
-    regressor_posture: ps.PostureConfig = ps.PostureConfig(max_iterations=4, tolerance_deg=0.02)
+    regressor_posture: ps.PostureConfig = ps.PostureConfig(max_iterations=6, tolerance_deg=0.02)
     pca_method: str = "auto"
     max_influences: int = 4
-    skin_smoothing_m: float = 0.05
+    skin_smoothing: float = 1.0
     max_eval_components: int = 20
     specificity_samples: int = 100
     measurement_samples: int = 50
@@ -315,7 +316,7 @@ def _build(scans_dir: Path, out_dir: Path, stage: Path, config: BuildConfig, map
     orientations = sk.rest_orientations(mean_joints, ends)
     skin_idx, skin_w = heat_weights(mean, faces, mean_joints, sk.JOINT_PARENTS,
                                     {sk.JOINT_NAMES.index(n): p for n, p in ends.items()},
-                                    max_influences=config.max_influences, smoothing_length=config.skin_smoothing_m)
+                                    max_influences=config.max_influences, smoothing=config.skin_smoothing)
     lap("rig")
 
     sources = _sources(run, ids, scans_dir)

@@ -49,6 +49,7 @@ class PostureConfig:
     symmetric: make the rest posture left/right symmetric.
     twist: also fit the rotation about each bone (from the segment's vertices).
     max_twist_deg: bound on the fitted twist per pass.
+    twist_min_weight: vertices whose largest skin weight is below this are left out of the twist fit.
     tolerance_deg: stop when every bone direction (and twist) is within this of the rest posture.
     max_iterations: fit/un-pose passes per registration and joint function.
     """
@@ -57,6 +58,7 @@ class PostureConfig:
     symmetric: bool = True
     twist: bool = True
     max_twist_deg: float = 45.0
+    twist_min_weight: float = 0.5
     tolerance_deg: float = 0.1
     max_iterations: int = 3
 
@@ -169,7 +171,8 @@ class RestPosture:
     directions: (J, 3) unit rest bone directions.
     weights: (k, J) skin weights of the reference mesh, used for inverse skinning.
     labels: (k,) the segment (joint) each vertex belongs to (its largest skin weight).
-    segment_weight: (k,) that largest weight, where it exceeds 0.5 (else 0: left out of the twist fit).
+    segment_weight: (k,) the square of that largest weight where it exceeds ``config.twist_min_weight`` (else
+        0: left out of the twist fit), so blend zones moved by neighbouring segments count little.
     offsets: (k, 3) each vertex of the reference relative to its segment's joint, turned into the rest
         posture by the reference's own swing (the twist reference).
     """
@@ -212,7 +215,7 @@ def rest_posture(reference: np.ndarray, faces: np.ndarray, reference_joints: np.
     rest = rest_directions(directions, config)
     if weights is None:
         ends = {j: reference_tips[j] for j in range(len(sk.JOINT_NAMES)) if sk.BONE_CHILD[j] < 0}
-        idx, w = heat_weights(reference, faces, reference_joints, sk.JOINT_PARENTS, ends, max_influences=4)
+        idx, w = heat_weights(reference, faces, reference_joints, sk.JOINT_PARENTS, ends, max_influences=4, smoothing=0.0)
         weights = np.zeros((len(reference), len(sk.JOINT_NAMES)))
         np.add.at(weights, (np.arange(len(reference))[:, None], idx), w)
     labels = weights.argmax(axis=1)
@@ -220,7 +223,7 @@ def rest_posture(reference: np.ndarray, faces: np.ndarray, reference_joints: np.
     swing = rotation_between(rest, sk.bone_directions(reference_joints, reference_tips))  # rest -> reference
     offsets = np.einsum("kyx,ky->kx", swing[labels], reference - reference_joints[labels])  # S^T (m - J)
     return RestPosture(directions=rest, weights=np.asarray(weights, np.float64), labels=labels,
-                       segment_weight=np.where(top > 0.5, top, 0.0), offsets=offsets)
+                       segment_weight=np.where(top > config.twist_min_weight, top**2, 0.0), offsets=offsets)
 
 
 # ----------------------------------------------------------------------------- fit and un-pose
@@ -232,28 +235,25 @@ def swing_vectors(directions: np.ndarray, rest_directions: np.ndarray) -> np.nda
     return axis / np.maximum(s, 1e-15) * np.arctan2(s, c)
 
 
-def world_rotations(vertices: np.ndarray, joints: np.ndarray, tips: np.ndarray, rest: RestPosture,
-                    config: PostureConfig, coupling: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Rotation of every segment from the rest posture to this registration's posture.
+def posture_error(vertices: np.ndarray, joints: np.ndarray, tips: np.ndarray, rest: RestPosture,
+                  config: PostureConfig) -> tuple[np.ndarray, np.ndarray]:
+    """How far a registration is from the rest posture, per segment.
 
     Args:
         vertices: (k, 3) registration; joints, tips: (J, 3) its joints and bone tips.
-        coupling: (3J, 3J) from :func:`coupling_matrix`: the swing rotation vectors are ``coupling @ e``
-            for the bone errors e, instead of e itself.
     Returns:
-        (J, 3, 3) world rotations Q (without ``coupling``: ``Q_j @ rest.directions[j]`` = the
-        registration's bone direction), and (J,) the fitted twist angles in degrees.
+        swing (J, 3): axis-angle (radians) of the smallest rotation taking each rest bone direction onto the
+        registration's; twist (J,): rotation about the rest bone (radians) that best aligns the segment's
+        un-swung vertices with the reference (weighted 2-D Procrustes; 0 when ``config.twist`` is off).
     """
     d_rest = rest.directions
-    error = swing_vectors(sk.bone_directions(joints, tips), d_rest)
-    if coupling is not None:
-        error = (coupling @ error.reshape(-1)).reshape(error.shape)
-    swing = rodrigues(error)
+    swing = swing_vectors(sk.bone_directions(joints, tips), d_rest)
     J = len(d_rest)
     twist = np.zeros(J)
     if config.twist:
         lab = rest.labels
-        b = np.einsum("kyx,ky->kx", swing[lab], vertices - joints[lab])  # S^T (x - J): un-swung registration
+        rot = rodrigues(swing)
+        b = np.einsum("kyx,ky->kx", rot[lab], vertices - joints[lab])  # S^T (x - J): un-swung registration
         a = rest.offsets
         axis = d_rest[lab]
         a_p = a - np.einsum("kx,kx->k", a, axis)[:, None] * axis
@@ -263,34 +263,70 @@ def world_rotations(vertices: np.ndarray, joints: np.ndarray, tips: np.ndarray, 
         cos = np.bincount(lab, w * np.einsum("kx,kx->k", a_p, b_p), minlength=J)
         limit = np.radians(config.max_twist_deg)
         twist = np.where(cos > 0, np.clip(np.arctan2(sin, cos), -limit, limit), 0.0)
-    q = swing @ rodrigues(d_rest * twist[:, None])
+    return swing, twist
+
+
+def world_rotations(vertices: np.ndarray, joints: np.ndarray, tips: np.ndarray, rest: RestPosture,
+                    config: PostureConfig, coupling: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation of every segment from the rest posture to this registration's posture.
+
+    Without ``coupling``: Q_j = swing_j @ twist_j (``posture_error``), so ``Q_j @ rest.directions[j]`` is the
+    registration's bone direction. With ``coupling`` (3J, 3J) from :func:`coupling_matrix`: the rotation
+    vectors ``coupling @ e`` for the posture errors e = swing + twist * direction, which cancel the errors
+    of all segments together.
+    Returns (J, 3, 3) world rotations and (J,) the fitted twist angles in degrees.
+    """
+    swing, twist = posture_error(vertices, joints, tips, rest, config)
+    d_rest = rest.directions
+    if coupling is None:
+        q = rodrigues(swing) @ rodrigues(d_rest * twist[:, None])
+    else:
+        e = swing + d_rest * twist[:, None]
+        q = rodrigues((coupling @ e.reshape(-1)).reshape(e.shape))
     return q, np.degrees(twist)
 
 
-def coupling_matrix(vertices: np.ndarray, joint_fn, rest: RestPosture, step_deg: float = 0.5,
-                    rcond: float = 1e-2) -> np.ndarray:
-    """(3J, 3J) map from bone-direction errors to the segment rotations that remove them, at ``vertices``.
+def coupling_matrix(vertices: np.ndarray, joint_fn, rest: RestPosture, config: PostureConfig,
+                    step_deg: float = 0.5, damping: float = 0.1) -> np.ndarray:
+    """(3J, 3J) map from posture errors to the segment rotations that remove them, at ``vertices``.
 
     Joints are not exactly carried by their own segment under inverse skinning (a joint regressed from
-    vertices skinned to the neighbouring segments moves with those), so turning segment j back by its
-    bone's error also changes its neighbours' bones, and the plain fit/un-pose iteration converges slowly
-    along such coupled modes. This measures the response A (change of every bone error per small rotation
-    of every segment, by finite differences of ``step_deg``) on one mesh near the rest posture; its
-    pseudo-inverse turns the errors into rotations that cancel them together (a chord-Newton step; the
-    twist directions, which bones do not see, are left to the twist fit).
+    vertices skinned to the neighbouring segments moves with those; a segment's twist turns its children's
+    bones), so turning segment j back by its own error also changes its neighbours' errors, and the plain
+    fit/un-pose iteration converges slowly along such coupled modes. This measures the response A (the
+    change of every error e = swing + twist * direction per small rotation of every segment, by finite
+    differences of ``step_deg``) on one mesh near the rest posture; its damped pseudo-inverse
+    ``(A^T A + damping^2 I)^-1 A^T`` turns the errors into rotations that cancel them together (a damped
+    chord-Newton step). The damping keeps weakly observed rotations (the twist of a nearly round waist)
+    from amplifying noise into large turns; twists of segments with no vertices of their own to observe
+    them (a torso whose skin weights are all blends) are not unknowns at all.
     """
     n = len(rest.directions)
-    joints, tips = joint_fn(vertices)
-    e0 = swing_vectors(sk.bone_directions(joints, tips), rest.directions).reshape(-1)
+
+    def error(v: np.ndarray) -> np.ndarray:
+        j, t = joint_fn(v)
+        swing, twist = posture_error(v, j, t, rest, config)
+        return (swing + rest.directions * twist[:, None]).reshape(-1)
+
+    # unknowns: two swing axes per joint, and the twist axis where the segment's vertices observe twist
+    frames = np.stack([sk.bone_frame(d) for d in rest.directions])  # columns x, y (= bone), z
+    observed = np.bincount(rest.labels, rest.segment_weight, minlength=n) > 0 if config.twist else np.zeros(n, bool)
+    basis = []
+    for j in range(n):
+        for axis in (0, 2) + ((1,) if observed[j] else ()):
+            col = np.zeros((n, 3))
+            col[j] = frames[j][:, axis]
+            basis.append(col.reshape(-1))
+    basis = np.stack(basis, axis=1)  # (3J, m)
+    joints, _ = joint_fn(vertices)
+    e0 = error(vertices)
     h = np.radians(step_deg)
-    response = np.zeros((3 * n, 3 * n))
-    for col in range(3 * n):
-        c = np.zeros((n, 3))
-        c[col // 3, col % 3] = h
-        v, _ = unpose(vertices, joints, rodrigues(c), rest.weights)
-        e = swing_vectors(sk.bone_directions(*joint_fn(v)), rest.directions).reshape(-1)
-        response[:, col] = (e0 - e) / h
-    return np.linalg.pinv(response, rcond=rcond)
+    response = np.zeros((3 * n, basis.shape[1]))
+    for col in range(basis.shape[1]):
+        v, _ = unpose(vertices, joints, rodrigues(h * basis[:, col].reshape(n, 3)), rest.weights)
+        response[:, col] = (e0 - error(v)) / h
+    m = basis.shape[1]
+    return basis @ np.linalg.solve(response.T @ response + damping**2 * np.eye(m), response.T)
 
 
 def unpose(vertices: np.ndarray, joints: np.ndarray, rotations: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -406,7 +442,7 @@ class PostureSet:
 
 
 def normalise_set(shapes: np.ndarray, landmarks: SurfacePoints, config: PostureConfig = PostureConfig(),
-                  regressor_config: PostureConfig = PostureConfig(max_iterations=4, tolerance_deg=0.02),
+                  regressor_config: PostureConfig = PostureConfig(max_iterations=6, tolerance_deg=0.02),
                   mapper=None) -> PostureSet:
     """Bring N registrations (N, k, 3) (canonical frame, heading-aligned) into one rest posture.
 
@@ -444,7 +480,7 @@ def normalise_set(shapes: np.ndarray, landmarks: SurfacePoints, config: PostureC
         fits[i] = out
     regressor = fit_regressor(np.stack([f.vertices for f in fits]), np.stack([f.joints for f in fits]))
     reg_fn = RegressorJoints(regressor_matrix(*regressor, shapes.shape[1]), landmarks)
-    reg_coupling = coupling_matrix(np.mean([f.vertices for f in fits], axis=0), reg_fn, rest)
+    reg_coupling = coupling_matrix(np.mean([f.vertices for f in fits], axis=0), reg_fn, rest, regressor_config)
     fits = [normalise_posture(f.vertices, reg_fn, rest, regressor_config, f.rotations, reg_coupling) for f in fits]
     rest_shapes = np.stack([place_on_floor(f.vertices, f.joints[0]) for f in fits])
     return PostureSet(shapes=rest_shapes, kept=np.asarray(kept), failed=failed, fits=fits, rest=rest,

@@ -4,12 +4,14 @@ For each joint j the weights w_j solve ``(-L + M H) w_j = M H p_j`` on the templ
 the cotangent Laplacian, M the mass matrix, H_vv = 1 / d_v^2 with d_v the distance of vertex v to its
 nearest bone, and p_j(v) = 1 where joint j's bone is the nearest one. The diffusion makes the weights
 smooth across joints. The weights are then diffused once more along the surface, implicitly,
-``(M - l^2 L) w' = M w`` with ``l = smoothing_length``: bone heat alone changes from one bone to the next
-within about one limb radius, and linear blend skinning folds the inside of an elbow or knee bent by
-120 degrees when the weight changes faster than about ``cot(angle / 2) / (2 r)`` per metre (r: the limb
-radius); a 5 cm diffusion length keeps the limbs free of inverted triangles at those poses (measured by
-``shapemodel.evaluation.pose_inversions``). The result is cut to the strongest ``max_influences`` per
-vertex and renormalised. A joint's bone runs from the joint to each of its children (or to its bone end
+``(M - diag(l_v^2) L) w' = M w`` with a diffusion length ``l_v = smoothing * d_v`` proportional to the local
+limb radius (d_v): linear blend skinning folds the inside of an elbow or knee bent by an angle a when the
+weight changes faster than ``cot(a / 2) / (2 r)`` per metre along the limb (r: its radius; 0.29 / r at
+120 degrees), and bone heat alone changes from one bone to the next within about one radius. Scaling
+the diffusion with the radius widens the transitions exactly where that matters, and keeps the middle of
+every limb segment on its own joint (measured by ``shapemodel.evaluation.pose_inversions``; a constant
+length either leaves folds in the thick knee or smears the thin forearm). The result is cut to the
+strongest ``max_influences`` per vertex and renormalised. A joint's bone runs from the joint to each of its children (or to its bone end
 for leaf joints).
 """
 
@@ -45,7 +47,7 @@ def bone_distances(vertices: np.ndarray, joints: np.ndarray, parents: np.ndarray
 
 def heat_weights(
     vertices: np.ndarray, faces: np.ndarray, joints: np.ndarray, parents: np.ndarray, ends: dict[int, np.ndarray],
-    max_influences: int = 4, smoothing_length: float = 0.05,
+    max_influences: int = 4, smoothing: float = 1.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Skin weights of a rest-posture mesh.
 
@@ -54,7 +56,8 @@ def heat_weights(
         joints: (J, 3) joint centres; parents: (J,) with -1 for the root.
         ends: joint index -> (3,) bone end for joints without children.
         max_influences: influences kept per vertex.
-        smoothing_length: surface diffusion length of the final smoothing, metres (0: none).
+        smoothing: diffusion length of the final smoothing as a multiple of each vertex's distance to its
+            nearest bone (0: none).
     Returns:
         (k, n) int32 joint indices and (k, n) float32 weights (rows sum to 1), n = max_influences.
     """
@@ -71,8 +74,9 @@ def heat_weights(
     P = np.zeros((len(v), J))
     P[np.arange(len(v)), nearest] = 1.0
     W = scipy.sparse.linalg.splu(A).solve(mh[:, None] * P)
-    if smoothing_length > 0:
-        W = scipy.sparse.linalg.splu((M - smoothing_length**2 * L).tocsc()).solve(M @ W)
+    if smoothing > 0:
+        lengths2 = (smoothing * d_near) ** 2
+        W = scipy.sparse.linalg.splu((M - scipy.sparse.diags(lengths2) @ L).tocsc()).solve(M @ W)
     W = np.clip(W, 0.0, None)
     order = np.argsort(-W, axis=1)[:, :max_influences]
     top = np.take_along_axis(W, order, axis=1)
