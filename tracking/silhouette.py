@@ -8,6 +8,7 @@ Images are (H, W, 3) uint8 BGR as OpenCV reads them; masks are (H, W) uint8 with
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import cv2
@@ -24,6 +25,9 @@ class SilhouetteConfig:
     blob_ratio: blobs at least this fraction of the largest blob's area are kept (a person split by an
         occluder); min_area: smallest blob kept, as a fraction of the image area.
     min_hole: holes (e.g. between arm and body) smaller than this fraction of the image are filled.
+    edge_fraction: boundary pixels whose colour difference is below this fraction of the nearby interior's
+        (5x5 maximum) are dropped: a pixel counts as the person when it is mostly covered, which removes
+        the outward bias (~0.4 px) of a low threshold on blurred edges; None keeps the thresholded edge.
     levelset_iterations: iterations of the optional Chan-Vese refinement (``refine=True``).
     """
 
@@ -35,6 +39,7 @@ class SilhouetteConfig:
     blob_ratio: float = 0.15
     min_area: float = 2e-4
     min_hole: float = 5e-5
+    edge_fraction: float | None = 0.5
     refine: bool = False
     levelset_iterations: int = 4
 
@@ -134,11 +139,36 @@ def segment(image: np.ndarray, background: np.ndarray, config: SilhouetteConfig 
     diff = colour_difference(image, background)
     thr = auto_threshold(diff, config)
     mask, contours, bbox, area = clean_mask(foreground(diff, thr), config)
+    if config.edge_fraction and bbox is not None:
+        mask = sharpen_edges(diff, mask, bbox, config.edge_fraction)
+        mask, contours, bbox, area = clean_mask(mask, dataclasses.replace(config, open_px=0, close_px=0))
     if config.refine and bbox is not None:
         mask = refine_levelset(diff, mask, bbox, thr, config.levelset_iterations)
-        mask, contours, bbox, area = clean_mask(mask, SilhouetteConfig(open_px=0, close_px=0, blob_ratio=config.blob_ratio,
-                                                                       min_area=config.min_area, min_hole=config.min_hole))
+        mask, contours, bbox, area = clean_mask(mask, dataclasses.replace(config, open_px=0, close_px=0))
     return Silhouette(mask, contours, bbox, area, thr)
+
+
+def sharpen_edges(diff: np.ndarray, mask: np.ndarray, bbox, fraction: float, margin: int = 4) -> np.ndarray:
+    """``mask`` without the boundary pixels whose max-channel difference is below ``fraction`` of the
+    largest difference of the interior pixels around them (5x5), inside ``bbox`` grown by ``margin``."""
+    h, w = mask.shape
+    x0, y0, x1, y1 = bbox
+    x0, y0, x1, y1 = max(0, x0 - margin), max(0, y0 - margin), min(w, x1 + margin), min(h, y1 + margin)
+    m = mask[y0:y1, x0:x1]
+    d = diff[y0:y1, x0:x1]
+    if d.ndim == 3:
+        d = cv2.max(cv2.max(d[:, :, 0], d[:, :, 1]), d[:, :, 2])
+    inner = cv2.erode(m, _SQUARE3)
+    band = cv2.subtract(m, inner)
+    local = cv2.dilate(cv2.bitwise_and(d, inner), _SQUARE5)
+    weak = (band > 0) & (d.astype(np.float32) < fraction * local.astype(np.float32))
+    out = mask.copy()
+    out[y0:y1, x0:x1][weak] = 0
+    return out
+
+
+_SQUARE3 = cv2.getStructuringElement(cv2.MORPH_RECT, (3, 3))
+_SQUARE5 = cv2.getStructuringElement(cv2.MORPH_RECT, (5, 5))
 
 
 def refine_levelset(diff: np.ndarray, mask: np.ndarray, bbox, threshold: float, iterations: int, margin: int = 8) -> np.ndarray:
