@@ -211,6 +211,16 @@ def _check_out_dir(out_dir: Path, run_key: str, overwrite: bool) -> None:
                           "choose another --out or pass --overwrite to replace it")
 
 
+def _forget_previous_run(out_dir: Path, run_key: str) -> None:
+    """Before replacing a different run (overwrite): drop its report so it never describes our files."""
+    try:
+        previous = json.loads((out_dir / "run.json").read_text()).get("run_key")
+    except (OSError, json.JSONDecodeError):
+        previous = None
+    if previous != run_key:
+        (out_dir / "metrics.json").unlink(missing_ok=True)
+
+
 def _landmark_sets(scans: dict[str, Path], config: RegistrationConfig, errors: dict[str, str]) -> dict[str, Path]:
     """{id: landmark file} for scans whose landmark file exists and is valid; problems go to ``errors``."""
     found = {}
@@ -284,6 +294,7 @@ def register_dir(scans_dir: str | Path, out_dir: str | Path, config: Registratio
     run_key = _key(CACHE_VERSION, template_key, config_dict, qa_strict,
                    digests)
     _check_out_dir(out_dir, run_key, overwrite)
+    _forget_previous_run(out_dir, run_key)
     write_json(out_dir / "run.json", {"run_key": run_key, "scans_dir": str(scans_dir), "config": config_dict,
                                       "template": chosen}, overwrite=True)
     cache = out_dir / "cache"
