@@ -486,8 +486,8 @@ def add_demo(sub) -> None:
     p.add_argument("--frames", type=int, default=60, help="frames of the simulated sequence (default: %(default)s)")
     p.add_argument("--cams", type=int, default=2, help="cameras of the simulated sequence (default: %(default)s)")
     p.add_argument("--motion", default="walk", help="walk, wave, squat or a .bvh file (default: %(default)s)")
-    p.add_argument("--track-asset", choices=["default", "built"], default="default",
-                   help="track with the shipped body or with the model the demo builds (default: %(default)s)")
+    p.add_argument("--track-asset", choices=["built", "default"], default="built",
+                   help="track with the model the demo builds, or with the shipped body (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
     p.add_argument("--workers", type=int, default=None, metavar="N", help="local worker processes (default: one per core)")
     p.add_argument("--overwrite", action="store_true", help="write into a non-empty DIR, replacing its files")

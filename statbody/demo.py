@@ -8,7 +8,8 @@ Steps, each writing into ``OUT_DIR``:
    normalisation, PCA, rig, evaluation, ``body.npz`` + ``body.usda``, ``report/``) and its glTF export
    ``body.glb``; the registrations are scored against the simulator's ground truth (correspondence error);
 3. ``sequence/``: a simulated calibrated multi-camera sequence of another body (``tracking.synthetic``);
-4. ``tracking/``: that sequence tracked with and without shape estimation (``tracking.sequence``);
+4. ``tracking/``: that sequence tracked with and without shape estimation (``tracking.sequence``) with the
+   model built in step 2 (or the shipped body);
 5. ``report/index.html``: the summary, linking the build report, the tracking plots and overlays, and
    ``report/viewer.html`` (the interactive viewer of the new model, ``statbody.viewer``).
 
@@ -37,8 +38,8 @@ class DemoConfig:
 
     scans / scan_vertices: simulated scans and their size; variance: share of the shape variance the
     built model keeps (the component count follows from it and the scans used); frames / cams / res /
-    motion: the simulated sequence; track_asset: ``default`` (the shipped body, as a user tracking people
-    would) or ``built`` (the model built in step 2); workers: local processes (None = one per core);
+    motion: the simulated sequence; track_asset: ``built`` (the model built in step 2: the whole chain) or
+    ``default`` (the shipped body, which also made the sequence); workers: local processes (None = one per core);
     seed: every random choice.
     """
 
@@ -49,7 +50,7 @@ class DemoConfig:
     cams: int = 2
     res: tuple[int, int] = (640, 480)
     motion: str = "walk"
-    track_asset: str = "default"
+    track_asset: str = "built"
     workers: int | None = None
     seed: int = 0
 
@@ -165,7 +166,8 @@ def run_demo(out_dir: str | Path, config: DemoConfig = DemoConfig(), overwrite: 
                    overwrite=overwrite, progress=progress)
     timings["sequence"] = time.perf_counter() - t
 
-    t = step(5, f"tracking the sequence with and without shape estimation ({config.track_asset} asset)")
+    t = step(5, "tracking the sequence with and without shape estimation, with the "
+                + ("model built in step 2" if config.track_asset == "built" else "shipped body"))
     track_dir = out / "tracking"
     tracker_asset = shipped if config.track_asset == "default" else model
     tracked = track_sequence(seq_dir, track_dir, tracker_asset, TrackConfig(overlays=True), overwrite=overwrite,
@@ -277,7 +279,8 @@ def report_html(s: dict, out: Path) -> str:
         ("Scans used / left out by QA", f"{r['scans_used']} / {len(r['left_out'])}" + "".join(f"<br><small>{esc(k)}: {esc(v)}</small>" for k, v in r["left_out"].items())),
         ("Model components (95% of the variance in)", f"{m['components']} ({m['components_for_95_percent']})"),
         ("Largest posture drift over components (b = -3..+3)", _fmt(m["max_bone_direction_drift_deg"], " deg")),
-        ("Tracking speed", f"{_fmt(t['fps'], ' fps', 1)} ({t['frames']} frames, {esc(t['asset'])} asset)"),
+        ("Tracking speed", f"{_fmt(t['fps'], ' fps', 1)} ({t['frames']} frames, "
+                           + ("the model built here)" if t["asset"] == "built" else "the shipped body)")),
         ("Contour error with / without shape estimation", f"{_fmt(t['contour_error_px'], ' px')} / {_fmt(t['contour_error_px_no_shape'], ' px')}"),
         ("Stature estimated / true (error)", f"{_fmt(t['stature_m'], ' m', 3)} / {_fmt(t['true_stature_m'], ' m', 3)} ({_fmt(t['stature_error_mm'], ' mm', 0)})"),
         ("Lost frames", str(t["lost_frames"])),
