@@ -254,7 +254,7 @@ def add_synth(sub) -> None:
         help="simulate test data with ground truth (camera sequences, ...)",
         description="Simulators that make realistic test data with known ground truth from a statbody asset.",
     )
-    what = p.add_subparsers(dest="synth_command", metavar="WHAT", required=True)
+    what = p.add_subparsers(dest="synth_command", metavar="WHAT", required=True, help="what to simulate: scans or sequence")
     for add in (add_synth_sequence, add_synth_scans):
         add(what)
     p.set_defaults(func=run_synth)
