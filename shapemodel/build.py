@@ -116,8 +116,10 @@ class BuildConfig:
         return DEFAULT_COMPONENTS if self.components is None else self.components
 
     def to_dict(self) -> dict:
-        """JSON-ready options (what the asset records as its build parameters)."""
+        """JSON-ready options that shape the model (what the asset records as its build parameters; the
+        output-only options ``usd`` and ``report`` are left out, so they never change the asset)."""
         d = dataclasses.asdict(self)
+        del d["usd"], d["report"]
         d["registration"] = self.registration.to_dict()
         d["exclude"] = list(self.exclude)
         d["n_components"] = self.n_components
@@ -380,8 +382,11 @@ def _sources(run, ids, scans_dir: Path) -> list[dict]:
 
 
 def _relative(path: Path, root: Path) -> str:
+    """``path`` relative to the scan folder (links are not followed), else its file name."""
+    import os
+
     try:
-        return str(path.resolve().relative_to(root.resolve()))
+        return Path(os.path.abspath(path)).relative_to(os.path.abspath(root)).as_posix()
     except ValueError:
         return path.name
 
