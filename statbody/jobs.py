@@ -98,7 +98,7 @@ def dask_map(scheduler: str, retries: int = 2, connect_timeout_s: float = 5.0) -
         from distributed import as_completed
 
         futures = {client.submit(fn, item, retries=retries, pure=False): i for i, item in enumerate(items)}
-        for fut in as_completed(futures):
+        for fut in as_completed(futures, loop=client.loop):  # this client need not be the default one
             i = futures[fut]
             try:
                 yield i, fut.result()
