@@ -165,15 +165,18 @@ def staging_dir(out_dir: Path) -> Path:
 
 
 def check_out_dir(out_dir: Path, overwrite: bool) -> None:
-    """Refuse an existing, non-empty OUT_DIR unless ``overwrite``; check the parent folder is writable."""
+    """Refuse an existing, non-empty OUT_DIR unless ``overwrite``; create its parent folder if needed and
+    check that it is writable."""
     if out_dir.exists():
         if not out_dir.is_dir():
             raise OutputError(f"{out_dir} exists and is not a folder")
         if any(out_dir.iterdir()) and not overwrite:
             raise OutputError(f"{out_dir} already exists; refusing to overwrite it (pass --overwrite to replace it)")
     parent = out_dir.parent
+    if not parent.exists():
+        parent.mkdir(parents=True)
     if not parent.is_dir():
-        raise OutputError(f"cannot write {out_dir}: folder {parent} does not exist")
+        raise OutputError(f"cannot write {out_dir}: {parent} is not a folder")
     import os
 
     if not os.access(parent, os.W_OK | os.X_OK):

@@ -146,9 +146,21 @@ def figure_components(asset, n: int) -> bytes:
     return _png(img)
 
 
+HEATMAP_MAX_SCANS = 40
+
+
+def heatmap_scans(run, ids: list[str]) -> list[str]:
+    """The scans shown as heat maps: all of them, or the ``HEATMAP_MAX_SCANS`` with the largest mean error."""
+    if len(ids) <= HEATMAP_MAX_SCANS:
+        return list(ids)
+    worst = sorted(ids, key=lambda s: -float(np.mean(run.results[s].vertex_distance_mm)))[:HEATMAP_MAX_SCANS]
+    return sorted(worst)
+
+
 def figure_heatmaps(run, ids: list[str], marks: ps.SurfacePoints, faces: np.ndarray) -> bytes:
     """Registration error (distance of each registered vertex to its scan, mm) per scan, front view."""
     pv = _pyvista()
+    ids = heatmap_scans(run, ids)
     n = len(ids)
     cols = min(10, n)
     rows = int(np.ceil(n / cols))
@@ -338,7 +350,7 @@ explaining {100 * q['explained_variance']:.2f}% of the shape variance, {asset.n_
 <h2>Compactness</h2><img src="variance.png" alt="cumulative variance against the number of components">
 <h2>Generalisation and specificity</h2><img src="curves.png" alt="generalisation and specificity in mm against t">
 <h2>Principal components (−3 / 0 / +3 sd, front and side)</h2><img src="components.png" alt="first components at -3, 0 and +3 standard deviations">
-<h2>Registration error per scan</h2><p class="note">Distance of every registered vertex to its scan surface, 0–{HEAT_MAX_MM:g} mm.</p>
+<h2>Registration error per scan</h2><p class="note">Distance of every registered vertex to its scan surface, 0–{HEAT_MAX_MM:g} mm{'' if len(ids) <= HEATMAP_MAX_SCANS else f'; the {HEATMAP_MAX_SCANS} scans with the largest mean error of {len(ids)}'}.</p>
 <img src="registration_error.png" alt="registration error heat maps per scan">
 <h2>Skeleton on the mean body</h2><img src="skeleton.png" alt="skeleton inside the mean body, front and side">
 <h2>Rig test poses</h2><p class="note">The mean body with the left joint posed; inverted triangles in red.</p>

@@ -169,7 +169,7 @@ def test_a_failing_build_leaves_no_half_written_asset_and_keeps_its_cache(built,
     assert len(list((staging_dir(out) / "cache").glob("dev*.npz"))) == len(SCANS)  # resumable
 
 
-def test_overwrite_replaces_an_existing_build_only_when_asked(built, scan_set, tmp_path):
+def test_overwrite_replaces_an_existing_build_only_when_asked(built, scan_set, tmp_path, capsys):
     out = tmp_path / "existing"
     out.mkdir()
     (out / "precious.txt").write_text("keep me")
@@ -179,10 +179,13 @@ def test_overwrite_replaces_an_existing_build_only_when_asked(built, scan_set, t
     assert (out / "precious.txt").read_text() == "keep me" and not staging_dir(out).exists()
     # --overwrite: the old folder is replaced by a complete build (its registration cache reused)
     shutil.copytree(built.out_dir / "cache", out / "cache")
-    config = BuildConfig(**{**CONFIG.__dict__, "report": False, "usd": "none"})
-    result = build_model(scan_set, out, config, progress=False, overwrite=True)
-    assert (out / "body.npz").is_file() and not (out / "precious.txt").exists()
-    assert result.asset.metadata["checksum"] == load_asset(built.out_dir / "body.npz").metadata["checksum"]
+    code = main(["build", str(scan_set), "--out", str(out), "--components", "4", "--name", "cli-body", "--no-report",
+                 "--usd", "usdc", "--workers", "1", "--overwrite", "--no-progress"])
+    assert code == 0
+    assert not (out / "precious.txt").exists() and (out / "body.usdc").is_file()
+    asset = load_asset(out / "body.npz")
+    assert asset.n_components == 4 and asset.metadata["name"] == "cli-body"
+    assert NOISY in capsys.readouterr().out  # the left-out scan is named on the console too
 
 
 # ----------------------------------------------------------------------------- bad input
