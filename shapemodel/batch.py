@@ -45,7 +45,7 @@ from .registration import RegistrationConfig, ScanResult, register_scan
 from .template import Template, choose_reference, prepare_template, template_from_mesh, write_template
 
 Mapper = Callable[[Callable, Sequence], Iterator[tuple[int, object]]]
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 
 
 def serial_mapper(fn: Callable, items: Sequence) -> Iterator[tuple[int, object]]:
@@ -142,7 +142,7 @@ def _load_result(path: Path, key: str) -> ScanResult | None:
 
 def _save_template(path: Path, t: Template, key: str) -> None:
     meta = {"names": list(t.landmark_names), "units": t.source_frame.units, "up": t.source_frame.up,
-            "detected": t.source_frame.detected, "source": t.source}
+            "detected": t.source_frame.detected, "source": t.source, "derived": t.derived_landmarks}
     with atomic_path(path, overwrite=True) as tmp:
         with open(tmp, "wb") as fh:
             np.savez(fh, key=np.array(key), meta=np.array(json.dumps(meta)), vertices=t.vertices, faces=t.faces,
@@ -157,7 +157,8 @@ def _load_template(path: Path, key: str) -> Template | None:
             meta = json.loads(str(z["meta"]))
             return Template(z["vertices"].astype(np.float64), z["faces"].astype(np.int64), tuple(meta["names"]),
                             z["landmark_faces"].astype(np.int64), z["landmark_barycentrics"].astype(np.float64),
-                            ScanFrame(meta["units"], meta["up"], meta["detected"]), meta["source"])
+                            ScanFrame(meta["units"], meta["up"], meta["detected"]), meta["source"],
+                            meta["derived"])
     except (OSError, KeyError, ValueError, json.JSONDecodeError):
         return None
 

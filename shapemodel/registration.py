@@ -62,6 +62,7 @@ class RegistrationConfig:
     distance_shrink: float = 0.7
     max_iterations: int = 30
     tolerance_mm: float = 0.02  # stop when the mean distance improves by less than this
+    crotch_landmark: bool = True  # use the surface-derived crotch point as an extra landmark (features.py)
     normal_agreement: float = 0.5  # cos of the largest normal angle for a correspondence
     add_control_points: int = 30  # per iteration, where the warp is farther than add_distance_mm ...
     add_distance_mm: float = 3.0
@@ -185,17 +186,40 @@ def _add_controls(points: np.ndarray, controls: np.ndarray, dist: np.ndarray, mi
     return np.concatenate([controls, np.asarray(added, dtype=np.int64)])
 
 
-def fit_warp(template: Template, scan: Scan, config: RegistrationConfig) -> tuple[np.ndarray, dict]:
-    """Landmark TPS, then iterative control points (module docstring). Returns warped vertices (k, 3)."""
+def landmark_pairs(template: Template, scan: Scan, config: RegistrationConfig) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Template and scan landmark positions (L', 3) each: the scheme's, plus the derived ones (crotch)
+    found on both; and what happened to each derived landmark."""
+    t_lm, s_lm, notes = [template.landmark_positions], [scan.landmarks], {}
+    if config.crotch_landmark:
+        from .features import find_crotch
+
+        derived = template.derived_positions()
+        if "crotch" not in derived:
+            notes["crotch"] = "not found on the template"
+        else:
+            point, why = find_crotch(scan.query, scan.landmarks, config.scheme)
+            notes["crotch"] = "used" if point is not None else why
+            if point is not None:
+                t_lm.append(derived["crotch"][None])
+                s_lm.append(point[None])
+    return np.vstack(t_lm), np.vstack(s_lm), notes
+
+
+def fit_warp(template: Template, scan: Scan, config: RegistrationConfig,
+             landmarks: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, dict]:
+    """Landmark TPS, then iterative control points (module docstring). Returns warped vertices (k, 3).
+
+    ``landmarks``: (template, scan) landmark positions, default the scheme's (``landmark_pairs``).
+    """
     rng = np.random.default_rng(config.seed)
     tv, tf = template.vertices, template.faces
-    t_lm = template.landmark_positions
+    t_lm, s_lm = landmarks if landmarks is not None else (template.landmark_positions, scan.landmarks)
     t_ctrl = geometry.farthest_point_order(tv, config.control_points)
     s_ctrl = _spread_sample(scan.vertices, config.scan_samples, rng)
     spacing = config.control_spacing_mm * MM
     n_lm = len(t_lm)
 
-    warped = fit_tps(t_lm, scan.landmarks, config.landmark_smoothing)(tv)
+    warped = fit_tps(t_lm, s_lm, config.landmark_smoothing)(tv)
     normals = geometry.face_normals(warped, tf)
     dmax = config.start_distance_mm * MM
     history = [float(scan.query.closest(warped).distance.mean())]
@@ -210,7 +234,7 @@ def fit_warp(template: Template, scan: Scan, config: RegistrationConfig) -> tupl
             np.einsum("ij,ij->i", normals[back.face_ids], scan.normals[s_ctrl]) > config.normal_agreement)
         src = np.vstack([t_lm, tv[t_ctrl[ok]],
                          geometry.points_on_faces(tv, tf, back.face_ids[ok2], back.barycentrics[ok2])])
-        dst = np.vstack([scan.landmarks, hits.points[ok], scan.vertices[s_ctrl[ok2]]])
+        dst = np.vstack([s_lm, hits.points[ok], scan.vertices[s_ctrl[ok2]]])
         smoothing = np.full(len(src), config.control_smoothing)
         smoothing[:n_lm] = config.landmark_smoothing
         accepted = None
@@ -388,7 +412,9 @@ def register_scan(template: Template, scan_path: str | Path, config: Registratio
     scan = load_scan(scan_path, config, landmark_path)
     check_landmark_layout(template, scan, config)
     t1 = time.perf_counter()
-    warped, fit_info = fit_warp(template, scan, config)
+    t_lm, s_lm, derived_notes = landmark_pairs(template, scan, config)
+    warped, fit_info = fit_warp(template, scan, config, (t_lm, s_lm))
+    fit_info["derived_landmarks"] = derived_notes
     t2 = time.perf_counter()
     projected, filled, proj_info = project_onto_scan(template, warped, scan, config)
     vertices, surface_info = fit_surface(template, projected, scan, geometry.face_normals(warped, template.faces), config)

@@ -15,6 +15,7 @@ mesh it came from, so it can be written back in that frame (:func:`write_templat
 from __future__ import annotations
 
 import hashlib
+import json
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -38,6 +39,8 @@ class Template:
         landmark_barycentrics: (L, 3) float64 barycentric coordinates in that face.
         source_frame: frame of the mesh the template came from (for writing it back).
         source: provenance (reference scan id/path, or the user's template file).
+        derived_landmarks: landmarks found from the surface itself (``shapemodel.features``), as
+            ``{name: {"face": int, "barycentric": [b0, b1, b2]}}``; empty when none was found.
     """
 
     vertices: np.ndarray
@@ -47,6 +50,7 @@ class Template:
     landmark_barycentrics: np.ndarray
     source_frame: ScanFrame
     source: dict = field(default_factory=dict)
+    derived_landmarks: dict = field(default_factory=dict)
 
     @property
     def n_vertices(self) -> int:
@@ -61,6 +65,11 @@ class Template:
         """(L, 3) template landmarks, metres."""
         return self.landmarks_of(self.vertices)
 
+    def derived_positions(self, vertices: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """{name: (3,) position} of the derived landmarks on ``vertices`` (default: the template's)."""
+        v = self.vertices if vertices is None else vertices
+        return {name: np.asarray(d["barycentric"]) @ v[self.faces[d["face"]]] for name, d in self.derived_landmarks.items()}
+
     @cached_property
     def laplacian(self):
         """(k, k) sparse uniform graph Laplacian of the template."""
@@ -73,6 +82,7 @@ class Template:
         for a in (self.vertices, self.faces, self.landmark_faces, self.landmark_barycentrics):
             h.update(np.ascontiguousarray(a).tobytes())
         h.update("\0".join(self.landmark_names).encode())
+        h.update(json.dumps(self.derived_landmarks, sort_keys=True).encode())
         return h.hexdigest()[:16]
 
     def info(self) -> dict:
@@ -86,6 +96,7 @@ class Template:
             "digest": self.digest,
             "source": self.source,
             "source_frame": self.source_frame.to_dict(),
+            "derived_landmarks": self.derived_landmarks,
             "landmarks": {
                 str(n): {"face": int(f), "barycentric": [float(x) for x in b], "position_m": [float(x) for x in p]}
                 for n, f, b, p in zip(self.landmark_names, self.landmark_faces, self.landmark_barycentrics,
@@ -208,9 +219,11 @@ def prepare_template(scan_path: str | Path, scheme: LandmarkScheme, n_vertices: 
     check_landmarks_on_surface(v, f, lm, scheme, landmark_tolerance_mm / 1000.0, str(lm_path))
     tv, tf = decimate_closed(v, f, n_vertices, source=str(scan_path))
     lf, lb, _ = place_landmarks(tv, tf, lm)
+    derived, notes = derive_landmarks(tv, tf, lm, scheme)
     return Template(tv, tf, scheme.names, lf, lb, frame,
                     source={"kind": "reference scan", "id": scan_path.stem, "path": str(scan_path),
-                            "landmarks": str(lm_path), "requested_vertices": int(n_vertices)})
+                            "landmarks": str(lm_path), "requested_vertices": int(n_vertices), **notes},
+                    derived_landmarks=derived)
 
 
 def template_from_mesh(mesh_path: str | Path, landmark_path: str | Path, scheme: LandmarkScheme, units: str = "auto",
@@ -231,9 +244,24 @@ def template_from_mesh(mesh_path: str | Path, landmark_path: str | Path, scheme:
     v, lm = frame.to_canonical(v), frame.to_canonical(lm)
     check_landmarks_on_surface(v, f, lm, scheme, landmark_tolerance_mm / 1000.0, str(lm_path))
     lf, lb, _ = place_landmarks(v, f, lm)
+    derived, notes = derive_landmarks(v, f, lm, scheme)
     return Template(v, f, scheme.names, lf, lb, frame,
                     source={"kind": "user template", "path": str(mesh_path), "landmarks": str(lm_path),
-                            "cleaning": report.to_dict()})
+                            "cleaning": report.to_dict(), **notes},
+                    derived_landmarks=derived)
+
+
+def derive_landmarks(vertices: np.ndarray, faces: np.ndarray, landmarks: np.ndarray, scheme: LandmarkScheme
+                     ) -> tuple[dict, dict]:
+    """Surface-derived landmarks of a template (``shapemodel.features``) as face + barycentrics, and notes
+    on the ones not found."""
+    from .features import find_crotch
+
+    point, why = find_crotch(geometry.SurfaceQuery(vertices, faces), landmarks, scheme)
+    if point is None:
+        return {}, {"derived_landmarks_missing": {"crotch": why}}
+    face, bary, _ = place_landmarks(vertices, faces, point[None])
+    return {"crotch": {"face": int(face[0]), "barycentric": [float(b) for b in bary[0]]}}, {}
 
 
 def check_landmarks_on_surface(vertices: np.ndarray, faces: np.ndarray, landmarks: np.ndarray, scheme: LandmarkScheme,

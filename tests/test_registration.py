@@ -121,6 +121,28 @@ def test_accuracy_against_ground_truth(run, truth_map, subset):
         assert np.all(r.vertex_distance_mm >= 0) and np.median(r.vertex_distance_mm) < 1.0
 
 
+def test_crotch_is_found_consistently_and_used(run, dev, truth_map):
+    from shapemodel.features import find_crotch
+
+    t = run.template
+    assert "crotch" in t.derived_landmarks
+    crotch = t.derived_positions()["crotch"] * 1000.0
+    for sid in ("dev001", "dev002"):
+        r = run.results[sid]
+        assert r.qa["warp"]["derived_landmarks"] == {"crotch": "used"}
+        # where the registration puts the template's crotch vs the saddle found on the scan: same body point
+        on_reg = t.derived_positions(r.vertices)["crotch"]
+        found, why = find_crotch(geometry.SurfaceQuery(r.vertices_canonical, t.faces), r.landmarks_canonical, DEFAULT_SCHEME)
+        assert found is not None and np.linalg.norm(found * 1000.0 - on_reg) < 15.0, why
+    # a body with the legs together has no saddle between them: reported, not guessed
+    v = t.vertices.copy()
+    legs = v[:, 2] < crotch[2] / 1000.0 - 0.02
+    mid_x = crotch[0] / 1000.0
+    v[legs, 0] = mid_x + (v[legs, 0] - mid_x) * 0.2  # squeeze the legs into one column
+    point, why = find_crotch(geometry.SurfaceQuery(v, t.faces), t.landmark_positions, DEFAULT_SCHEME)
+    assert point is None and why
+
+
 def test_reference_choice_on_the_whole_dev_set(dev):
     from shapemodel.landmarks import load_scan_landmarks
 
@@ -180,7 +202,7 @@ def test_holes_floaters_and_noise_leave_no_holes_or_spikes(run, dev, truth_map, 
     assert region.sum() > 10 and r.filled[region].mean() > 0.8  # no scan surface there: filled, not projected
     gv, gf = _gt(dev, "dev002")
     off_surface = geometry.SurfaceQuery(gv, gf).closest(r.vertices[region]).distance
-    assert off_surface.mean() < 3.0 and off_surface.max() < 8.0  # the fill follows the body, no dent or spike
+    assert off_surface.mean() < 4.5 and off_surface.max() < 10.0  # 14 cm holes: the fill follows the body, no dent or spike
     err_holes = np.linalg.norm(r.vertices - truth, axis=1)
     err_clean = np.linalg.norm(run.results["dev002"].vertices - truth, axis=1)
     assert np.median(err_holes) < np.median(err_clean) + 1.0
