@@ -166,7 +166,11 @@ def _check_camera(source: str, name: str, K, dist, R, T, width, height) -> Camer
     if abs(np.linalg.det(K)) < 1e-9 or K[0, 0] <= 0 or K[1, 1] <= 0:
         raise CalibrationError(f"{where}: K is singular or has non-positive focal lengths (fx={K[0, 0]:g}, fy={K[1, 1]:g})")
     if not np.allclose(K[2], [0.0, 0.0, 1.0]) or abs(K[1, 0]) > 1e-9:
-        raise CalibrationError(f"{where}: K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}")
+        raise CalibrationError(f"{where}: K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}")
+    if abs(K[0, 1]) > 1e-6 * K[0, 0]:
+        raise CalibrationError(f"{where}: K has skew {K[0, 1]:g}; the OpenCV camera model (and statbody) has none")
+    K = K.copy()
+    K[0, 1] = 0.0
     dist = np.asarray(dist if dist is not None else [], dtype=np.float64).reshape(-1)
     if dist.size > 5 and np.any(dist[5:] != 0):
         raise CalibrationError(f"{where}: rational/thin-prism distortion (coefficients beyond k3) is not supported")
@@ -191,15 +195,21 @@ def _check_camera(source: str, name: str, K, dist, R, T, width, height) -> Camer
 
 
 # ------------------------------------------------------------------ EasyMocap
-def _read_matrix(fs: cv2.FileStorage, key: str):
+def _read_matrix(fs: cv2.FileStorage, key: str, path: Path | None = None):
     node = fs.getNode(key)
     if node.empty():
         return None
-    if node.isMap():
-        return node.mat()
-    if node.isSeq():
-        return np.array([node.at(i).real() for i in range(node.size())])
-    return node.real()
+    try:
+        if node.isMap():
+            m = node.mat()
+            if m is None:
+                raise CalibrationError(f"{path}: {key} is not a readable matrix")
+            return m
+        if node.isSeq():
+            return np.array([node.at(i).real() for i in range(node.size())])
+        return node.real()
+    except cv2.error:
+        raise CalibrationError(f"{path}: {key} is not a matrix of plain numbers") from None
 
 
 def _read_names(fs: cv2.FileStorage, path: Path) -> list[str]:
@@ -242,17 +252,17 @@ def load_easymocap(intri: str | Path, extri: str | Path) -> dict[str, Camera]:
         )
     cams = {}
     for name in names:
-        K = _read_matrix(fi, f"K_{name}")
+        K = _read_matrix(fi, f"K_{name}", intri)
         if K is None:
             raise CalibrationError(f"{intri}: camera {name!r} has no K_{name}")
-        dist = _read_matrix(fi, f"dist_{name}")
+        dist = _read_matrix(fi, f"dist_{name}", intri)
         if dist is None:
-            dist = _read_matrix(fi, f"D_{name}")
-        h = _read_matrix(fi, f"H_{name}")
-        w = _read_matrix(fi, f"W_{name}")
-        rot = _read_matrix(fe, f"Rot_{name}")
+            dist = _read_matrix(fi, f"D_{name}", intri)
+        h = _read_matrix(fi, f"H_{name}", intri)
+        w = _read_matrix(fi, f"W_{name}", intri)
+        rot = _read_matrix(fe, f"Rot_{name}", extri)
         if rot is None:
-            rvec = _read_matrix(fe, f"R_{name}")
+            rvec = _read_matrix(fe, f"R_{name}", extri)
             if rvec is None:
                 raise CalibrationError(f"{extri}: camera {name!r} has neither Rot_{name} nor R_{name}")
             rvec = np.asarray(rvec, dtype=np.float64).reshape(-1)
@@ -262,7 +272,7 @@ def load_easymocap(intri: str | Path, extri: str | Path) -> dict[str, Camera]:
                 rot = cv2.Rodrigues(rvec)[0]
             else:
                 raise CalibrationError(f"{extri}: R_{name} must be a Rodrigues 3-vector, got {rvec.tolist()}")
-        T = _read_matrix(fe, f"T_{name}")
+        T = _read_matrix(fe, f"T_{name}", extri)
         if T is None:
             raise CalibrationError(f"{extri}: camera {name!r} has no T_{name}")
         cams[name] = _check_camera(f"{intri.name}/{extri.name}", name, K, dist, rot, T,

@@ -56,6 +56,10 @@ class FitConfig:
     damping: initial Levenberg-Marquardt damping (relative to the diagonal).
     shape_prior: weight of ``|b|^2`` (b in sigma) against the mean squared residual (px^2).
     pose_prior: weight of the squared pose change from the frame's prediction (rad^2, m^2 x 100).
+    twist_prior: weight of the squared twist of each joint (rotation about its bone, local y), which
+        silhouettes of a nearly straight limb barely show, pulling it towards the rest posture's 0.
+    end_prior: the same for the DOFs of end joints (no child: wrists, ankles, head), whose small body
+        parts give few contour points.
     max_points: model outline points per camera (evenly subsampled; 0 = all).
     image_points: observed contour samples per camera for the image -> model term (0 = off);
         image_weight: weight of those rows; match_px: matches farther than this are dropped.
@@ -76,10 +80,12 @@ class FitConfig:
     damping: float = 1e-3
     shape_prior: float = 0.02
     pose_prior: float = 0.5
+    twist_prior: float = 2.0
+    end_prior: float = 1.0
     max_points: int = 100
     image_points: int = 60
     image_weight: float = 1.0
-    match_px: float = 40.0
+    match_px: float = 80.0
     visibility: str = "grid"
     proxy_faces: int = 2000
     border_px: float = 2.0
@@ -144,8 +150,8 @@ class Correspondences:
 
 @dataclass
 class Evaluation:
-    """Residuals r (N,), IRLS weights (N,) and 3D force directions (N, 3) of the rows of ``corr`` at
-    ``params``; ``rows`` (N,) = each row's vertex position in ``body.vids``."""
+    """Residuals r (N,), IRLS weights (N,), 3D force directions (N, 3) and image points uv (N, 2) of the
+    rows of ``corr`` at ``params``; ``rows`` (N,) = each row's vertex position in ``body.vids``."""
 
     params: np.ndarray
     body: PosedBody
@@ -155,6 +161,7 @@ class Evaluation:
     force: np.ndarray
     weight: np.ndarray
     cost: float
+    uv: np.ndarray
 
 
 @dataclass
@@ -187,6 +194,12 @@ class Fitter:
         self.pose_cols = np.arange(6 + D)
         self.shape_cols = np.arange(6 + D, model.n_params)
         self.angle_cols = np.arange(3, 6 + D)
+        has_child = np.zeros(model.n_joints, dtype=bool)
+        has_child[model.parents[model.parents >= 0]] = True
+        self.rest_prior = np.zeros(model.n_params)  # per-column weight of the pull towards the rest posture
+        self.rest_prior[6 + np.flatnonzero(model.dofs.axes == 1)] = config.twist_prior
+        self.rest_prior[6 + np.flatnonzero(~has_child[model.dofs.joints])] += config.end_prior
+        self.twist_cols = np.flatnonzero(self.rest_prior)
 
     # ------------------------------------------------------------- robust loss
     def weights(self, r: np.ndarray) -> np.ndarray:
@@ -252,7 +265,7 @@ class Fitter:
             rv.append(self.proxy_vids[gv[sel]])
             kinds.append(np.zeros(sel.size, int))
             tg.append(np.zeros((sel.size, 2)))
-            nm.append(np.zeros((sel.size, 2)))
+            nm.append(out2[sel])
             q = views[c].contour
             if cfg.image_points and q is not None and len(q) and hi > lo:
                 if len(q) > cfg.image_points:
@@ -336,7 +349,7 @@ class Fitter:
         scale = np.where(k0, 1.0, cfg.image_weight)
         w = self.weights(r) * scale / max(N, 1)
         cost = float((self.rho(r) * scale).sum() / max(N, 1)) + prior_cost(params)
-        return Evaluation(params, body, corr, rows_body, r, force, w, cost)
+        return Evaluation(params, body, corr, rows_body, r, force, w, cost, uv)
 
     # ------------------------------------------------------------- gating
     def shape_row_mask(self, step: np.ndarray, vids: np.ndarray) -> np.ndarray | None:
@@ -373,9 +386,11 @@ class Fitter:
         pose_w[ac] = cfg.pose_prior
         pose_w[:3] = cfg.pose_prior * 100.0  # 10 cm ~ 1 rad
 
+        tw = self.twist_cols
+
         def prior_cost(p):
             e = p - pred
-            c = 0.5 * float((pose_w * e * e)[: 6 + m.n_dof].sum())
+            c = 0.5 * float((pose_w * e * e)[: 6 + m.n_dof].sum()) + 0.5 * float((self.rest_prior[tw] * p[tw] * p[tw]).sum())
             if m.n_shape:
                 b = p[sc]
                 c += 0.5 * lam * float(b @ b)
@@ -414,14 +429,34 @@ class Fitter:
                     body = m.evaluate(x, proxy)
                 corr = self.correspondences(body, views, stack)
                 ev = self.residuals(x, body, corr, stack, fields, prior_cost)
+        err, pts = self.contour_error(ev, views)
+        return FitResult(x, err, pts, steps, ev.cost, shape_info if do_shape else None, ev.body)
+
+    def contour_error(self, ev: Evaluation, views: list[View]) -> tuple[np.ndarray, np.ndarray]:
+        """Per camera the symmetric contour error (px; NaN = camera unused) and the outline points used:
+        the mean of |distance field| at the model's outline points and of each observed contour sample's
+        distance to the model outline (along the nearest outline point's normal, no cut-off)."""
         err = np.full(len(views), np.nan)
         pts = np.zeros(len(views), dtype=int)
-        for c in range(len(views)):
-            sel = (ev.corr.cam == c) & (ev.corr.kind == 0)
-            pts[c] = int(sel.sum())
-            if pts[c]:
-                err[c] = float(np.abs(ev.r[sel]).mean())
-        return FitResult(x, err, pts, steps, ev.cost, shape_info if do_shape else None, ev.body)
+        for c, view in enumerate(views):
+            sel = np.flatnonzero((ev.corr.cam == c) & (ev.corr.kind == 0))
+            pts[c] = sel.size
+            if sel.size == 0:
+                continue
+            to_image = float(np.abs(ev.r[sel]).mean())
+            q = view.contour
+            if q is None or len(q) == 0:
+                err[c] = to_image
+                continue
+            if len(q) > 200:
+                q = q[np.linspace(0, len(q) - 1, 200).astype(int)]
+            u = ev.uv[sel]
+            d2 = (q * q).sum(axis=1)[:, None] - 2.0 * (q @ u.T) + (u * u).sum(axis=1)[None, :]
+            j = np.argmin(d2, axis=1)
+            along = np.abs(((q - u[j]) * ev.corr.normal[sel][j]).sum(axis=1))
+            to_model = float(np.minimum(along, np.sqrt(np.maximum(d2[np.arange(len(q)), j], 0.0))).mean())
+            err[c] = 0.5 * (to_image + to_model)
+        return err, pts
 
     def _step(self, ev: Evaluation, Jr: np.ndarray, mu: float, do_shape: bool,
               memory: ShapeMemory | None, pose_w: np.ndarray, pred: np.ndarray):
@@ -447,6 +482,9 @@ class Fitter:
             g = g_data[:n].copy()
             H[np.arange(n_pose), np.arange(n_pose)] += pose_w[:n_pose]
             g[:n_pose] += pose_w[:n_pose] * (x[:n_pose] - pred[:n_pose])
+            tw = self.twist_cols
+            H[tw, tw] += self.rest_prior[tw]
+            g[tw] += self.rest_prior[tw] * x[tw]
             if with_shape:
                 H[n_pose:, n_pose:] += lam * np.eye(P - n_pose) + (memory.info if memory is not None else 0.0)
                 g[n_pose:] += lam * b + (memory.info @ (b - memory.mean) if memory is not None else 0.0)

@@ -26,7 +26,7 @@ import numpy as np
 from formats import BodyAsset, load_asset, rodrigues
 from formats.atomic import OutputError, atomic_path, check_writable, write_bytes, write_json
 
-from .body import BodyModel, standing_pose, stature
+from .body import BodyModel, skeleton_roles, standing_pose, stature
 from .cameras import Camera, CalibrationError, estimate_up, load_calibration
 from .distance import distance_field
 from .fit import FitConfig, Fitter, ShapeMemory, View
@@ -343,13 +343,40 @@ def initialise(fitter: Fitter, model: BodyModel, views, sils, cams, up, shape, c
         return None
     if shape is None:  # sized to the hull's height; without shape estimation the asset's mean body
         shape = shape_for_height(model, hull["height"]) if config.shape else np.zeros(model.n_shape)
-    best = None
-    for x0 in initial_guesses(model, hull, up, shape, config.init_headings):
-        res = fitter.fit(views, x0, None, shape=False, iterations=max(config.init_iterations // 2, 1))
-        if best is None or res.cost < best.cost:
+    def score(r):
+        return float(np.nanmean(r.contour_error)) if np.isfinite(r.contour_error).any() else math.inf
+
+    n_it = max(config.init_iterations // 2, 1)
+    best = min((fitter.fit(views, x0, None, shape=False, iterations=n_it)
+                for x0 in initial_guesses(model, hull, up, shape, config.init_headings)), key=score)
+    # arm variants (forward, sideways) from the best heading: the standing pose may hide raised arms
+    for arms in arm_variants(model, best.params):
+        res = fitter.fit(views, arms, None, shape=False, iterations=n_it)
+        if score(res) < score(best):
             best = res
-    res = fitter.fit(views, best.params, memory, shape=config.shape, iterations=config.init_iterations)
-    return res
+    return fitter.fit(views, best.params, memory, shape=config.shape, iterations=config.init_iterations)
+
+
+def arm_variants(model: BodyModel, params: np.ndarray) -> list[np.ndarray]:
+    """Copies of ``params`` with both upper arms turned forward, sideways, or both (about local x / z)."""
+    asset = model.asset
+    roles = skeleton_roles(asset)
+    pose = model.asset_pose(params[3:6], params[6:6 + model.n_dof])
+    out = []
+    for fwd, side in ((1.2, 0.0), (0.0, -0.9), (0.8, -0.6)):
+        p = pose.copy()
+        for chain in roles.arms:
+            s = chain[0]
+            trial = np.zeros_like(p)
+            trial[s, 2] = 0.1
+            _, j0 = asset.evaluate(None, p)
+            _, j1 = asset.evaluate(None, p + trial)
+            lowers = 1.0 if j1[chain[1], 2] < j0[chain[1], 2] else -1.0
+            p[s, 0] += fwd
+            p[s, 2] += lowers * side  # negative: raise the arm sideways
+        out.append(np.clip(model.params_from_pose(params[:3], p, params[6 + model.n_dof:]),
+                           *model.lower_upper()))
+    return out
 
 
 # ------------------------------------------------------------------ the loop
