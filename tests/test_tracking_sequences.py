@@ -167,7 +167,7 @@ def test_partly_out_of_view_and_video_that_ends_early(asset, small_seq, tmp_path
     cams = load_easymocap(seq / "intri.yml", seq / "extri.yml")
     c = cams["cam1"]
     uv = c.project(np.load(small_seq / "gt.npz")["vertices"][0].astype(float))[0]
-    dx = int(-uv[:, 0].min() + 30)  # moves the person's left side out of the image
+    dx = int(uv[:, 0].min() + 30)  # moves the left 30 px of the person out of the image
     K = c.K.copy()
     K[0, 2] -= dx
     cams["cam1"] = type(c)(c.name, K, c.dist, c.R, c.T, c.width, c.height)
@@ -188,7 +188,7 @@ def test_partly_out_of_view_and_video_that_ends_early(asset, small_seq, tmp_path
     shutil.rmtree(seq / "images" / "cam0")
     summary, tr = _track(asset, seq, tmp_path / "out")
     frames = summary["per_frame"]
-    assert any("cam1: the person is partly out of view" in f for f in frames[0]["flags"])
+    assert any("cam1: the person is partly out of view" in f for f in frames[0]["flags"]), [f["flags"] for f in frames[:3]]
     assert any("cam0: the video cam0.mp4 ended before frame 10" in f for f in frames[10]["flags"])
     assert summary["lost_frames"] == []
     assert tr["vertices"].shape[0] == 14
