@@ -214,3 +214,24 @@ def test_synthetic_sequences_are_deterministic(asset, tmp_path):
     assert np.array_equal(a["vertices"], b["vertices"]) and np.array_equal(a["shape"], b["shape"])
     assert cv2.imread(str(tmp_path / "a" / "images" / "cam1" / "000002.jpg")).tobytes() == \
         cv2.imread(str(tmp_path / "b" / "images" / "cam1" / "000002.jpg")).tobytes()
+
+
+def test_bvh_motion_is_retargeted_onto_the_asset(asset, tmp_path):
+    """A BVH (here written from a procedural walk, in cm) drives the synthetic body: bone directions match."""
+    from formats.bvh import write_bvh
+    from tracking.retarget import read_bvh, retarget_bvh
+    from tracking.synthetic import procedural_motion
+
+    b = np.zeros(asset.n_components)
+    poses, trans = procedural_motion(asset, "walk", 20, 30.0, b, np.random.default_rng(0))
+    write_bvh(asset, tmp_path / "walk.bvh", poses, trans, b, 30.0, units="cm")
+    p2, t2 = retarget_bvh(asset, tmp_path / "walk.bvh", 20, 30.0, b)
+    _, j1 = asset.evaluate(np.zeros((20, b.size)), poses, trans)
+    _, j2 = asset.evaluate(np.zeros((20, b.size)), p2, t2)
+    par = asset.joint_parents
+    assert _angle(j1[:, 1:] - j1[:, par[1:]], j2[:, 1:] - j2[:, par[1:]]).mean(axis=0).max() < 3.0
+    seq = synth_sequence(asset, tmp_path / "seq", SynthConfig(cams=2, frames=4, res=(160, 120), motion=str(tmp_path / "walk.bvh")))
+    assert np.load(seq / "gt.npz")["poses"].shape == (4, asset.n_joints, 3)
+    (tmp_path / "bad.bvh").write_text("HIERARCHY\nROOT Hips\n{\n OFFSET 0 0\n")
+    with pytest.raises(ValueError, match="bad.bvh:4: OFFSET"):
+        read_bvh(tmp_path / "bad.bvh")

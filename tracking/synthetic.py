@@ -295,7 +295,7 @@ def synth_sequence(asset: BodyAsset, out_dir: str | Path, config: SynthConfig = 
     rng = np.random.default_rng(config.seed)
     b = sample_shape(asset, rng, config.shape_sigma) if shape is None else np.asarray(shape, dtype=np.float64)
     if str(config.motion).lower().endswith(".bvh"):
-        from .bvh_retarget import retarget_bvh
+        from .retarget import retarget_bvh
 
         poses, trans = retarget_bvh(asset, config.motion, config.frames, config.fps, b)
         frames = poses.shape[0]
