@@ -6,7 +6,8 @@ Every run is a complete build from the raw scans into a fresh folder (no cache r
 posture normalisation, PCA, rig, evaluation, npz + USD, report. The runs of one size are done side by
 side (1 worker, then 2) so that the machine's load affects both alike; results are reported as ratios:
 cost growth with N (time(N) / time(smallest N), against N / smallest N for linear growth) and the speed-up
-of 2 workers over 1. Stage times come from each build's metrics.json.
+of 2 workers over 1. Stage times come from each build's metrics.json. Every build keeps
+min(11, smallest N - 1) components (9 for the default sizes), so the model stages do the same work.
 """
 
 from __future__ import annotations
@@ -45,7 +46,8 @@ def main() -> int:
 
     dev = Path(args.scans)
     all_ids = sorted(p.stem for p in (dev / "scans").glob("*.ply"))
-    config = BuildConfig(report=not args.no_report)
+    # the same model size for every N (10 scans allow at most 9 components)
+    config = BuildConfig(components=min(11, min(args.sizes) - 1), report=not args.no_report)
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench_build_") as tmp:
         tmp = Path(tmp)

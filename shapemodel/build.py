@@ -285,7 +285,7 @@ def _build(scans_dir: Path, out_dir: Path, stage: Path, config: BuildConfig, map
                              np.asarray(template.landmark_barycentrics, np.float64))
     sections = jr.MeshSections(faces)
 
-    # ---- 2. heading, 3. posture (phase 1: joint rules)
+    # ---- 2. heading, 3. posture normalisation
     shapes = []
     for sid in ids:
         v = run.results[sid].vertices_canonical
@@ -357,7 +357,7 @@ def _build(scans_dir: Path, out_dir: Path, stage: Path, config: BuildConfig, map
     written = load_asset(files["npz"])
     lap("asset")
     summary = {
-        "scans_found": len(run.results) + len(run.errors) + len([s for s in run.excluded if s not in run.results]),
+        "scans_found": len(find_scans(scans_dir)),
         "scans_used": len(ids), "used": ids, "left_out": excluded,
         "timings_s": timings,
     }

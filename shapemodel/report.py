@@ -5,10 +5,10 @@ at -3 / 0 / +3 sd from the front and the side, per-scan registration error heat 
 registered vertex to its scan), the skeleton on the mean body, the mean body at the rig's test poses with
 inverted triangles marked; tables of the targets, per-scan QA and posture, and measurement ranges.
 
-3-D figures use VTK through pyvista with an offscreen EGL render window (no X server; on Debian the
-system needs ``libegl1 libegl-mesa0 libgl1-mesa-dri``); set ``VTK_DEFAULT_OPENGL_WINDOW`` to pick another
-VTK window class (e.g. ``vtkOSOpenGLRenderWindow`` with ``libosmesa6``). Plots use matplotlib's Agg
-canvas. Every file is written atomically.
+3-D figures use VTK through pyvista with an offscreen render window and no X server: EGL (Debian:
+``libegl1 libegl-mesa0 libgl1-mesa-dri``) or, without it, OSMesa (``libosmesa6``); set
+``VTK_DEFAULT_OPENGL_WINDOW`` to choose the VTK window class yourself. Plots use matplotlib's Agg canvas.
+Every file is written atomically.
 """
 
 from __future__ import annotations
@@ -30,8 +30,25 @@ HEAT_MAX_MM = 5.0
 
 
 # ----------------------------------------------------------------------------- rendering helpers
+def offscreen_window_class() -> str | None:
+    """The VTK render window for offscreen rendering without an X server: EGL when an EGL vendor library
+    (Mesa or NVIDIA) is installed, else OSMesa, else None (VTK's default). ``VTK_DEFAULT_OPENGL_WINDOW``
+    set by the user wins."""
+    from ctypes.util import find_library
+
+    if os.environ.get("VTK_DEFAULT_OPENGL_WINDOW"):
+        return os.environ["VTK_DEFAULT_OPENGL_WINDOW"]
+    if find_library("EGL") and (find_library("EGL_mesa") or find_library("EGL_nvidia")):
+        return "vtkEGLRenderWindow"
+    if find_library("OSMesa"):
+        return "vtkOSOpenGLRenderWindow"
+    return None
+
+
 def _pyvista():
-    os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
+    window = offscreen_window_class()
+    if window:
+        os.environ["VTK_DEFAULT_OPENGL_WINDOW"] = window
     import pyvista as pv
 
     pv.OFF_SCREEN = True
