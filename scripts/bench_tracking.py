@@ -3,7 +3,8 @@
 Decodes every frame first (reported separately), then runs the tracker (`tracking.sequence.Tracker`, the
 code `statbody track` runs) over the decoded frames and, in the same run, the bare distance transforms of
 each frame's silhouettes: the exact EDT (OpenCV) of the full frame, the same on the tracker's crop, and
-the Fast Marching Method (scikit-fmm) on the crop. Wall-clock and CPU (process) time are both reported:
+the Fast Marching Method (scikit-fmm) on the crop; also one plain (unsigned) OpenCV distanceTransform
+call per full frame. Wall-clock and CPU (process) time are both reported:
 on a shared machine wall time includes waiting for the CPU, so compare the ratios, which come from the
 same run. OpenCV is limited to one thread and BLAS should be too (set OMP_NUM_THREADS=1 /
 OPENBLAS_NUM_THREADS=1 before running; the script does when it starts).
@@ -77,7 +78,7 @@ def main(argv=None) -> int:
     tracker = Tracker(load_asset("default"), rig, config)
     stages = ("silhouette", "distance", "fit", "total")
     wall = {s: [] for s in stages}
-    cpu_total, bare = [], {"edt_full": [], "edt_full_cpu": [], "edt_crop": [], "fmm_crop": []}
+    cpu_total, bare = [], {"edt_full": [], "edt_full_cpu": [], "raw_dt_full": [], "edt_crop": [], "fmm_crop": []}
     statuses = []
     for f, images in enumerate(decoded):
         with Clock() as c:
@@ -95,6 +96,10 @@ def main(argv=None) -> int:
                 signed_edt(s.mask)
         bare["edt_full"].append(c.wall)
         bare["edt_full_cpu"].append(c.cpu)
+        with Clock() as c:  # one plain OpenCV call per camera, no signing
+            for s in sils:
+                cv2.distanceTransform(s.mask, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        bare["raw_dt_full"].append(c.wall)
         with Clock() as c:
             for s in sils:
                 x0, y0, x1, y1 = crop_box(s.bbox, s.mask.shape, config.margin_px)
@@ -116,6 +121,8 @@ def main(argv=None) -> int:
         "fps_median": 1000.0 / med["total"],
         "bare_edt_full_frame_ms_median": float(np.median(bare["edt_full"])),
         "bare_edt_full_frame_cpu_ms_median": float(np.median(bare["edt_full_cpu"])),
+        "bare_raw_distance_transform_full_frame_ms_median": float(np.median(bare["raw_dt_full"])),
+        "ratio_total_to_raw_distance_transform_full_frame": med["total"] / float(np.median(bare["raw_dt_full"])),
         "bare_edt_crop_ms_median": float(np.median(bare["edt_crop"])),
         "bare_fmm_crop_ms_median": float(np.median(bare["fmm_crop"])) if bare["fmm_crop"] else None,
         "ratio_total_to_bare_edt_full_frame": med["total"] / float(np.median(bare["edt_full"])),
@@ -130,6 +137,8 @@ def main(argv=None) -> int:
     print(f"  total CPU time           {out['total_cpu_ms_median']:7.2f} ms/frame  ->  {out['fps_median']:.1f} fps (wall)")
     print(f"  bare EDT, full frames    {out['bare_edt_full_frame_ms_median']:7.2f} ms/frame (CPU {out['bare_edt_full_frame_cpu_ms_median']:.2f})"
           f"  ratio total/bare {out['ratio_total_to_bare_edt_full_frame']:.2f} (CPU {out['ratio_total_to_bare_edt_full_frame_cpu']:.2f})")
+    print(f"  one raw cv2.distanceTransform per full frame (unsigned) {out['bare_raw_distance_transform_full_frame_ms_median']:.2f} ms/frame"
+          f"  ratio total/raw {out['ratio_total_to_raw_distance_transform_full_frame']:.2f}")
     print(f"  bare EDT, person crops   {out['bare_edt_crop_ms_median']:7.2f} ms/frame  ratio total/bare {out['ratio_total_to_bare_edt_crop']:.2f}")
     if out["bare_fmm_crop_ms_median"] is not None:
         print(f"  bare FMM, person crops   {out['bare_fmm_crop_ms_median']:7.2f} ms/frame  (EDT/FMM speed ratio "

@@ -69,7 +69,7 @@ class TrackConfig:
     reinit_after: int = 3
     velocity: float = 0.8
     shape_memory: float = 0.9
-    margin_px: int = 48
+    margin_px: int = 32
     max_frames: int | None = None
     fps: float | None = None
     overlays: bool = False

@@ -134,6 +134,15 @@ def clean_mask(raw: np.ndarray, config: SilhouetteConfig) -> tuple[np.ndarray, l
     return out, [contours[i].reshape(-1, 2) for i in keep + holes], (int(x0), int(y0), int(x1), int(y1)), area
 
 
+def outline(mask: np.ndarray) -> tuple[list, tuple | None, int]:
+    """(contours, bbox, area) of a cleaned mask: its outer boundaries and holes as (n, 2) int32 arrays."""
+    contours, _ = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    if not contours:
+        return [], None, 0
+    x, y, w, h = cv2.boundingRect(np.concatenate(contours))
+    return [c.reshape(-1, 2) for c in contours], (int(x), int(y), int(x + w), int(y + h)), int(cv2.countNonZero(mask))
+
+
 def segment(image: np.ndarray, background: np.ndarray, config: SilhouetteConfig = SilhouetteConfig()) -> Silhouette:
     """Silhouette of the person in ``image`` (H, W, 3) against ``background`` (H, W, 3), both uint8."""
     diff = colour_difference(image, background)
@@ -141,7 +150,7 @@ def segment(image: np.ndarray, background: np.ndarray, config: SilhouetteConfig 
     mask, contours, bbox, area = clean_mask(foreground(diff, thr), config)
     if config.edge_fraction and bbox is not None:
         mask = sharpen_edges(diff, mask, bbox, config.edge_fraction)
-        mask, contours, bbox, area = clean_mask(mask, dataclasses.replace(config, open_px=0, close_px=0))
+        contours, bbox, area = outline(mask)
     if config.refine and bbox is not None:
         mask = refine_levelset(diff, mask, bbox, thr, config.levelset_iterations)
         mask, contours, bbox, area = clean_mask(mask, dataclasses.replace(config, open_px=0, close_px=0))
