@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
-import json
 import shutil
 import time
 import uuid
@@ -41,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from formats.asset import BodyAsset
-from formats.atomic import OutputError, write_bytes, write_json
+from formats.atomic import OutputError, write_json
 
 from . import evaluation, joints as jr, posture as ps, skeleton as sk
 from .batch import Mapper, file_digest, find_scans, register_dir, serial_mapper

@@ -157,12 +157,6 @@ def angle_between_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.degrees(np.arctan2(cross, dot))
 
 
-def rotation_angle_deg(r: np.ndarray) -> np.ndarray:
-    """Rotation angle (...) in degrees of rotation matrices (..., 3, 3)."""
-    tr = np.clip((np.trace(r, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
-    return np.degrees(np.arccos(tr))
-
-
 # ----------------------------------------------------------------------------- rest posture
 @dataclass
 class RestPosture:
