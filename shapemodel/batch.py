@@ -88,8 +88,18 @@ def file_digest(path: Path) -> str:
     return h.hexdigest()
 
 
+def _code_version() -> str:
+    """The installed statbody distribution's version (cache entries of other versions are not reused)."""
+    from importlib import metadata
+
+    try:
+        return metadata.version("statbody")
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
 def _key(*parts) -> str:
-    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:24]
+    return hashlib.sha256(json.dumps([_code_version(), *parts], sort_keys=True, default=str).encode()).hexdigest()[:24]
 
 
 # ------------------------------------------------------------------ jobs

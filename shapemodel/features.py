@@ -7,8 +7,8 @@ landmarks leave free.
 
 :func:`find_crotch` casts a grid of vertical rays upwards from between the shins, keeps hits on
 downward-facing surface (a ray through a hole in the scan reaches inside the body and is dropped),
-fits a quadric height field ``z(x, y)`` to them and takes the surface at its saddle point (the fitted
-height where a hole is over the saddle itself); the search is re-centred on the estimate once. No saddle (legs together, a hole over the whole crotch) -> ``None``. Canonical frame
+fits a quadric height field ``z(x, y)`` to them and takes the surface point at its saddle; the search is
+re-centred on the estimate once. No saddle (legs together, a hole over the crotch) -> ``None``. Canonical frame
 (metres, +Z up).
 """
 
@@ -40,11 +40,10 @@ def _saddle(query: SurfaceQuery, centre: np.ndarray, start_z: float, top_z: floa
     sx, sy = np.linalg.solve(hessian, [-b, -c])
     if max(abs(sx), abs(sy)) > half:
         return None, "the saddle lies outside the searched region"
-    point = np.array([centre[0] + sx, centre[1] + sy, float(np.array([1.0, sx, sy, sx * sx, sx * sy, sy * sy]) @ coef)])
-    hit = query.cast(np.array([[point[0], point[1], start_z]]), up[:1])
-    if hit.hit[0] and hit.normals[0, 2] < -0.3 and hit.points[0, 2] < top_z:
-        return hit.points[0], ""  # the surface itself at the saddle
-    return point, ""  # a hole at the saddle: the fitted surface there
+    hit = query.cast(np.array([[centre[0] + sx, centre[1] + sy, start_z]]), up[:1])
+    if not hit.hit[0] or hit.normals[0, 2] >= -0.3 or hit.points[0, 2] >= top_z:
+        return None, "no downward-facing surface at the saddle (a hole there?)"
+    return hit.points[0], ""  # the surface itself at the saddle (the quadric only locates it)
 
 
 def find_crotch(query: SurfaceQuery, landmarks: np.ndarray, scheme: LandmarkScheme) -> tuple[np.ndarray | None, str]:

@@ -355,13 +355,13 @@ def _stats_mm(d: np.ndarray) -> dict:
             "max": round(float(d.max()), 4)}
 
 
-def qa_metrics(template: Template, vertices: np.ndarray, warped: np.ndarray, scan: Scan, filled: np.ndarray
-               ) -> tuple[dict, np.ndarray]:
+def qa_metrics(template: Template, vertices: np.ndarray, warped: np.ndarray, scan: Scan, filled: np.ndarray,
+               threads: int = 1) -> tuple[dict, np.ndarray]:
     """QA of one registration (canonical frame): distances both ways (mm), landmark residuals (mm),
     flipped / degenerate triangles, filled fraction. Returns (metrics, per-vertex distance to scan in mm)."""
     tf = template.faces
     to_scan = scan.query.closest(vertices).distance
-    reg_query = geometry.SurfaceQuery(vertices, tf)
+    reg_query = geometry.SurfaceQuery(vertices, tf, threads)
     from_scan = reg_query.closest(scan.vertices).distance
     residual = np.linalg.norm(template.landmarks_of(vertices) - scan.landmarks, axis=1)
     flipped = geometry.flipped_faces(geometry.face_normals(warped, tf), geometry.face_normals(vertices, tf))
@@ -419,7 +419,7 @@ def register_scan(template: Template, scan_path: str | Path, config: Registratio
     projected, filled, proj_info = project_onto_scan(template, warped, scan, config)
     vertices, surface_info = fit_surface(template, projected, scan, geometry.face_normals(warped, template.faces), config)
     t3 = time.perf_counter()
-    qa, distance_mm = qa_metrics(template, vertices, warped, scan, filled)
+    qa, distance_mm = qa_metrics(template, vertices, warped, scan, filled, config.threads)
     t4 = time.perf_counter()
     qa.update({
         "time_s": round(t4 - t0, 4), "cpu_time_s": round(time.process_time() - c0, 4),

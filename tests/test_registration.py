@@ -127,7 +127,9 @@ def test_crotch_is_found_consistently_and_used(run, dev, truth_map):
     t = run.template
     assert "crotch" in t.derived_landmarks
     crotch = t.derived_positions()["crotch"] * 1000.0
-    for sid in ("dev001", "dev002"):
+    # dev001's scan has a hole right at the saddle: said so, and registered without it
+    assert "hole" in run.results["dev001"].qa["warp"]["derived_landmarks"]["crotch"]
+    for sid in ("dev002",):
         r = run.results[sid]
         assert r.qa["warp"]["derived_landmarks"] == {"crotch": "used"}
         # where the registration puts the template's crotch vs the saddle found on the scan: same body point
