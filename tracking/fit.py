@@ -58,6 +58,7 @@ class FitConfig:
     pose_prior: weight of the squared pose change from the frame's prediction (rad^2, m^2 x 100).
     twist_prior: weight of the squared twist of each joint (rotation about its bone, local y), which
         silhouettes of a nearly straight limb barely show, pulling it towards the rest posture's 0.
+    seed_step: step factor of the seed solver's shape update (the Jacobi step times this).
     end_prior: the same for the DOFs of end joints (no child: wrists, ankles, head), whose small body
         parts give few contour points.
     max_points: model outline points per camera (evenly subsampled; 0 = all).
@@ -82,6 +83,7 @@ class FitConfig:
     pose_prior: float = 0.5
     twist_prior: float = 2.0
     end_prior: float = 1.0
+    seed_step: float = 0.3
     max_points: int = 100
     image_points: int = 60
     image_weight: float = 1.0
@@ -519,5 +521,5 @@ class Fitter:
         else:
             step = pose_step
             curv = np.diag(info) + lam
-            step[sc] = -(g[sc] + lam * b) / curv  # sum_j F_j . e_j with F_j = -w_j r_j n_j (Jacobi step)
+            step[sc] = -cfg.seed_step * (g[sc] + lam * b) / curv  # sum_j F_j . e_j, F_j = -w_j r_j n_j (Jacobi step)
         return step, info
