@@ -9,5 +9,5 @@ SUDO=""
 export DEBIAN_FRONTEND=noninteractive
 $SUDO apt-get update -qq
 $SUDO apt-get install -y -qq --no-install-recommends \
-    libusb-1.0-0 libgl1 libegl1 libglx-mesa0 libosmesa6 libxrender1 libxext6 libx11-6 libxfixes3 libxi6 \
+    libusb-1.0-0 libgl1 libegl1 libegl-mesa0 libglx-mesa0 libosmesa6 libxrender1 libxext6 libx11-6 libxfixes3 libxi6 \
     libxkbcommon0 libsm6 libice6 libxt6 chromium >/dev/null
