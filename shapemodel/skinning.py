@@ -11,8 +11,9 @@ weight changes faster than ``cot(a / 2) / (2 r)`` per metre along the limb (r: i
 the diffusion with the radius widens the transitions exactly where that matters, and keeps the middle of
 every limb segment on its own joint (measured by ``shapemodel.evaluation.pose_inversions``; a constant
 length either leaves folds in the thick knee or smears the thin forearm). The result is cut to the
-strongest ``max_influences`` per vertex and renormalised. A joint's bone runs from the joint to each of its children (or to its bone end
-for leaf joints).
+strongest ``max_influences`` per vertex, weights below ``MIN_WEIGHT`` are dropped (Blender's importer
+ignores weights under 1e-5, so every tool then deforms identically) and the rest renormalised. A joint's
+bone runs from the joint to each of its children (or to its bone end for leaf joints).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import scipy.sparse
 import scipy.sparse.linalg
 
 MIN_BONE_DISTANCE = 0.005  # m; keeps H finite for vertices that lie on a bone
+MIN_WEIGHT = 1e-4  # influences below this are dropped (their slot keeps weight 0)
 
 
 def point_segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -80,5 +82,7 @@ def heat_weights(
     W = np.clip(W, 0.0, None)
     order = np.argsort(-W, axis=1)[:, :max_influences]
     top = np.take_along_axis(W, order, axis=1)
+    top /= top.sum(axis=1, keepdims=True)
+    top[top < MIN_WEIGHT] = 0.0
     top /= top.sum(axis=1, keepdims=True)
     return order.astype(np.int32), top.astype(np.float32)
