@@ -223,6 +223,7 @@ def test_skin_weights_are_smooth_and_keep_the_limbs_free_of_inverted_triangles(a
     for length in (0.0, 1.0):
         idx, w = heat_weights(v, asset.faces, joints, sk.JOINT_PARENTS, ends, max_influences=4, smoothing=length)
         assert idx.shape == (asset.n_vertices, 4) and np.allclose(w.sum(axis=1), 1.0, atol=1e-6) and (w >= 0).all()
+        assert not ((w > 0) & (w < 1e-4)).any()  # no influence too small for Blender to keep
         rigged = dataclasses.replace(asset, skin_joint_indices=idx, skin_joint_weights=w)
         result = evaluation.pose_inversions(rigged)
         counts[length] = sum(s["limb"] for p in result.values() for s in p.values())
