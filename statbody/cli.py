@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 
@@ -16,6 +17,51 @@ def _asset_arg(p: argparse.ArgumentParser, required: bool = False) -> None:
         default="default",
         help="asset file (.npz, .usda, .usdc) or 'default' for the body shipped with statbody (default: %(default)s)",
     )
+
+
+def _registration_args(p: argparse.ArgumentParser, scheme_help: str) -> None:
+    """The options that choose the template and read the scans (shared by register and build)."""
+    p.add_argument("--reference", metavar="ID", help="scan id to build the template from (default: the scan closest to the Procrustes mean landmark configuration)")
+    p.add_argument("--template", metavar="MESH", help="use this template mesh instead of building one (needs --template-landmarks)")
+    p.add_argument("--template-landmarks", metavar="FILE", help="landmark file of --template")
+    p.add_argument("--template-vertices", type=int, default=3000, metavar="N", help="template size when built from a reference scan (default: %(default)s)")
+    p.add_argument("--units", choices=["auto", "mm", "cm", "m"], default="auto", help="scan units (default: detected from the stature)")
+    p.add_argument("--up", choices=["auto", "x", "y", "z", "-x", "-y", "-z"], default="auto", help="scan up axis (default: detected from the head-top and heel landmarks)")
+    p.add_argument("--landmark-scheme", metavar="FILE", help=scheme_help)
+    p.add_argument("--exclude", nargs="+", default=[], metavar="ID", help="scan ids to leave out")
+
+
+def _registration_config(args):
+    from shapemodel.landmarks import load_scheme
+    from shapemodel.registration import RegistrationConfig
+
+    if args.template and args.reference:
+        raise ValueError("give either --reference or --template, not both")
+    return RegistrationConfig(scheme=load_scheme(args.landmark_scheme), units=args.units, up=args.up,
+                              template_vertices=args.template_vertices)
+
+
+def _jobs_args(p: argparse.ArgumentParser, jobs: str) -> None:
+    """--workers / --scheduler: where the independent ``jobs`` run."""
+    p.add_argument("--workers", type=int, default=None, metavar="N", help=f"local worker processes for the {jobs} (default: one per core; 1 = in this process)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help=f"run the {jobs} on a Dask cluster (tcp://HOST:PORT) instead of local processes")
+
+
+@contextlib.contextmanager
+def _mapper(args, workers: int | None = None):
+    """The job mapper for --workers/--scheduler; a Dask client is closed afterwards."""
+    from .jobs import make_mapper
+
+    try:
+        mapper = make_mapper(args.workers if workers is None else workers, args.scheduler)
+    except ConnectionError as exc:
+        raise ValueError(str(exc)) from None
+    try:
+        yield mapper
+    finally:
+        client = getattr(mapper, "client", None)
+        if client is not None:
+            client.close()
 
 
 # ------------------------------------------------------------------ validate
@@ -112,17 +158,9 @@ def add_register(sub) -> None:
     )
     p.add_argument("scans_dir", metavar="SCANS_DIR", help="folder of scans (or a folder with scans/ and landmarks/)")
     p.add_argument("--out", required=True, metavar="OUT_DIR", help="output folder")
-    p.add_argument("--reference", metavar="ID", help="scan id to build the template from (default: the scan closest to the Procrustes mean landmark configuration)")
-    p.add_argument("--template", metavar="MESH", help="use this template mesh instead of building one (needs --template-landmarks)")
-    p.add_argument("--template-landmarks", metavar="FILE", help="landmark file of --template")
-    p.add_argument("--template-vertices", type=int, default=3000, metavar="N", help="template size when built from a reference scan (default: %(default)s)")
-    p.add_argument("--units", choices=["auto", "mm", "cm", "m"], default="auto", help="scan units (default: detected from the stature)")
-    p.add_argument("--up", choices=["auto", "x", "y", "z", "-x", "-y", "-z"], default="auto", help="scan up axis (default: detected from the head-top and heel landmarks)")
-    p.add_argument("--landmark-scheme", metavar="FILE", help="TOML/JSON listing the landmark names and which are head top, heels and toes (default: the 25 statbody dev landmarks)")
-    p.add_argument("--exclude", nargs="+", default=[], metavar="ID", help="scan ids to leave out")
+    _registration_args(p, "TOML/JSON listing the landmark names and which are head top, heels and toes (default: the 25 statbody dev landmarks)")
     p.add_argument("--qa-strict", action="store_true", help="leave out (do not write) scans that miss a QA limit")
-    p.add_argument("--workers", type=int, default=None, metavar="N", help="local worker processes (default: one per core; 1 = in this process)")
-    p.add_argument("--scheduler", metavar="ADDRESS", help="run on a Dask cluster (tcp://HOST:PORT) instead of local processes")
+    _jobs_args(p, "per-scan jobs")
     p.add_argument("--overwrite", action="store_true", help="replace the outputs of a different earlier run in OUT_DIR")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run_register)
@@ -130,23 +168,13 @@ def add_register(sub) -> None:
 
 def run_register(args) -> int:
     from shapemodel.batch import register_dir
-    from shapemodel.landmarks import load_scheme
-    from shapemodel.registration import RegistrationConfig
 
-    from .jobs import make_mapper
-
-    if args.template and args.reference:
-        raise ValueError("give either --reference or --template, not both")
-    config = RegistrationConfig(scheme=load_scheme(args.landmark_scheme), units=args.units, up=args.up,
-                                template_vertices=args.template_vertices)
-    try:
-        mapper = make_mapper(args.workers, args.scheduler)
-    except ConnectionError as exc:
-        raise ValueError(str(exc)) from None
-    run = register_dir(args.scans_dir, args.out, config, mapper, reference=args.reference,
-                       template_mesh=args.template, template_landmarks=args.template_landmarks,
-                       exclude=args.exclude, qa_strict=args.qa_strict, overwrite=args.overwrite,
-                       progress=not args.no_progress, log=lambda msg: print(msg, file=sys.stderr))
+    config = _registration_config(args)
+    with _mapper(args) as mapper:
+        run = register_dir(args.scans_dir, args.out, config, mapper, reference=args.reference,
+                           template_mesh=args.template, template_landmarks=args.template_landmarks,
+                           exclude=args.exclude, qa_strict=args.qa_strict, overwrite=args.overwrite,
+                           progress=not args.no_progress, log=lambda msg: print(msg, file=sys.stderr))
     s = run.metrics["summary"]
     print(f"registered {s['registered']} of {s['scans']} scans; {s['passed_qa']} passed QA; "
           f"{s['written']} written to {run.out_dir / 'registrations'}; template {run.template.n_vertices} vertices")
@@ -200,8 +228,7 @@ def add_track(sub) -> None:
     p.add_argument("--fps", type=float, help="capture frame rate for the BVH/USD exports (default: the videos' rate, else 30)")
     p.add_argument("--overlays", action="store_true", help="write OUT_DIR/overlays/<cam>/*.jpg with the model's outline")
     p.add_argument("--compare-no-shape", action="store_true", help="also track without shape estimation (OUT_DIR/no_shape) and plot both contour errors")
-    p.add_argument("--workers", type=int, default=None, metavar="N", help="local worker processes for several sequences (default: one per core)")
-    p.add_argument("--scheduler", metavar="ADDRESS", help="run the sequences on a Dask cluster (tcp://HOST:PORT)")
+    _jobs_args(p, "sequences (when SEQ_DIR holds several)")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs in OUT_DIR")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run_track)
@@ -211,8 +238,6 @@ def run_track(args) -> int:
     from tracking.fit import FitConfig
     from tracking.sequence import TrackConfig, track
 
-    from .jobs import make_mapper
-
     fit = FitConfig(iterations=args.iterations, solver=args.solver, shape=not args.no_shape, refresh=args.refresh,
                     gate_translation_m=args.gate_translation_m, gate_rotation_deg=args.gate_rotation_deg,
                     gate_joint_deg=args.gate_joint_deg)
@@ -220,12 +245,9 @@ def run_track(args) -> int:
     config = TrackConfig(dof=args.dof, shape=not args.no_shape, distance=args.distance, contour=args.contour,
                          cameras=cams, background=args.background, freeze_shape_after=args.freeze_shape_after,
                          max_frames=args.max_frames, fps=args.fps, overlays=args.overlays, fit=fit)
-    try:
-        mapper = make_mapper(args.workers, args.scheduler)
-    except ConnectionError as exc:
-        raise ValueError(str(exc)) from None
-    results = track(args.seq_dir, args.out, args.asset, config, args.rig, args.overwrite, args.compare_no_shape,
-                    mapper, progress=not args.no_progress)
+    with _mapper(args) as mapper:
+        results = track(args.seq_dir, args.out, args.asset, config, args.rig, args.overwrite, args.compare_no_shape,
+                        mapper, progress=not args.no_progress)
     failed = 0
     for r in results:
         if "error" in r:
@@ -328,8 +350,7 @@ def add_synth_scans(what) -> None:
     p.add_argument("--landmark-noise-mm", type=float, default=2.5,
                    help="annotation noise sigma per axis before snapping to the scan, mm (default: %(default)s)")
     p.add_argument("--prefix", default="syn", help="scan id prefix: <prefix>000, <prefix>001, ... (default: %(default)s)")
-    p.add_argument("--workers", type=int, default=None, metavar="N", help="local worker processes (default: one per core; 1 = in this process)")
-    p.add_argument("--scheduler", metavar="ADDRESS", help="run on a Dask cluster (tcp://HOST:PORT) instead of local processes")
+    _jobs_args(p, "scans")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier scan set in DIR")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(synth_func=run_synth_scans)
@@ -341,18 +362,13 @@ def run_synth_scans(args) -> int:
 
     from shapemodel.synthetic_scans import ScanSimConfig, simulate_scans
 
-    from .jobs import make_mapper
-
     config = ScanSimConfig(n=args.n, seed=args.seed, units=args.units, up=args.up, vertices=args.vertices,
                            noise_mm=args.noise_mm, posture_deg=args.posture_deg,
                            landmark_noise_mm=args.landmark_noise_mm, prefix=args.prefix)
     workers = args.workers if args.workers is not None else min(os.cpu_count() or 1, config.n)
-    try:
-        mapper = make_mapper(workers, args.scheduler)
-    except ConnectionError as exc:
-        raise ValueError(str(exc)) from None
-    path = simulate_scans(args.asset, args.out, config, mapper=mapper, overwrite=args.overwrite,
-                          progress=not args.no_progress)
+    with _mapper(args, workers) as mapper:
+        path = simulate_scans(args.asset, args.out, config, mapper=mapper, overwrite=args.overwrite,
+                              progress=not args.no_progress)
     manifest = _json.loads(path.read_text())
     subjects = manifest["subjects"]
     print(f"wrote {len(subjects)} scans to {path.parent} ({args.units}, {args.up} up): "
@@ -410,21 +426,13 @@ def add_build(sub) -> None:
     p.add_argument("--name", default="statbody-body", help="asset name (default: %(default)s)")
     p.add_argument("--asset-version", default="1.0.0", metavar="X.Y.Z", help="semantic version of the model (default: %(default)s)")
     p.add_argument("--license", default="CC-BY-4.0", help="license recorded in the asset (default: %(default)s)")
-    p.add_argument("--reference", metavar="ID", help="scan id to build the template from (default: the scan closest to the Procrustes mean landmark configuration)")
-    p.add_argument("--template", metavar="MESH", help="use this template mesh instead of building one (needs --template-landmarks)")
-    p.add_argument("--template-landmarks", metavar="FILE", help="landmark file of --template")
-    p.add_argument("--template-vertices", type=int, default=3000, metavar="N", help="template size when built from a reference scan (default: %(default)s)")
-    p.add_argument("--units", choices=["auto", "mm", "cm", "m"], default="auto", help="scan units (default: detected from the stature)")
-    p.add_argument("--up", choices=["auto", "x", "y", "z", "-x", "-y", "-z"], default="auto", help="scan up axis (default: detected from the head-top and heel landmarks)")
-    p.add_argument("--landmark-scheme", metavar="FILE", help="TOML/JSON landmark scheme; it must include the landmarks the joint rules use (default: the 25 statbody dev landmarks)")
-    p.add_argument("--exclude", nargs="+", default=[], metavar="ID", help="scan ids to leave out")
+    _registration_args(p, "TOML/JSON landmark scheme; it must include the landmarks the joint rules use (default: the 25 statbody dev landmarks)")
     p.add_argument("--pca", choices=["auto", "exact", "randomized", "incremental"], default="auto",
                    help="PCA solver (default: exact SVD up to 2000 scans, then randomized, incremental when the data exceed 2 GB)")
     p.add_argument("--max-influences", type=int, default=4, metavar="N", help="skin influences per vertex, 1-8 (default: %(default)s)")
     p.add_argument("--usd", choices=["usda", "usdc", "none"], default="usda", help="USD file written beside body.npz (default: %(default)s)")
     p.add_argument("--no-report", action="store_true", help="skip report/ (the figures take a few seconds)")
-    p.add_argument("--workers", type=int, default=None, metavar="N", help="local worker processes (default: one per core; 1 = in this process)")
-    p.add_argument("--scheduler", metavar="ADDRESS", help="run the per-scan jobs on a Dask cluster (tcp://HOST:PORT) instead of local processes")
+    _jobs_args(p, "per-scan jobs")
     p.add_argument("--overwrite", action="store_true", help="replace an existing OUT_DIR (its registration cache is reused)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run_build)
@@ -432,31 +440,15 @@ def add_build(sub) -> None:
 
 def run_build(args) -> int:
     from shapemodel.build import BuildConfig, build_model
-    from shapemodel.landmarks import load_scheme
-    from shapemodel.registration import RegistrationConfig
 
-    from .jobs import make_mapper
-
-    if args.template and args.reference:
-        raise ValueError("give either --reference or --template, not both")
-    registration = RegistrationConfig(scheme=load_scheme(args.landmark_scheme), units=args.units, up=args.up,
-                                      template_vertices=args.template_vertices)
-    config = BuildConfig(registration=registration, components=args.components, variance=args.variance,
+    config = BuildConfig(registration=_registration_config(args), components=args.components, variance=args.variance,
                          name=args.name, asset_version=args.asset_version, license=args.license,
                          reference=args.reference, template_mesh=args.template, template_landmarks=args.template_landmarks,
                          exclude=tuple(args.exclude), pca_method=args.pca, max_influences=args.max_influences,
                          usd=args.usd, report=not args.no_report)
-    try:
-        mapper = make_mapper(args.workers, args.scheduler)
-    except ConnectionError as exc:
-        raise ValueError(str(exc)) from None
-    try:
+    with _mapper(args) as mapper:
         result = build_model(args.scans_dir, args.out, config, mapper, overwrite=args.overwrite,
                              progress=not args.no_progress, log=lambda msg: print(msg, file=sys.stderr))
-    finally:
-        client = getattr(mapper, "client", None)
-        if client is not None:
-            client.close()
     q = result.metrics["quality"]
     s = result.metrics["summary"]
     print(f"built {result.files['npz']}: {s['scans_used']} scans, {q['components']} components "
