@@ -128,12 +128,12 @@ def test_body_model_matches_asset_and_jacobian_is_exact(asset):
         body = m.evaluate(x)
         t, w, ang, b = m.split(x)
         v, j = asset.evaluate(b, m.asset_pose(w, ang), t)
-        assert np.abs(v - body.vertices).max() < 1e-6 and np.abs(j - body.pos).max() < 1e-6
+        assert np.abs(v - body.vertices).max() < 1e-6 and np.abs(j - m.joints(body)).max() < 1e-6
         vids = np.sort(rng.choice(asset.n_vertices, 150, replace=False))
         f = rng.normal(size=(150, 3))
         sub = m.evaluate(x, vids)
         assert np.allclose(sub.vertices, body.vertices[vids])
-        Jm = m.jacobian(sub, np.arange(150), f)
+        Jm = m.jacobian(sub, f)
         eps = 1e-6
         for k in range(m.n_params):
             xp, xm = x.copy(), x.copy()

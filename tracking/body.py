@@ -13,7 +13,8 @@ any pose, not only near the rest pose.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -152,48 +153,90 @@ def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def left_jacobian(aa: np.ndarray) -> np.ndarray:
-    """SO(3) left Jacobians (..., 3, 3) of axis-angle vectors (..., 3): R(a + d) ~ exp([J_l d]x) R(a)."""
-    a = np.asarray(aa, dtype=np.float64)
-    phi = np.linalg.norm(a, axis=-1)[..., None, None]
-    x, y, z = a[..., 0], a[..., 1], a[..., 2]
-    zero = np.zeros_like(x)
-    k = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], axis=-1).reshape(a.shape[:-1] + (3, 3))
-    small = phi < 1e-6
-    p = np.where(small, 1.0, phi)
-    c1 = np.where(small, 0.5, (1.0 - np.cos(p)) / p**2)
-    c2 = np.where(small, 1.0 / 6.0, (p - np.sin(p)) / p**3)
+    """SO(3) left Jacobian (3, 3) of one axis-angle vector (3,): R(a + d) ~ exp([J_l d]x) R(a)."""
+    x, y, z = (float(c) for c in aa)
+    phi = math.sqrt(x * x + y * y + z * z)
+    k = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    if phi < 1e-6:
+        c1, c2 = 0.5, 1.0 / 6.0
+    else:
+        c1, c2 = (1.0 - math.cos(phi)) / phi**2, (phi - math.sin(phi)) / phi**3
     return np.eye(3) + c1 * k + c2 * (k @ k)
 
 
 # ------------------------------------------------------------------ the model
 @dataclass
-class PosedBody:
-    """One evaluation of ``BodyModel``: everything the Jacobian needs.
+class Kinematics:
+    """The skeleton posed for one parameter vector: everything skinning and the Jacobians need.
 
-    vids (n,): the vertices evaluated (all, or a subset); vertices (n, 3) posed, world metres; rest_vertices (n, 3); rest_joints (J, 3); rot (J, 3, 3) world
-    rotation of each joint; pos (J, 3) posed joint centres; transforms (J, 3, 4) skinning transforms;
-    dof_axes (D, 3) world rotation axis of each DOF; rot_axes (3, 3) rows = world axes of the global
-    rotation parameters; blended_rot (n, 3, 3) skin-weighted joint rotations per vertex;
-    joint_shape_term (J, 3 t): d P_j/d b - R_j d J_j/d b (posed joint centres and rest joints by shape).
+    params (P,); rest_joints (J, 3); rot (J, 3, 3) world rotation of each joint; pos (J, 3) posed joint
+    centres; transforms (J, 3, 4) skinning transforms; dof_axes (D, 3) world rotation axis of each DOF;
+    rot_axes (3, 3) rows = world axes of the global rotation parameters; joint_shape_term (J, 3 t):
+    d P_j/d b - R_j d J_j/d b (posed joint centres and rest joints by shape), None when not needed.
     """
 
-    vids: np.ndarray
-    vertices: np.ndarray
-    rest_vertices: np.ndarray
+    params: np.ndarray
     rest_joints: np.ndarray
     rot: np.ndarray
     pos: np.ndarray
     transforms: np.ndarray
     dof_axes: np.ndarray
     rot_axes: np.ndarray
-    blended_rot: np.ndarray
     joint_shape_term: np.ndarray | None
+
+
+@dataclass(frozen=True)
+class VertexSet:
+    """Vertices ``vids`` (n,) of the model (repeats allowed) with their skinning data gathered once, so
+    that posing and differentiating them costs no index lookups into the whole mesh.
+
+    mean (n, 3) and basis (n, 3, t): rest positions and PCA directions; weights (n, J) dense skin weights;
+    influences, influence_weights (n, s): the non-zero skin weights; dof_weights (n, s, D): influence
+    weight where that influence moves with DOF d, else 0; dof_weight_sums (n, D); dominant_joint (n,).
+    """
+
+    vids: np.ndarray
+    mean: np.ndarray
+    basis: np.ndarray
+    weights: np.ndarray
+    influences: np.ndarray
+    influence_weights: np.ndarray
+    dof_weights: np.ndarray
+    dof_weight_sums: np.ndarray
+    dominant_joint: np.ndarray
+
+    @property
+    def size(self) -> int:
+        return int(self.vids.size)
+
+    def take(self, positions: np.ndarray) -> VertexSet:
+        """The vertices at ``positions`` (m,) of this set (a gather of every array)."""
+        p = np.asarray(positions, dtype=np.intp)
+        return VertexSet(*(np.take(getattr(self, f.name), p, axis=0) for f in fields(self)))
+
+
+@dataclass
+class PosedBody:
+    """Vertices of a ``VertexSet`` posed by a ``Kinematics``: vertices (n, 3) world metres, rest_vertices
+    (n, 3) (shaped, before posing), blended_rot (n, 3, 3) skin-weighted joint rotations per vertex."""
+
+    vset: VertexSet
+    kin: Kinematics
+    vertices: np.ndarray
+    rest_vertices: np.ndarray
+    blended_rot: np.ndarray
+
+    @property
+    def vids(self) -> np.ndarray:
+        return self.vset.vids
 
 
 class BodyModel:
     """A ``BodyAsset`` prepared for tracking with the DOFs ``dofs`` and the first ``n_shape`` components.
 
     Parameter vector layout: ``[translation (3), rotation (3), angles (D), shape (n_shape)]``.
+    Posing is split in two: ``kinematics`` (the skeleton, once per parameter vector) and ``skin`` (any
+    ``VertexSet``, e.g. only the vertices whose residuals are needed); ``evaluate`` does both.
     """
 
     def __init__(self, asset: BodyAsset, dofs: DofSet | str = "paper", n_shape: int | None = None):
@@ -204,26 +247,27 @@ class BodyModel:
         self.n_vertices = k = asset.n_vertices
         u, _, vt = np.linalg.svd(asset.joint_orientations.astype(np.float64))
         self.frames = u @ vt  # (J, 3, 3) orthonormal rest frames
+        self.frames_t = np.ascontiguousarray(np.swapaxes(self.frames, -1, -2))
         self.parents = asset.joint_parents.astype(int)
         self.root = int(np.flatnonzero(self.parents < 0)[0])
         self.levels = [lv for lv in asset.joint_depth_levels]
+        self.level_parents = [(lv, self.parents[lv]) for lv in self.levels[1:]]
         self.mean = asset.mean_vertices.astype(np.float64)
         self.basis = asset.shape_basis[: self.n_shape].reshape(self.n_shape, k, 3)  # (t, k, 3) per sigma
+        self.basis_vt = np.ascontiguousarray(np.moveaxis(self.basis, 0, -1))  # (k, 3, t)
         reg = asset.joint_regressor
         self.joint_mean = np.asarray(reg @ self.mean)
-        self.joint_basis = np.stack([np.asarray(reg @ self.basis[i]) for i in range(self.n_shape)]) if self.n_shape else np.zeros((0, J, 3))
-        self.basis_flat = self.basis.reshape(self.n_shape, -1)
+        self.joint_basis = (np.stack([np.asarray(reg @ self.basis[i]) for i in range(self.n_shape)]) if self.n_shape
+                            else np.zeros((0, J, 3)))
         self.joint_basis_flat = self.joint_basis.reshape(self.n_shape, -1)
-        # basis per vertex as (k, 3, t) and joint basis as (J, 3, t) for Jacobian gathers
-        self.basis_vt = np.ascontiguousarray(np.moveaxis(self.basis, 0, -1))
-        self.joint_basis_jt = np.ascontiguousarray(np.moveaxis(self.joint_basis, 0, -1))
-        self.skin_idx = asset.skin_joint_indices.astype(int)
+        self.joint_basis_jt = np.ascontiguousarray(np.moveaxis(self.joint_basis, 0, -1))  # (J, 3, t)
+        self.joint_basis_offsets = self.joint_basis_jt - self.joint_basis_jt[np.maximum(self.parents, 0)]
+        self.skin_idx = asset.skin_joint_indices.astype(np.intp)
         self.skin_w = asset.skin_joint_weights.astype(np.float64)
         self.weights = np.zeros((k, J))  # (k, J) dense skin weights
         np.add.at(self.weights, (np.arange(k)[:, None], self.skin_idx), self.skin_w)
         self.dominant_joint = self.skin_idx[np.arange(k), np.argmax(self.skin_w, axis=1)]
-        # descendant mask: desc[a, j] = j is a or below a
-        desc = np.eye(J, dtype=bool)
+        desc = np.eye(J, dtype=bool)  # desc[a, j]: j is a or below a
         for j in range(J):
             p = self.parents[j]
             while p >= 0:
@@ -232,15 +276,10 @@ class BodyModel:
         self.descendants = desc
         self.dof_membership = desc[self.dofs.joints].T.astype(np.float64)  # (J, D): joint j moves with DOF d
         self.faces = asset.faces.astype(np.int64)
-        # precomputed pieces of the kinematics
-        self._all_ids = np.arange(k)
-        self.frames_t = np.ascontiguousarray(np.swapaxes(self.frames, -1, -2))
-        self.level_parents = [(lv, self.parents[lv]) for lv in self.levels[1:]]
         self.dof_unit = np.eye(3)[self.dofs.axes]
         self.dof_parents = self.parents[self.dofs.joints]
         self.dof_frames = self.frames[self.dofs.joints]
-        jb = self.joint_basis_jt
-        self.joint_basis_offsets = jb - jb[np.maximum(self.parents, 0)]
+        self.all_vertices = self.vertex_set()
 
     # ------------------------------------------------------------- layout
     @property
@@ -281,36 +320,33 @@ class BodyModel:
         rotation = self.frames[self.root] @ pose[self.root]
         return self.pack(translation, rotation, pose[self.dofs.joints, self.dofs.axes], np.asarray(shape, float)[: self.n_shape])
 
-    # ------------------------------------------------------------- forward
-    def evaluate(self, params: np.ndarray, vids: np.ndarray | None = None, shape_jacobian: bool = True) -> PosedBody:
-        """Pose the body for ``params`` (P,); vertices only for ``vids`` (n,) when given (else all).
+    def vertex_set(self, vids: np.ndarray | None = None) -> VertexSet:
+        """The skinning data of vertices ``vids`` (n,) (default: all), gathered once."""
+        ids = np.arange(self.n_vertices) if vids is None else np.asarray(vids, dtype=np.intp)
+        idx = self.skin_idx[ids]
+        w = self.skin_w[ids]
+        dof_w = self.dof_membership[idx] * w[:, :, None]
+        return VertexSet(ids, self.mean[ids], self.basis_vt[ids], self.weights[ids], idx, w, dof_w, dof_w.sum(axis=1),
+                         self.dominant_joint[ids])
 
-        See ``PosedBody`` for what is returned; its vertex arrays follow ``PosedBody.vids``.
-        """
+    # ------------------------------------------------------------- forward
+    def kinematics(self, params: np.ndarray, shape_jacobian: bool = True) -> Kinematics:
+        """The skeleton posed for ``params`` (P,); ``shape_jacobian`` also gives the joints' shape term."""
         params = np.asarray(params, dtype=np.float64)
         D = self.n_dof
         t, w, angles, b = params[:3], params[3:6], params[6:6 + D], params[6 + D:]
         J = self.n_joints
-        ids = self._all_ids if vids is None else np.asarray(vids)
-        if self.n_shape:
-            if vids is None:
-                v_rest = self.mean + (b @ self.basis_flat).reshape(-1, 3)
-            else:
-                v_rest = self.mean[ids] + self.basis_vt[ids] @ b
-            j_rest = self.joint_mean + (b @ self.joint_basis_flat).reshape(J, 3)
-        else:
-            v_rest, j_rest = self.mean[ids], self.joint_mean
+        j_rest = self.joint_mean + (b @ self.joint_basis_flat).reshape(J, 3) if self.n_shape else self.joint_mean
         pose = np.zeros((J, 3))
         pose[self.root] = self.frames[self.root].T @ w
         pose[self.dofs.joints, self.dofs.axes] = angles
         local = self.frames @ rodrigues(pose) @ self.frames_t
         rot = np.empty((J, 3, 3))
         pos = np.empty((J, 3))
-        par = self.parents
         r = self.root
         rot[r] = local[r]
         pos[r] = j_rest[r] + t
-        off = (j_rest - j_rest[np.maximum(par, 0)])[:, :, None]
+        off = (j_rest - j_rest[np.maximum(self.parents, 0)])[:, :, None]
         for level, p in self.level_parents:
             rp = rot[p]
             rot[level] = rp @ local[level]
@@ -318,9 +354,6 @@ class BodyModel:
         A = np.empty((J, 3, 4))
         A[:, :, :3] = rot
         A[:, :, 3] = pos - (rot @ j_rest[:, :, None])[:, :, 0]
-        weights = self.weights if vids is None else self.weights[ids]
-        blended = (weights @ A.reshape(J, 12)).reshape(-1, 3, 4)
-        v = (blended[:, :, :3] @ v_rest[:, :, None])[:, :, 0] + blended[:, :, 3]
         # world axes of the DOFs: rot[parent] @ frame @ J_l(theta) e_axis, with
         # J_l(theta) e = e + c1 theta x e + c2 theta x (theta x e)
         th = pose[self.dofs.joints]
@@ -333,55 +366,66 @@ class BodyModel:
         te = cross(th, e)
         col = e + c1 * te + c2 * cross(th, te)
         dof_axes = ((rot[self.dof_parents] @ self.dof_frames) @ col[:, :, None])[:, :, 0]
-        rot_axes = left_jacobian(w).T  # rows: world axis for each rotation parameter
         term = None
         if shape_jacobian and self.n_shape:
             dpos = np.empty((J, 3, self.n_shape))
             dpos[r] = self.joint_basis_jt[r]
-            doff = self.joint_basis_offsets
             for level, p in self.level_parents:
-                dpos[level] = rot[p] @ doff[level] + dpos[p]
+                dpos[level] = rot[p] @ self.joint_basis_offsets[level] + dpos[p]
             term = (dpos - rot @ self.joint_basis_jt).reshape(J, -1)
-        return PosedBody(ids, v, v_rest, j_rest, rot, pos, A, dof_axes, rot_axes, blended[:, :, :3], term)
+        return Kinematics(params, j_rest, rot, pos, A, dof_axes, left_jacobian(w).T, term)
+
+    def skin(self, kin: Kinematics, vset: VertexSet) -> PosedBody:
+        """Linear blend skinning of the vertices of ``vset`` by ``kin``."""
+        rest = vset.mean
+        if self.n_shape:
+            b = kin.params[6 + self.n_dof:]
+            rest = rest + (vset.basis.reshape(-1, self.n_shape) @ b).reshape(-1, 3)
+        blended = (vset.weights @ kin.transforms.reshape(self.n_joints, 12)).reshape(-1, 3, 4)
+        rot = blended[:, :, :3]
+        v = np.einsum("nij,nj->ni", rot, rest) + blended[:, :, 3]
+        return PosedBody(vset, kin, v, rest, rot)
+
+    def evaluate(self, params: np.ndarray, vids: np.ndarray | None = None, shape_jacobian: bool = True) -> PosedBody:
+        """Pose the body for ``params`` (P,); vertices only for ``vids`` (n,) when given (else all)."""
+        vset = self.all_vertices if vids is None else self.vertex_set(vids)
+        return self.skin(self.kinematics(params, shape_jacobian), vset)
 
     def joints(self, body: PosedBody) -> np.ndarray:
         """(J, 3) posed joint centres."""
-        return body.pos
+        return body.kin.pos
 
     # ------------------------------------------------------------- Jacobian
-    def jacobian(self, body: PosedBody, rows: np.ndarray, force: np.ndarray, with_shape: bool = True,
-                 seed_shape: bool = False) -> np.ndarray:
-        """Rows ``force_i . d v_i / d params`` (N, P) for body vertices ``rows`` (N,) (positions in
-        ``body.vids``) and 3-vectors ``force`` (N, 3).
+    def jacobian(self, body: PosedBody, force: np.ndarray, with_shape: bool = True, seed_shape: bool = False) -> np.ndarray:
+        """Rows ``force_i . d v_i / d params`` (n, P), one per vertex of ``body``, for 3-vectors ``force`` (n, 3).
 
         With ``force = J_proj^T grad(distance)`` these are the Jacobian rows of the distance residuals.
-        Shape columns are zero when ``with_shape`` is False; ``seed_shape`` gives the seed's shape rows
-        ``(R_i^T force_i) . e_i`` (PCA directions at the vertex, rotated, joints' shape motion ignored).
+        Shape columns are zero when ``with_shape`` is False (or the kinematics has no shape term);
+        ``seed_shape`` gives the seed's shape rows ``(R_i^T force_i) . e_i`` (PCA directions at the
+        vertex, rotated, joints' shape motion ignored).
         """
-        N = rows.size
+        kin, vs, f = body.kin, body.vset, force
+        N = f.shape[0]
         D = self.n_dof
         out = np.zeros((N, self.n_params))
-        f = force
-        vids = body.vids[rows]
         out[:, 0:3] = f
-        out[:, 3:6] = cross(body.vertices[rows] - body.pos[self.root], f) @ body.rot_axes.T
+        out[:, 3:6] = cross(body.vertices - kin.pos[self.root], f) @ kin.rot_axes.T
         if D:
-            # d v_i / d theta = u x sum_{s in subtree} w_s (y_s - P_k), y_s = A_s v_rest: the influence's position
-            idx = self.skin_idx[vids]  # (N, n)
-            A = body.transforms[idx]  # (N, n, 3, 4)
-            vr = body.rest_vertices[rows][:, None, :]
+            # d v_i / d theta_d = u_d x sum_s w_s [s moves with d] (y_s - P_d), y_s = A_s v_rest the
+            # position influence s gives the vertex; dotted with f: u_d . (y_s x f) - f . (u_d x P_d)
+            A = np.take(kin.transforms, vs.influences, axis=0)  # (N, s, 3, 4)
+            vr = body.rest_vertices[:, None, :]
             y = A[..., 0] * vr[..., 0:1] + A[..., 1] * vr[..., 1:2] + A[..., 2] * vr[..., 2:3] + A[..., 3]
-            g = cross(y, f[:, None, :])  # (N, n, 3)
-            mw = self.dof_membership[idx] * self.skin_w[vids][:, :, None]  # (N, n, D)
-            t1 = ((g.reshape(-1, 3) @ body.dof_axes.T).reshape(N, -1, D) * mw).sum(axis=1)
-            c = cross(body.dof_axes, body.pos[self.dofs.joints])  # u x P_k  (D, 3)
-            out[:, 6:6 + D] = t1 - mw.sum(axis=1) * (f @ c.T)
-        if with_shape and self.n_shape:
+            g = cross(y, f[:, None, :])  # (N, s, 3)
+            t1 = ((g.reshape(-1, 3) @ kin.dof_axes.T).reshape(N, -1, D) * vs.dof_weights).sum(axis=1)
+            c = cross(kin.dof_axes, kin.pos[self.dofs.joints])  # u_d x P_d  (D, 3)
+            out[:, 6:6 + D] = t1 - vs.dof_weight_sums * (f @ c.T)
+        if with_shape and self.n_shape and (seed_shape or kin.joint_shape_term is not None):
             # d v_i / d b = sum_s w_s (R_s (B_i - dJ_s) + dP_s) = Rb_i B_i + W_i (dP - R dJ)
-            t = self.n_shape
-            rbf = np.einsum("nyx,ny->nx", body.blended_rot[rows], f)  # Rb^T f
-            rows_b = rbf[:, :, None] * self.basis_vt[vids]
+            rbf = np.einsum("nyx,ny->nx", body.blended_rot, f)  # Rb^T f
+            rows_b = np.einsum("nc,nct->nt", rbf, vs.basis)
             if not seed_shape:
-                rows_b = rows_b + f[:, :, None] * (self.weights[vids] @ body.joint_shape_term).reshape(N, 3, t)
-            out[:, 6 + D:] = rows_b.sum(axis=1)
+                jt = (vs.weights @ kin.joint_shape_term).reshape(N, 3, self.n_shape)
+                rows_b += np.einsum("nc,nct->nt", f, jt)
+            out[:, 6 + D:] = rows_b
         return out

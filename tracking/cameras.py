@@ -106,15 +106,35 @@ class CameraStack:
         self.centres = np.stack([c.centre for c in cameras])
         self.sizes = np.array([[c.width, c.height] for c in cameras], dtype=np.float64)
 
+    def rows(self, cam: np.ndarray) -> RowCameras:
+        """The parameters of camera ``cam[i]`` (N,) for each row i, gathered once for repeated projections."""
+        cam = np.asarray(cam, dtype=np.intp)
+        return RowCameras(self.K[cam], self.dist[cam], self.R[cam], self.T[cam])
+
     def project_rows(self, points: np.ndarray, cam: np.ndarray, jacobian: bool = True):
         """Pixels (N, 2), d(uv)/dX (N, 2, 3) (None without ``jacobian``) and in-front mask (N,) of world
         points ``points`` (N, 3), row i seen by camera ``cam[i]``."""
-        return _project(points, self.K[cam], self.dist[cam], self.R[cam], self.T[cam], jacobian)
+        return self.rows(cam).project(points, jacobian)
+
+
+@dataclass(frozen=True, eq=False)
+class RowCameras:
+    """Per-row camera parameters: K (N, 3, 3), dist (N, 5), R (N, 3, 3), T (N, 3)."""
+
+    K: np.ndarray
+    dist: np.ndarray
+    R: np.ndarray
+    T: np.ndarray
+
+    def project(self, points: np.ndarray, jacobian: bool = True):
+        """Pixels (N, 2), d(uv)/dX (N, 2, 3) (None without ``jacobian``) and in-front mask (N,) of
+        ``points`` (N, 3), row i by its own camera."""
+        return _project(points, self.K, self.dist, self.R, self.T, jacobian)
 
 
 def _project(X, K, dist, R, T, jacobian):
     """Projection with distortion; K (.., 3, 3), dist (.., 5), R (.., 3, 3), T (.., 3) per row or shared."""
-    xc = (R @ X[:, :, None])[:, :, 0] + T if R.ndim == 3 else X @ R.T + T
+    xc = np.einsum("nij,nj->ni", R, X) + T if R.ndim == 3 else X @ R.T + T
     z = xc[:, 2]
     valid = z > 1e-6
     iz = 1.0 / np.where(valid, z, 1.0)

@@ -9,9 +9,10 @@ Two kinds of residual rows, both in pixels, both with analytic Jacobians
   generator of the model along that vertex's outward image normal (point-to-line). This term brings back
   a limb that the model has hidden in front of the body, which the first term alone cannot see.
 
-Correspondences (which vertices, which matches, which are on the outline) are chosen from a full
-evaluation of the mesh and kept for ``refresh`` iterations; in between only the selected vertices are
-skinned, so an iteration costs a few hundred vertices, not the whole mesh.
+Correspondences (which vertices, which matches, which are on the outline) are chosen on the decimated
+proxy mesh and kept for ``refresh`` iterations; in between only the few hundred vertices of the residual
+rows are skinned (their skinning data gathered once per selection, ``VertexSet``), with per-row camera
+parameters gathered once too, and one matrix product gives the normal equations.
 
 Solvers (``FitConfig.solver``):
 - ``lm``: Levenberg-Marquardt over translation, global rotation, joint angles and shape together, with a
@@ -29,13 +30,13 @@ moves by more than ``gate_joint_deg`` in this step do not inform the shape.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from .body import BodyModel, PosedBody
-from .cameras import Camera, CameraStack
+from .body import BodyModel, Kinematics, PosedBody, VertexSet
+from .cameras import Camera, CameraStack, RowCameras
 from .contour import EdgeTopology, decimated_subset, edge_topology, face_normals, rasterise, vertex_normals
 from .distance import DistanceField, FieldStack
 
@@ -52,6 +53,9 @@ class FitConfig:
 
     iterations: solver steps per frame (seed: 5); refresh: re-select correspondences every this many
         iterations (0 = once per frame); solver: ``lm`` or ``seed``; shape: estimate the shape.
+    tolerance_deg: stop a frame's iterations early once an accepted step moves no joint angle and no
+        rotation by more than this (degrees) and the translation by less than 1 mm per degree of it
+        (0 = always run ``iterations``).
     loss / loss_scale_px: robust loss on the residuals and its scale (pixels).
     damping: initial Levenberg-Marquardt damping (relative to the diagonal).
     shape_prior: weight of ``|b|^2`` (b in sigma) against the mean squared residual (px^2).
@@ -76,6 +80,7 @@ class FitConfig:
     refresh: int = 2
     solver: str = "lm"
     shape: bool = True
+    tolerance_deg: float = 0.0
     loss: str = "huber"
     loss_scale_px: float = 2.0
     damping: float = 1e-3
@@ -102,8 +107,8 @@ class FitConfig:
             raise ValueError(f"unknown loss {self.loss!r}; expected one of {', '.join(LOSSES)}")
         if self.visibility not in VISIBILITY:
             raise ValueError(f"unknown visibility {self.visibility!r}; expected one of {', '.join(VISIBILITY)}")
-        if self.iterations < 0 or self.refresh < 0:
-            raise ValueError("iterations and refresh must be >= 0")
+        if self.iterations < 0 or self.refresh < 0 or self.tolerance_deg < 0:
+            raise ValueError("iterations, refresh and tolerance_deg must be >= 0")
 
 
 @dataclass
@@ -138,27 +143,37 @@ class ShapeMemory:
 
 @dataclass
 class Correspondences:
-    """Residual rows chosen from one full evaluation. Per row: camera index, vertex (position in
-    ``vids``), kind (0 = distance field, 1 = matched image point), target image point and unit normal
-    (kind 1). ``vids`` (n,) are the vertices to skin."""
+    """Residual rows chosen on one evaluation of the proxy mesh, ordered by kind: rows ``[0, n_field)``
+    read the distance field at a model outline vertex, the others pull the model vertex matched to an
+    observed contour point along its image normal (point to line).
 
-    vids: np.ndarray
+    vertices: the model vertex of each row (N,); cam (N,) camera index; target (N, 2) observed point
+    (image rows; zero for field rows); normal (N, 2) the vertex's unit outward image normal;
+    row_weight (N,) 1 (field rows) or ``image_weight``, over N; cameras: the cameras of the rows.
+    """
+
+    vertices: VertexSet
     cam: np.ndarray
-    row_vertex: np.ndarray
-    kind: np.ndarray
+    n_field: int
     target: np.ndarray
     normal: np.ndarray
+    row_weight: np.ndarray
+    cameras: RowCameras
+
+    @property
+    def size(self) -> int:
+        return int(self.cam.size)
 
 
 @dataclass
 class Evaluation:
-    """Residuals r (N,), IRLS weights (N,), 3D force directions (N, 3) and image points uv (N, 2) of the
-    rows of ``corr`` at ``params``; ``rows`` (N,) = each row's vertex position in ``body.vids``."""
+    """Residuals r (N,), IRLS weights (N,), 3D force directions (N, 3) (``J_proj^T`` of each row's image
+    direction) and image points uv (N, 2) of the rows of ``corr`` at ``params``; ``body`` holds the
+    rows' posed vertices."""
 
     params: np.ndarray
     body: PosedBody
     corr: Correspondences
-    rows: np.ndarray
     r: np.ndarray
     force: np.ndarray
     weight: np.ndarray
@@ -167,41 +182,91 @@ class Evaluation:
 
 
 @dataclass
+class NormalEquations:
+    """Jacobian (N, P), its rows times the IRLS weights, and ``J^T W J`` (P, P), ``J^T W r`` (P,)."""
+
+    J: np.ndarray
+    Jw: np.ndarray
+    H: np.ndarray
+    g: np.ndarray
+
+
+@dataclass
+class Priors:
+    """The quadratic terms joining the data cost of one frame: the pose's pull towards the frame's
+    prediction ``pred`` (``pose_w`` per column), twists and end joints towards the rest posture
+    (``rest_w``), the Gaussian prior on the shape (``shape_w``, sigma units) and the shape information
+    of earlier frames (``memory``, None = unused). Columns ``[n_pose, P)`` are the shape."""
+
+    pred: np.ndarray
+    pose_w: np.ndarray
+    rest_w: np.ndarray
+    shape_w: float
+    memory: ShapeMemory | None
+    n_pose: int
+
+    def cost(self, x: np.ndarray) -> float:
+        e = x - self.pred
+        b = x[self.n_pose:]
+        c = float(self.pose_w @ (e * e) + self.rest_w @ (x * x) + self.shape_w * (b @ b))
+        if self.memory is not None:
+            eb = b - self.memory.mean
+            c += float(eb @ self.memory.info @ eb)
+        return 0.5 * c
+
+    def add(self, H: np.ndarray, g: np.ndarray, x: np.ndarray) -> None:
+        """Add the priors to the first n columns' system ``H`` (n, n), ``g`` (n,) in place (n = n_pose
+        or P)."""
+        n = H.shape[0]
+        H.flat[:: n + 1] += self.pose_w[:n] + self.rest_w[:n]
+        g += self.pose_w[:n] * (x[:n] - self.pred[:n]) + self.rest_w[:n] * x[:n]
+        if n > self.n_pose:
+            b = x[self.n_pose:]
+            Hs = H[self.n_pose:, self.n_pose:]
+            Hs.flat[:: Hs.shape[0] + 1] += self.shape_w
+            g[self.n_pose:] += self.shape_w * b
+            if self.memory is not None:
+                Hs += self.memory.info
+                g[self.n_pose:] += self.memory.info @ (b - self.memory.mean)
+
+
+@dataclass
 class FitResult:
     """Outcome of one frame: parameters (P,), per-camera contour error (mean |distance| px of the
-    outline points; NaN = camera unused), outline points per camera, accepted steps, final cost, the
-    frame's shape information (t, t) and the last evaluation (a subset of the vertices)."""
+    outline points; NaN = camera unused), outline points per camera, accepted steps, iterations run,
+    final cost and the frame's shape information (t, t) (or None)."""
 
     params: np.ndarray
     contour_error: np.ndarray
     points: np.ndarray
     steps: int
+    iterations: int
     cost: float
     shape_info: np.ndarray | None
-    body: PosedBody = field(repr=False, default=None)
 
 
 class Fitter:
-    """Fits a ``BodyModel`` to per-camera silhouettes; topology precomputed once."""
+    """Fits a ``BodyModel`` to per-camera silhouettes; topology and skinning data precomputed once."""
 
     def __init__(self, model: BodyModel, config: FitConfig = FitConfig()):
         self.model = model
         self.config = config
         self.proxy_vids, proxy_faces = decimated_subset(model.mean, model.faces, config.proxy_faces)
+        self.proxy = model.vertex_set(self.proxy_vids)
         self.topo: EdgeTopology = edge_topology(proxy_faces, self.proxy_vids.size)
         rest = model.mean[self.proxy_vids]
         self.proxy_rest_normals = vertex_normals(self.topo, face_normals(rest, self.topo.faces), np.arange(rest.shape[0]))
         self.lower, self.upper = model.lower_upper()
         D = model.n_dof
-        self.pose_cols = np.arange(6 + D)
-        self.shape_cols = np.arange(6 + D, model.n_params)
-        self.angle_cols = np.arange(3, 6 + D)
+        self.n_pose = 6 + D
         has_child = np.zeros(model.n_joints, dtype=bool)
         has_child[model.parents[model.parents >= 0]] = True
         self.rest_prior = np.zeros(model.n_params)  # per-column weight of the pull towards the rest posture
         self.rest_prior[6 + np.flatnonzero(model.dofs.axes == 1)] = config.twist_prior
         self.rest_prior[6 + np.flatnonzero(~has_child[model.dofs.joints])] += config.end_prior
-        self.twist_cols = np.flatnonzero(self.rest_prior)
+        self.pose_prior = np.zeros(model.n_params)  # per-column weight of the pull towards the prediction
+        self.pose_prior[3:6 + D] = config.pose_prior
+        self.pose_prior[:3] = config.pose_prior * 100.0  # 10 cm ~ 1 rad
 
     # ------------------------------------------------------------- robust loss
     def weights(self, r: np.ndarray) -> np.ndarray:
@@ -209,7 +274,7 @@ class Fitter:
         s = self.config.loss_scale_px
         a = np.abs(r)
         if self.config.loss == "huber":
-            return np.where(a <= s, 1.0, s / np.maximum(a, 1e-12))
+            return np.minimum(1.0, s / np.maximum(a, 1e-12))
         if self.config.loss == "cauchy":
             return 1.0 / (1.0 + (a / s) ** 2)
         return np.ones_like(r)
@@ -224,138 +289,123 @@ class Fitter:
         return 0.5 * a * a
 
     # ------------------------------------------------------------- correspondences
-    def correspondences(self, body: PosedBody, views: list[View], stack: CameraStack) -> Correspondences:
-        """Rows chosen on ``body``, an evaluation on the proxy vertices (``self.proxy_vids``), for all
-        cameras at once (vectorised over cameras)."""
+    def correspondences(self, proxy: PosedBody, views: list[View], stack: CameraStack) -> Correspondences:
+        """Residual rows chosen on ``proxy``, the posed proxy mesh (``self.proxy``), camera by camera."""
         cfg = self.config
         topo = self.topo
-        active = np.array([c for c, view in enumerate(views) if view.field is not None], dtype=int)
-        if active.size == 0:
-            z = np.zeros(0, int)
-            return Correspondences(z, z, z, z, np.zeros((0, 2)), np.zeros((0, 2)))
-        v = body.vertices
+        v = proxy.vertices
         normals = face_normals(v, topo.faces)
-        # front-facing triangles per camera, then contour-generator edges and their vertices
-        facing = (np.einsum("ij,ij->i", v[topo.faces[:, 0]], normals)[None, :] - stack.centres[active] @ normals.T) < 0.0
+        active = [c for c, view in enumerate(views) if view.field is not None]
+        # front-facing triangles per camera, then contour-generator edges
+        facing = (np.einsum("ij,ij->i", np.take(v, topo.faces[:, 0], axis=0), normals)[None, :]
+                  - stack.centres[active] @ normals.T) < 0.0
         fa = facing[:, topo.edge_faces[:, 0]]
         on = (fa != facing[:, topo.edge_faces[:, 1]]) | (topo.boundary[None, :] & fa)
-        ce, ee = np.nonzero(on)
-        flags = np.zeros((active.size, v.shape[0]), dtype=bool)
-        flags[ce, topo.edges[ee, 0]] = True
-        flags[ce, topo.edges[ee, 1]] = True
-        gc, gv = np.nonzero(flags)  # rows sorted by camera
-        cam = active[gc]
-        uv, jp, front = stack.project_rows(v[gv], cam)
-        vn = (body.blended_rot[gv] @ self.proxy_rest_normals[gv][:, :, None])[:, :, 0]  # skinned rest normals
-        out2 = (jp @ vn[:, :, None])[:, :, 0]
-        out2 /= np.maximum(np.sqrt((out2 * out2).sum(axis=1, keepdims=True)), 1e-12)
-        bpx = cfg.border_px
-        size = stack.sizes[cam]
-        keep = front & (uv >= bpx).all(axis=1) & (uv <= size - 1.0 - bpx).all(axis=1)
-        if cfg.visibility == "grid":
-            keep &= self._outline_grid(v, active, gc, uv, out2, stack)
-        elif cfg.visibility == "raster":
-            keep &= self._outline_raster(v, active, gc, uv, out2, stack)
-        cams, rv, kinds, tg, nm = [], [], [], [], []
-        bounds = np.searchsorted(gc, np.arange(active.size + 1))
+        field_rows, image_rows = [], []  # (proxy vertex positions, camera, normals[, targets]) per camera
         for i, c in enumerate(active):
-            lo, hi = bounds[i], bounds[i + 1]
-            sel = lo + np.flatnonzero(keep[lo:hi])
+            cam = stack.cameras[c]
+            gen = np.unique(topo.edges[on[i]])  # contour-generator vertices (positions in the proxy)
+            if gen.size == 0:
+                continue
+            uv, jp, front = cam.project_jacobian(np.take(v, gen, axis=0))
+            vn = np.einsum("nij,nj->ni", np.take(proxy.blended_rot, gen, axis=0), self.proxy_rest_normals[gen])
+            out = np.einsum("nij,nj->ni", jp, vn)  # outward image normals
+            out /= np.maximum(np.sqrt((out * out).sum(axis=1, keepdims=True)), 1e-12)
+            b = cfg.border_px
+            keep = front & (uv[:, 0] >= b) & (uv[:, 1] >= b) & (uv[:, 0] <= cam.width - 1 - b) & (uv[:, 1] <= cam.height - 1 - b)
+            if cfg.visibility == "grid":
+                keep &= self._outline_grid(cam, v, uv, out)
+            elif cfg.visibility == "raster":
+                keep &= self._outline_raster(cam, v, uv, out)
+            sel = np.flatnonzero(keep)
             if cfg.max_points and sel.size > cfg.max_points:
-                sel = sel[np.linspace(0, sel.size - 1, cfg.max_points).astype(int)]
-            cams.append(np.full(sel.size, c))
-            rv.append(self.proxy_vids[gv[sel]])
-            kinds.append(np.zeros(sel.size, int))
-            tg.append(np.zeros((sel.size, 2)))
-            nm.append(out2[sel])
+                sel = sel[np.linspace(0, sel.size - 1, cfg.max_points).astype(np.intp)]
+            field_rows.append((gen[sel], np.full(sel.size, c), out[sel], np.zeros((sel.size, 2))))
             q = views[c].contour
-            if cfg.image_points and q is not None and len(q) and hi > lo:
+            if cfg.image_points and q is not None and len(q):
                 if len(q) > cfg.image_points:
-                    q = q[np.linspace(0, len(q) - 1, cfg.image_points).astype(int)]
+                    q = q[np.linspace(0, len(q) - 1, cfg.image_points).astype(np.intp)]
                 # nearest projected contour generator (visible or not) of each observed contour point
-                u = uv[lo:hi]
-                d2 = (q * q).sum(axis=1)[:, None] - 2.0 * (q @ u.T) + (u * u).sum(axis=1)[None, :]
+                d2 = (q * q).sum(axis=1)[:, None] - 2.0 * (q @ uv.T) + (uv * uv).sum(axis=1)[None, :]
                 j = np.argmin(d2, axis=1)
                 ok = d2[np.arange(len(q)), j] <= cfg.match_px ** 2
-                cams.append(np.full(int(ok.sum()), c))
-                rv.append(self.proxy_vids[gv[lo + j[ok]]])
-                kinds.append(np.ones(int(ok.sum()), int))
-                tg.append(q[ok].astype(float))
-                nm.append(out2[lo + j[ok]])
-        rows = np.concatenate(rv)
-        vids, inv = np.unique(rows, return_inverse=True)
-        return Correspondences(vids, np.concatenate(cams), inv, np.concatenate(kinds), np.concatenate(tg), np.concatenate(nm))
+                j = j[ok]
+                image_rows.append((gen[j], np.full(j.size, c), out[j], q[ok]))
+        rows = field_rows + image_rows
+        if not rows:
+            rows = [(np.zeros(0, np.intp), np.zeros(0, np.intp), np.zeros((0, 2)), np.zeros((0, 2)))]
+        pos, cam, normal, target = (np.concatenate(a) for a in zip(*rows))
+        n_field = int(sum(r[0].size for r in field_rows))
+        N = cam.size
+        row_weight = np.full(N, cfg.image_weight / max(N, 1))
+        row_weight[:n_field] = 1.0 / max(N, 1)
+        return Correspondences(self.proxy.take(pos), cam, n_field, target.astype(np.float64), normal, row_weight,
+                               stack.rows(cam))
 
-    def _outline_grid(self, v, active, gc, uv, out2, stack, cell: float = 4.0, probe: float = 2.0) -> np.ndarray:
-        """(n,) bool: contour rows on the outer outline: the cell ``probe`` cells beyond each point along
-        its projected normal must not be covered by the model's vertices and face centres splatted into
-        ``cell``-pixel cells (closed by one cell; ``contour.on_outline``; folds shallower than ~8 px are
-        missed)."""
-        covered = np.zeros(uv.shape[0], dtype=bool)
-        bounds = np.searchsorted(gc, np.arange(active.size + 1))
+    def _outline_grid(self, cam: Camera, v: np.ndarray, uv: np.ndarray, out: np.ndarray,
+                      cell: float = 4.0, probe: float = 2.0) -> np.ndarray:
+        """(n,) bool: which contour points ``uv`` (n, 2) are on the model's outer outline: the cell
+        ``probe`` cells beyond each point along its image normal ``out`` (n, 2) must not be covered by the
+        proxy's vertices ``v`` and face centres, projected and splatted into ``cell``-pixel cells over the
+        image plus a margin, then closed by one cell (``contour.on_outline``; folds shallower than ~8 px
+        are missed)."""
+        u, _ = cam.project(v)
+        f = self.topo.faces
+        u = np.concatenate([u, (np.take(u, f[:, 0], axis=0) + np.take(u, f[:, 1], axis=0) + np.take(u, f[:, 2], axis=0)) * (1.0 / 3.0)])
         margin = 2.0 * probe * cell
-        for i, c in enumerate(active):
-            lo_r, hi_r = bounds[i], bounds[i + 1]
-            if hi_r == lo_r:
-                continue
-            u, _ = stack.cameras[c].project(v)
-            f = self.topo.faces
-            u = np.concatenate([u, (u[f[:, 0]] + u[f[:, 1]] + u[f[:, 2]]) * (1.0 / 3.0)])  # + face centres
-            lo = u.min(axis=0) - margin
-            w, h = (np.ceil((u.max(axis=0) + margin - lo) / cell).astype(int) + 1)
-            cells = ((u - lo) * (1.0 / cell)).astype(np.intp)
-            grid = np.zeros((h, w), dtype=np.uint8)
-            grid[cells[:, 1], cells[:, 0]] = 255
-            grid = cv2.morphologyEx(grid, cv2.MORPH_CLOSE, _CLOSE3)
-            p = ((uv[lo_r:hi_r] + (probe * cell) * out2[lo_r:hi_r] - lo) * (1.0 / cell)).astype(np.intp)
-            inside = (p[:, 0] >= 0) & (p[:, 1] >= 0) & (p[:, 0] < w) & (p[:, 1] < h)
-            cov = np.zeros(hi_r - lo_r, dtype=bool)
-            cov[inside] = grid[p[inside, 1], p[inside, 0]] > 0
-            covered[lo_r:hi_r] = cov
+        lo = np.array([u[:, 0].min(), u[:, 1].min()]) - margin
+        w, h = (np.ceil((np.array([u[:, 0].max(), u[:, 1].max()]) + margin - lo) / cell).astype(int) + 1)
+        cells = ((u - lo) * (1.0 / cell)).astype(np.intp)
+        grid = np.zeros((h, w), dtype=np.uint8)
+        grid[cells[:, 1], cells[:, 0]] = 255
+        grid = cv2.morphologyEx(grid, cv2.MORPH_CLOSE, _CLOSE3)
+        p = ((uv + (probe * cell) * out - lo) * (1.0 / cell)).astype(np.intp)
+        inside = (p[:, 0] >= 0) & (p[:, 1] >= 0) & (p[:, 0] < w) & (p[:, 1] < h)
+        covered = np.zeros(uv.shape[0], dtype=bool)
+        covered[inside] = grid[p[inside, 1], p[inside, 0]] > 0
         return ~covered
 
-    def _outline_raster(self, v, active, gc, uv, out2, stack) -> np.ndarray:
-        """(n,) bool: contour rows on the outer outline by exact rasterisation (slow reference)."""
-        keep = np.ones(uv.shape[0], dtype=bool)
-        for i, c in enumerate(active):
-            sel = np.flatnonzero(gc == i)
-            uv_all, _, _ = stack.project_rows(v, np.full(v.shape[0], c), jacobian=False)
-            lo = np.floor(uv[sel].min(axis=0)) - 8
-            hi = np.ceil(uv[sel].max(axis=0)) + 8
-            shape = (int(hi[1] - lo[1]) + 1, int(hi[0] - lo[0]) + 1)
-            m = rasterise(uv_all, self.topo.faces, shape, (lo[0], lo[1]))
-            p = np.clip(np.round(uv[sel] + 1.5 * out2[sel] - lo).astype(int), 0, [shape[1] - 1, shape[0] - 1])
-            keep[sel] = m[p[:, 1], p[:, 0]] == 0
-        return keep
+    def _outline_raster(self, cam: Camera, v: np.ndarray, uv: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """(n,) bool: contour points on the outer outline by exact rasterisation (slow reference)."""
+        uv_all, _ = cam.project(v)
+        lo = np.floor(uv.min(axis=0)) - 8
+        hi = np.ceil(uv.max(axis=0)) + 8
+        shape = (int(hi[1] - lo[1]) + 1, int(hi[0] - lo[0]) + 1)
+        m = rasterise(uv_all, self.topo.faces, shape, (lo[0], lo[1]))
+        p = np.clip(np.round(uv + 1.5 * out - lo).astype(int), 0, [shape[1] - 1, shape[0] - 1])
+        return m[p[:, 1], p[:, 0]] == 0
 
     # ------------------------------------------------------------- residuals
-    def residuals(self, params: np.ndarray, body: PosedBody, corr: Correspondences, stack: CameraStack,
-                  fields: FieldStack, prior_cost) -> Evaluation:
-        """Residuals of ``corr`` for ``body`` (evaluated at ``params`` for at least ``corr.vids``)."""
-        cfg = self.config
-        N = corr.cam.size
-        pos = np.searchsorted(body.vids, corr.vids) if body.vids.size != corr.vids.size else np.arange(corr.vids.size)
-        rows_body = pos[corr.row_vertex]
-        uv, jp, _ = stack.project_rows(body.vertices[rows_body], corr.cam)
-        r = np.empty(N)
-        g = np.empty((N, 2))
-        k0 = corr.kind == 0
-        d, gd = fields.sample(uv[k0], corr.cam[k0])
-        r[k0] = d
-        g[k0] = gd
-        k1 = ~k0
-        n = corr.normal[k1]
-        r[k1] = ((uv[k1] - corr.target[k1]) * n).sum(axis=1)
-        g[k1] = n
-        force = (jp * g[:, :, None]).sum(axis=1)
-        scale = np.where(k0, 1.0, cfg.image_weight)
-        w = self.weights(r) * scale / max(N, 1)
-        cost = float((self.rho(r) * scale).sum() / max(N, 1)) + prior_cost(params)
-        return Evaluation(params, body, corr, rows_body, r, force, w, cost, uv)
+    def residuals(self, kin: Kinematics, corr: Correspondences, fields: FieldStack, priors: Priors) -> Evaluation:
+        """Residuals of the rows ``corr`` for the skeleton ``kin``."""
+        body = self.model.skin(kin, corr.vertices)
+        uv, jp, _ = corr.cameras.project(body.vertices)
+        n0 = corr.n_field
+        r = np.empty(corr.size)
+        g = np.empty((corr.size, 2))
+        r[:n0], g[:n0] = fields.sample(uv[:n0], corr.cam[:n0])
+        n = corr.normal[n0:]
+        r[n0:] = ((uv[n0:] - corr.target[n0:]) * n).sum(axis=1)
+        g[n0:] = n
+        force = np.einsum("nij,ni->nj", jp, g)
+        w = self.weights(r) * corr.row_weight
+        cost = float(self.rho(r) @ corr.row_weight) + priors.cost(kin.params)
+        return Evaluation(kin.params, body, corr, r, force, w, cost, uv)
+
+    def normal_equations(self, ev: Evaluation, shape: bool) -> NormalEquations:
+        """The weighted normal equations of ``ev``'s rows, by one product of ``[J r]`` with itself."""
+        P = self.model.n_params
+        Jr = np.empty((ev.r.size, P + 1))
+        Jr[:, :P] = self.model.jacobian(ev.body, ev.force, with_shape=shape, seed_shape=self.config.solver == "seed")
+        Jr[:, P] = ev.r
+        Jw = Jr * ev.weight[:, None]
+        M = Jw.T @ Jr
+        return NormalEquations(Jr[:, :P], Jw[:, :P], M[:P, :P], M[:P, P])
 
     # ------------------------------------------------------------- gating
-    def shape_row_mask(self, step: np.ndarray, vids: np.ndarray) -> np.ndarray | None:
-        """(N,) bool rows allowed to inform the shape for a pose ``step`` (P,), or None for no shape update."""
+    def shape_row_mask(self, step: np.ndarray, joints: np.ndarray) -> np.ndarray | None:
+        """(N,) bool rows allowed to inform the shape for a pose ``step`` (P,), given each row's dominant
+        skinning joint ``joints`` (N,), or None for no shape update."""
         cfg = self.config
         m = self.model
         if cfg.gate_translation_m is not None and np.linalg.norm(step[:3]) > cfg.gate_translation_m:
@@ -363,12 +413,12 @@ class Fitter:
         if cfg.gate_rotation_deg is not None and np.degrees(np.linalg.norm(step[3:6])) > cfg.gate_rotation_deg:
             return None
         if cfg.gate_joint_deg is None or m.n_dof == 0:
-            return np.ones(vids.size, dtype=bool)
-        moved = np.zeros(m.n_joints, dtype=bool)
+            return np.ones(joints.size, dtype=bool)
         big = np.abs(step[6:6 + m.n_dof]) > np.radians(cfg.gate_joint_deg)
-        moved[m.dofs.joints[big]] = True
-        disabled = m.descendants[moved].any(axis=0)  # a moved joint disables itself and its children
-        return ~disabled[m.dominant_joint[vids]]
+        if not big.any():
+            return np.ones(joints.size, dtype=bool)
+        disabled = m.descendants[m.dofs.joints[big]].any(axis=0)  # a moved joint disables itself and its children
+        return ~disabled[joints]
 
     # ------------------------------------------------------------- the fit
     def fit(self, views: list[View], params0: np.ndarray, memory: ShapeMemory | None = None,
@@ -379,60 +429,46 @@ class Fitter:
         m = self.model
         do_shape = (cfg.shape if shape is None else shape) and m.n_shape > 0
         n_iter = cfg.iterations if iterations is None else iterations
-        sc = self.shape_cols
-        ac = self.angle_cols
-        lam = cfg.shape_prior
+        shape_terms = do_shape and cfg.solver == "lm"  # the joints' shape motion enters the LM shape rows
         x = np.clip(np.asarray(params0, float), self.lower, self.upper)
-        pred = x.copy() if prediction is None else np.asarray(prediction, float)
-        pose_w = np.zeros(m.n_params)
-        pose_w[ac] = cfg.pose_prior
-        pose_w[:3] = cfg.pose_prior * 100.0  # 10 cm ~ 1 rad
-
-        tw = self.twist_cols
-
-        def prior_cost(p):
-            e = p - pred
-            c = 0.5 * float((pose_w * e * e)[: 6 + m.n_dof].sum()) + 0.5 * float((self.rest_prior[tw] * p[tw] * p[tw]).sum())
-            if m.n_shape:
-                b = p[sc]
-                c += 0.5 * lam * float(b @ b)
-                if memory is not None and do_shape:
-                    eb = b - memory.mean
-                    c += 0.5 * float(eb @ memory.info @ eb)
-            return c
-
-        proxy = self.proxy_vids
+        priors = Priors(x.copy() if prediction is None else np.asarray(prediction, float), self.pose_prior,
+                        self.rest_prior, cfg.shape_prior, memory if do_shape else None, self.n_pose)
         stack = CameraStack([v.camera for v in views])
         fields = FieldStack([v.field for v in views])
-        body = m.evaluate(x, proxy)
-        corr = self.correspondences(body, views, stack)
-        ev = self.residuals(x, body, corr, stack, fields, prior_cost)
+        kin = m.kinematics(x, shape_terms)
+        corr = self.correspondences(m.skin(kin, self.proxy), views, stack)
+        ev = self.residuals(kin, corr, fields, priors)
+        tol = np.radians(cfg.tolerance_deg)
         mu = cfg.damping
-        steps = 0
-        shape_info = None
-        for it in range(n_iter):
-            if ev.r.size < 8:
-                break
-            Jr = m.jacobian(ev.body, ev.rows, ev.force, with_shape=do_shape, seed_shape=cfg.solver == "seed")
-            step, info = self._step(ev, Jr, mu, do_shape, memory, pose_w, pred)
+        steps = it = 0
+        shape_info = ne = None
+        while it < n_iter and ev.r.size >= 8:
+            it += 1
+            if ne is None:
+                ne = self.normal_equations(ev, do_shape)
+            step, info = self._step(ne, ev, mu, do_shape, priors)
             x_new = np.clip(x + step, self.lower, self.upper)
-            refresh = cfg.refresh and (it + 1) % cfg.refresh == 0 and it + 1 < n_iter
-            body_new = m.evaluate(x_new, proxy if refresh else corr.vids)
-            ev_new = self.residuals(x_new, body_new, corr, stack, fields, prior_cost)
+            kin_new = m.kinematics(x_new, shape_terms)
+            ev_new = self.residuals(kin_new, corr, fields, priors)
+            converged = False
             if ev_new.cost <= ev.cost:
-                x, ev, body = x_new, ev_new, body_new
+                d = np.abs(x_new - x)
+                converged = bool(tol > 0 and d[3:self.n_pose].max(initial=0.0) < tol and d[:3].max() < tol * 0.057)
+                x, kin, ev = x_new, kin_new, ev_new
                 mu = max(mu / 3.0, 1e-7)
                 steps += 1
                 shape_info = info
+                ne = None
             else:
                 mu *= 8.0
-            if refresh:
-                if body.vids.size != proxy.size:
-                    body = m.evaluate(x, proxy)
-                corr = self.correspondences(body, views, stack)
-                ev = self.residuals(x, body, corr, stack, fields, prior_cost)
+            if converged:
+                break
+            if cfg.refresh and it % cfg.refresh == 0 and it < n_iter:
+                corr = self.correspondences(m.skin(kin, self.proxy), views, stack)
+                ev = self.residuals(kin, corr, fields, priors)
+                ne = None
         err, pts = self.contour_error(ev, views)
-        return FitResult(x, err, pts, steps, ev.cost, shape_info if do_shape else None, ev.body)
+        return FitResult(x, err, pts, steps, it, ev.cost, shape_info if do_shape else None)
 
     def contour_error(self, ev: Evaluation, views: list[View]) -> tuple[np.ndarray, np.ndarray]:
         """Per camera the symmetric contour error (px; NaN = camera unused) and the outline points used:
@@ -440,8 +476,10 @@ class Fitter:
         distance to the model outline (along the nearest outline point's normal, no cut-off)."""
         err = np.full(len(views), np.nan)
         pts = np.zeros(len(views), dtype=int)
+        n0 = ev.corr.n_field
+        cams = ev.corr.cam[:n0]
         for c, view in enumerate(views):
-            sel = np.flatnonzero((ev.corr.cam == c) & (ev.corr.kind == 0))
+            sel = np.flatnonzero(cams == c)
             pts[c] = sel.size
             if sel.size == 0:
                 continue
@@ -460,66 +498,46 @@ class Fitter:
             err[c] = 0.5 * (to_image + to_model)
         return err, pts
 
-    def _step(self, ev: Evaluation, Jr: np.ndarray, mu: float, do_shape: bool,
-              memory: ShapeMemory | None, pose_w: np.ndarray, pred: np.ndarray):
+    def _step(self, ne: NormalEquations, ev: Evaluation, mu: float, do_shape: bool, priors: Priors):
         """One damped Gauss-Newton step (P,) and this frame's shape information (t, t) (or None)."""
         cfg = self.config
-        m = self.model
-        P = m.n_params
-        sc = self.shape_cols
-        lam = cfg.shape_prior
+        P = self.model.n_params
+        n_pose = self.n_pose
         x = ev.params
-        b = x[sc]
-        w = ev.weight
 
-        # normal equations of all columns once; pose-only and gated systems are derived from them
-        Jw = Jr * w[:, None]
-        H_all = Jr.T @ Jw
-        g_all = Jw.T @ ev.r
-        n_pose = self.pose_cols.size
-
-        def solve(H_data, g_data, with_shape):
-            n = P if with_shape else n_pose
+        def solve(H_data, g_data, n):
             H = H_data[:n, :n].copy()
             g = g_data[:n].copy()
-            H[np.arange(n_pose), np.arange(n_pose)] += pose_w[:n_pose]
-            g[:n_pose] += pose_w[:n_pose] * (x[:n_pose] - pred[:n_pose])
-            tw = self.twist_cols
-            H[tw, tw] += self.rest_prior[tw]
-            g[tw] += self.rest_prior[tw] * x[tw]
-            if with_shape:
-                H[n_pose:, n_pose:] += lam * np.eye(P - n_pose) + (memory.info if memory is not None else 0.0)
-                g[n_pose:] += lam * b + (memory.info @ (b - memory.mean) if memory is not None else 0.0)
-            H[np.diag_indices_from(H)] *= 1.0 + mu
-            H[np.diag_indices_from(H)] += 1e-9
+            priors.add(H, g, x)
+            H.flat[:: n + 1] *= 1.0 + mu
+            H.flat[:: n + 1] += 1e-9
             out = np.zeros(P)
             out[:n] = -np.linalg.solve(H, g)
             return out
 
-        info = None
-        if not do_shape:
-            return solve(H_all, g_all, False), None
         # the pose correction with the shape held decides which rows may inform the shape (gating)
-        pose_step = solve(H_all, g_all, False)
-        rows = self.shape_row_mask(pose_step, ev.corr.vids[ev.corr.row_vertex])
+        pose_step = solve(ne.H, ne.g, n_pose)
+        if not do_shape:
+            return pose_step, None
+        rows = self.shape_row_mask(pose_step, ev.corr.vertices.dominant_joint)
         if rows is None or not rows.any():
             return pose_step, None
-        H, g = H_all, g_all
+        H, g = ne.H, ne.g
         if not rows.all():  # remove the shape columns' share of the gated rows
             off = ~rows
-            Jo, Jwo = Jr[off], Jw[off]
-            Ho = Jo[:, sc].T @ Jwo
-            H = H_all.copy()
-            H[sc, :] -= Ho
-            H[:, sc] -= Ho.T
-            H[np.ix_(sc, sc)] += Jo[:, sc].T @ Jwo[:, sc]
-            g = g_all.copy()
-            g[sc] -= Jwo[:, sc].T @ ev.r[off]
-        info = H[np.ix_(sc, sc)].copy()
+            Jo, Jwo = ne.J[off], ne.Jw[off]
+            Ho = Jo[:, n_pose:].T @ Jwo
+            H = H.copy()
+            H[n_pose:, :] -= Ho
+            H[:, n_pose:] -= Ho.T
+            H[n_pose:, n_pose:] += Jo[:, n_pose:].T @ Jwo[:, n_pose:]
+            g = g.copy()
+            g[n_pose:] -= Jwo[:, n_pose:].T @ ev.r[off]
+        info = H[n_pose:, n_pose:].copy()
         if cfg.solver == "lm":
-            step = solve(H, g, True)
-        else:
-            step = pose_step
-            curv = np.diag(info) + lam
-            step[sc] = -cfg.seed_step * (g[sc] + lam * b) / curv  # sum_j F_j . e_j, F_j = -w_j r_j n_j (Jacobi step)
+            return solve(H, g, P), info
+        step = pose_step
+        b = x[n_pose:]
+        curv = np.diag(info) + cfg.shape_prior
+        step[n_pose:] = -cfg.seed_step * (g[n_pose:] + cfg.shape_prior * b) / curv  # sum_j F_j . e_j, F_j = -w_j r_j n_j (Jacobi step)
         return step, info

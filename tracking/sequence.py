@@ -22,6 +22,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from formats import BodyAsset, load_asset, rodrigues
 from formats.atomic import OutputError, atomic_path, check_writable, write_bytes, write_json
@@ -51,6 +52,9 @@ class TrackConfig:
     error exceeds this is flagged (and ``reinit_after`` such frames in a row re-initialise);
     velocity: constant-velocity prediction factor (0 = previous frame); shape_memory: per-frame decay of
     the accumulated shape information; margin_px: distance-field margin around the person;
+    roi_margin_px: each camera's silhouette is looked for first in the previous frame's box grown by
+    this (the motion to expect between frames; the whole image when the person is not found well
+    inside it; 0 = always the whole image);
     max_frames: stop after this many frames; fps: capture frame rate for the BVH/USD exports (default:
     the videos' rate, else 30); overlays: write overlay images.
     """
@@ -70,6 +74,7 @@ class TrackConfig:
     velocity: float = 0.8
     shape_memory: float = 0.9
     margin_px: int = 32
+    roi_margin_px: int = 32
     max_frames: int | None = None
     fps: float | None = None
     overlays: bool = False
@@ -184,8 +189,12 @@ def contour_samples(sil: Silhouette, cam: Camera, border: float = 2.0) -> np.nda
     return q[ok]
 
 
-def observe(images: dict, rig: Rig, config: TrackConfig, timings: dict) -> tuple[list[View], list[Silhouette | None], list[str]]:
-    """Silhouettes and distance fields of one frame (per camera); flags for skipped cameras."""
+def observe(images: dict, rig: Rig, config: TrackConfig, timings: dict, rois: dict | None = None
+            ) -> tuple[list[View], list[Silhouette | None], list[str]]:
+    """Silhouettes and distance fields of one frame (per camera); flags for skipped cameras.
+
+    ``rois``: camera name -> box (x0, y0, x1, y1) where the person is expected (``segment``'s ``roi``).
+    """
     views, sils, flags = [], [], []
     scfg = config.silhouette if config.contour == "silhouette" else dataclasses.replace(config.silhouette, refine=True)
     t_sil = t_dist = 0.0
@@ -201,7 +210,7 @@ def observe(images: dict, rig: Rig, config: TrackConfig, timings: dict) -> tuple
             sils.append(None)
             continue
         t0 = time.perf_counter()
-        sil = segment(img, rig.backgrounds[cam.name], scfg)
+        sil = segment(img, rig.backgrounds[cam.name], scfg, (rois or {}).get(cam.name))
         t1 = time.perf_counter()
         fld = distance_field(sil.mask, sil.bbox, config.distance, config.margin_px) if not sil.empty else None
         t2 = time.perf_counter()
@@ -392,13 +401,14 @@ def track_sequence(seq_dir: str | Path, out_dir: str | Path, asset: BodyAsset | 
     if not seq_dir.is_dir():
         raise FileNotFoundError(f"sequence folder {seq_dir} not found")
     asset = asset if isinstance(asset, BodyAsset) else load_asset(asset)
-    summary = _track(seq_dir, out_dir, asset, config, rig_file, overwrite, progress)
-    if compare_no_shape:
-        other = _track(seq_dir, out_dir / "no_shape", asset, dataclasses.replace(config, shape=False, overlays=False),
-                       rig_file, overwrite, progress)
-        plot_comparison(out_dir / "contour_error.png", summary, other, overwrite)
-        summary["no_shape"] = {k: other[k] for k in ("fps", "stature_m", "contour_error_px")}
-        write_json(out_dir / "metrics.json", _metrics_json(summary), overwrite=True)
+    with threadpool_limits(limits=1):  # one core per sequence: BLAS threads only slow these small products down
+        summary = _track(seq_dir, out_dir, asset, config, rig_file, overwrite, progress)
+        if compare_no_shape:
+            other = _track(seq_dir, out_dir / "no_shape", asset, dataclasses.replace(config, shape=False, overlays=False),
+                           rig_file, overwrite, progress)
+            plot_comparison(out_dir / "contour_error.png", summary, other, overwrite)
+            summary["no_shape"] = {k: other[k] for k in ("fps", "stature_m", "contour_error_px")}
+            write_json(out_dir / "metrics.json", _metrics_json(summary), overwrite=True)
     return summary
 
 
@@ -431,6 +441,7 @@ class Tracker:
         self.bad_streak = 0
         self.need_init = True
         self.frame = 0
+        self.rois: dict[str, tuple[int, int, int, int]] = {}  # camera -> where to look for the person next
 
     def process(self, images: dict, flags: list | None = None) -> FrameResult:
         """Track one frame from its images (camera name -> (H, W, 3) uint8 or None)."""
@@ -439,8 +450,11 @@ class Tracker:
         flags = list(flags or [])
         timings = {}
         t1 = time.perf_counter()
-        views, sils, obs_flags = observe(images, self.rig, config, timings)
+        views, sils, obs_flags = observe(images, self.rig, config, timings, self.rois)
         flags += obs_flags
+        m = config.roi_margin_px
+        self.rois = {c.name: (s.bbox[0] - m, s.bbox[1] - m, s.bbox[2] + m, s.bbox[3] + m)
+                     for c, s in zip(self.cams, sils) if m > 0 and s is not None and not s.empty}
         t2 = time.perf_counter()
         f = self.frame
         self.frame += 1

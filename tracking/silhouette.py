@@ -73,39 +73,50 @@ class Silhouette:
 
 
 def colour_difference(image: np.ndarray, background: np.ndarray) -> np.ndarray:
-    """(H, W, C) uint8 per-channel |image - background|."""
+    """(H, W) uint8 colour difference: the largest per-channel |image - background|."""
     if image.shape != background.shape:
         raise ValueError(f"image {image.shape} and background {background.shape} differ in size")
-    return cv2.absdiff(image, background)
+    d = cv2.absdiff(image, background)
+    if d.ndim == 2:
+        return d
+    channels = cv2.split(d)
+    out = channels[0]
+    for c in channels[1:]:
+        out = cv2.max(out, c)
+    return out
 
 
-def auto_threshold(diff: np.ndarray, config: SilhouetteConfig) -> float:
-    """Threshold from the image's own noise: ``noise_factor`` x the median channel difference over a
-    subsampled image (most pixels are background)."""
+def auto_threshold(image: np.ndarray, background: np.ndarray, config: SilhouetteConfig) -> float:
+    """Threshold from the image's own noise: ``noise_factor`` x the median channel difference over every
+    4th pixel of every 4th row of the whole image (most pixels are background)."""
     if config.threshold is not None:
         return float(config.threshold)
-    h, w = diff.shape[:2]
-    small = cv2.resize(diff, (max(1, w // 4), max(1, h // 4)), interpolation=cv2.INTER_NEAREST)
-    hist = np.bincount(small.ravel(), minlength=256)
+    h, w = image.shape[:2]
+    size = (max(1, w // 4), max(1, h // 4))
+    small = cv2.absdiff(cv2.resize(image, size, interpolation=cv2.INTER_NEAREST),
+                        cv2.resize(background, size, interpolation=cv2.INTER_NEAREST))
+    hist = cv2.calcHist([small.reshape(size[1], -1)], [0], None, [256], [0, 256]).ravel()
     median = float(np.searchsorted(np.cumsum(hist), 0.5 * small.size))
     return max(config.min_threshold, config.noise_factor * median)
 
 
 def foreground(diff: np.ndarray, threshold: float) -> np.ndarray:
-    """(H, W) uint8 mask, 255 where any channel of ``diff`` exceeds ``threshold``."""
+    """(H, W) uint8 mask, 255 where the colour difference ``diff`` (H, W) exceeds ``threshold``."""
     t = int(np.clip(np.floor(threshold), 0, 254))
-    if diff.ndim == 2:
-        return cv2.threshold(diff, t, 255, cv2.THRESH_BINARY)[1]
-    return cv2.bitwise_not(cv2.inRange(diff, (0,) * diff.shape[2], (t,) * diff.shape[2]))
+    return cv2.threshold(diff, t, 255, cv2.THRESH_BINARY)[1]
 
 
 def _kernel(px: int) -> np.ndarray | None:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (px, px)) if px > 1 else None
 
 
-def clean_mask(raw: np.ndarray, config: SilhouetteConfig) -> tuple[np.ndarray, list, tuple | None, int]:
-    """Morphology, then keep the largest blob(s) with their large holes; (mask, contours, bbox, area)."""
-    h, w = raw.shape
+def clean_mask(raw: np.ndarray, config: SilhouetteConfig, image_area: int | None = None) -> tuple[np.ndarray, list, tuple | None, int]:
+    """Morphology, then keep the largest blob(s) with their large holes; (mask, contours, bbox, area).
+
+    ``image_area``: pixels of the whole image when ``raw`` is a part of it (``min_area``, ``min_hole``
+    are fractions of it; default ``raw.size``).
+    """
+    area_ref = raw.size if image_area is None else image_area
     k = _kernel(config.open_px)
     m = cv2.morphologyEx(raw, cv2.MORPH_OPEN, k) if k is not None else raw
     k = _kernel(config.close_px)
@@ -119,19 +130,17 @@ def clean_mask(raw: np.ndarray, config: SilhouetteConfig) -> tuple[np.ndarray, l
     areas = np.array([cv2.contourArea(c) for c in contours])
     outer = np.flatnonzero(hierarchy[:, 3] < 0)
     best = areas[outer].max()
-    keep = [i for i in outer if areas[i] >= max(config.blob_ratio * best, config.min_area * h * w)]
+    keep = [i for i in outer if areas[i] >= max(config.blob_ratio * best, config.min_area * area_ref)]
     if not keep:
         return out, [], None, 0
     keep_set = set(keep)
-    holes = [i for i in range(len(contours)) if hierarchy[i, 3] in keep_set and areas[i] >= config.min_hole * h * w]
+    holes = [i for i in range(len(contours)) if hierarchy[i, 3] in keep_set and areas[i] >= config.min_hole * area_ref]
     cv2.drawContours(out, [contours[i] for i in keep], -1, 255, thickness=cv2.FILLED)
     if holes:
         cv2.drawContours(out, [contours[i] for i in holes], -1, 0, thickness=cv2.FILLED)
-    pts = np.concatenate([contours[i].reshape(-1, 2) for i in keep])
-    x0, y0 = pts.min(axis=0)
-    x1, y1 = pts.max(axis=0) + 1
+    x, y, bw, bh = cv2.boundingRect(np.concatenate([contours[i] for i in keep]))
     area = int(cv2.countNonZero(out))
-    return out, [contours[i].reshape(-1, 2) for i in keep + holes], (int(x0), int(y0), int(x1), int(y1)), area
+    return out, [contours[i].reshape(-1, 2) for i in keep + holes], (int(x), int(y), int(x + bw), int(y + bh)), area
 
 
 def outline(mask: np.ndarray) -> tuple[list, tuple | None, int]:
@@ -143,36 +152,69 @@ def outline(mask: np.ndarray) -> tuple[list, tuple | None, int]:
     return [c.reshape(-1, 2) for c in contours], (int(x), int(y), int(x + w), int(y + h)), int(cv2.countNonZero(mask))
 
 
-def segment(image: np.ndarray, background: np.ndarray, config: SilhouetteConfig = SilhouetteConfig()) -> Silhouette:
-    """Silhouette of the person in ``image`` (H, W, 3) against ``background`` (H, W, 3), both uint8."""
-    diff = colour_difference(image, background)
-    thr = auto_threshold(diff, config)
-    mask, contours, bbox, area = clean_mask(foreground(diff, thr), config)
+def segment(image: np.ndarray, background: np.ndarray, config: SilhouetteConfig = SilhouetteConfig(),
+            roi: tuple[int, int, int, int] | None = None) -> Silhouette:
+    """Silhouette of the person in ``image`` (H, W, 3) against ``background`` (H, W, 3), both uint8.
+
+    ``roi`` (x0, y0, x1, y1): where to look first (e.g. the previous frame's box grown by the motion to
+    expect). When the person found there comes within a few pixels of a side of the box that is not the
+    image border, or nothing is found, the whole image is segmented instead, so the guess changes the
+    cost, not the result.
+    """
+    if image.shape != background.shape:
+        raise ValueError(f"image {image.shape} and background {background.shape} differ in size")
+    thr = auto_threshold(image, background, config)
+    h, w = image.shape[:2]
+    if roi is not None:
+        x0, y0, x1, y1 = max(0, roi[0]), max(0, roi[1]), min(w, roi[2]), min(h, roi[3])
+        if x1 > x0 and y1 > y0 and (x1 - x0) * (y1 - y0) < h * w:
+            sil = _segment_box(image, background, thr, config, (x0, y0, x1, y1))
+            if sil is not None:
+                return sil
+    return _segment_box(image, background, thr, config, (0, 0, w, h))
+
+
+def _segment_box(image, background, thr: float, config: SilhouetteConfig, box) -> Silhouette | None:
+    """``segment`` inside ``box`` (x0, y0, x1, y1); None when the box is a part of the image and the
+    person is not found well inside it."""
+    h, w = image.shape[:2]
+    x0, y0, x1, y1 = box
+    diff = colour_difference(image[y0:y1, x0:x1], background[y0:y1, x0:x1])
+    mask, contours, bbox, area = clean_mask(foreground(diff, thr), config, h * w)
     if config.edge_fraction and bbox is not None:
         mask = sharpen_edges(diff, mask, bbox, config.edge_fraction)
         contours, bbox, area = outline(mask)
     if config.refine and bbox is not None:
         mask = refine_levelset(diff, mask, bbox, thr, config.levelset_iterations)
-        mask, contours, bbox, area = clean_mask(mask, dataclasses.replace(config, open_px=0, close_px=0))
+        mask, contours, bbox, area = clean_mask(mask, dataclasses.replace(config, open_px=0, close_px=0), h * w)
+    if (x1 - x0, y1 - y0) != (w, h):
+        guard = max(config.open_px, config.close_px, 2)  # morphology near a cut edge would differ
+        if bbox is None or (x0 > 0 and bbox[0] < guard) or (y0 > 0 and bbox[1] < guard) or \
+                (x1 < w and bbox[2] > x1 - x0 - guard) or (y1 < h and bbox[3] > y1 - y0 - guard):
+            return None
+        full = np.zeros((h, w), dtype=np.uint8)
+        full[y0:y1, x0:x1] = mask
+        mask = full
+        contours = [c + np.array([x0, y0], dtype=c.dtype) for c in contours]
+        bbox = (bbox[0] + x0, bbox[1] + y0, bbox[2] + x0, bbox[3] + y0)
     return Silhouette(mask, contours, bbox, area, thr)
 
 
 def sharpen_edges(diff: np.ndarray, mask: np.ndarray, bbox, fraction: float, margin: int = 4) -> np.ndarray:
-    """``mask`` without the boundary pixels whose max-channel difference is below ``fraction`` of the
-    largest difference of the interior pixels around them (5x5), inside ``bbox`` grown by ``margin``."""
+    """``mask`` without the boundary pixels whose colour difference ``diff`` (H, W) is below ``fraction``
+    of the largest difference of the interior pixels around them (5x5), inside ``bbox`` grown by
+    ``margin``."""
     h, w = mask.shape
     x0, y0, x1, y1 = bbox
     x0, y0, x1, y1 = max(0, x0 - margin), max(0, y0 - margin), min(w, x1 + margin), min(h, y1 + margin)
     m = mask[y0:y1, x0:x1]
     d = diff[y0:y1, x0:x1]
-    if d.ndim == 3:
-        d = cv2.max(cv2.max(d[:, :, 0], d[:, :, 1]), d[:, :, 2])
     inner = cv2.erode(m, _SQUARE3)
     band = cv2.subtract(m, inner)
     local = cv2.dilate(cv2.bitwise_and(d, inner), _SQUARE5)
-    weak = (band > 0) & (d.astype(np.float32) < fraction * local.astype(np.float32))
+    weak = cv2.compare(d.astype(np.float32), cv2.multiply(local, fraction, dtype=cv2.CV_32F), cv2.CMP_LT)
     out = mask.copy()
-    out[y0:y1, x0:x1][weak] = 0
+    out[y0:y1, x0:x1] = cv2.subtract(m, cv2.bitwise_and(band, weak))
     return out
 
 
@@ -181,8 +223,8 @@ _SQUARE5 = cv2.getStructuringElement(cv2.MORPH_RECT, (5, 5))
 
 
 def refine_levelset(diff: np.ndarray, mask: np.ndarray, bbox, threshold: float, iterations: int, margin: int = 8) -> np.ndarray:
-    """Level-set refinement of ``mask`` (morphological Chan-Vese on the difference image, inside the
-    person's box plus ``margin``); returns a new (H, W) uint8 mask."""
+    """Level-set refinement of ``mask`` (morphological Chan-Vese on the colour difference ``diff`` (H, W),
+    inside the person's box plus ``margin``); returns a new (H, W) uint8 mask."""
     from skimage.segmentation import morphological_chan_vese
 
     h, w = mask.shape
@@ -190,7 +232,6 @@ def refine_levelset(diff: np.ndarray, mask: np.ndarray, bbox, threshold: float, 
     x0, y0 = max(0, x0 - margin), max(0, y0 - margin)
     x1, y1 = min(w, x1 + margin), min(h, y1 + margin)
     d = diff[y0:y1, x0:x1]
-    d = d.max(axis=2) if d.ndim == 3 else d
     roi = np.minimum(d.astype(np.float64), 3.0 * threshold) / (3.0 * threshold)
     ls = morphological_chan_vese(roi, iterations, init_level_set=(mask[y0:y1, x0:x1] > 0).astype(np.int8), smoothing=1)
     out = np.zeros_like(mask)
