@@ -171,8 +171,7 @@ class Kinematics:
 
     params (P,); rest_joints (J, 3); rot (J, 3, 3) world rotation of each joint; pos (J, 3) posed joint
     centres; transforms (J, 3, 4) skinning transforms; dof_axes (D, 3) world rotation axis of each DOF;
-    rot_axes (3, 3) rows = world axes of the global rotation parameters; joint_shape_term (J, 3 t):
-    d P_j/d b - R_j d J_j/d b (posed joint centres and rest joints by shape), None when not needed.
+    rot_axes (3, 3) rows = world axes of the global rotation parameters.
     """
 
     params: np.ndarray
@@ -182,7 +181,6 @@ class Kinematics:
     transforms: np.ndarray
     dof_axes: np.ndarray
     rot_axes: np.ndarray
-    joint_shape_term: np.ndarray | None
 
 
 @dataclass(frozen=True)
@@ -261,7 +259,9 @@ class BodyModel:
                             else np.zeros((0, J, 3)))
         self.joint_basis_flat = self.joint_basis.reshape(self.n_shape, -1)
         self.joint_basis_jt = np.ascontiguousarray(np.moveaxis(self.joint_basis, 0, -1))  # (J, 3, t)
-        self.joint_basis_offsets = self.joint_basis_jt - self.joint_basis_jt[np.maximum(self.parents, 0)]
+        # per joint the shape motion of its offset from the parent (the root: of its position)
+        self.joint_basis_offsets = self.joint_basis_jt - np.where(self.parents[:, None, None] >= 0,
+                                                                  self.joint_basis_jt[self.parents], 0.0)
         self.skin_idx = asset.skin_joint_indices.astype(np.intp)
         self.skin_w = asset.skin_joint_weights.astype(np.float64)
         self.weights = np.zeros((k, J))  # (k, J) dense skin weights
@@ -274,6 +274,7 @@ class BodyModel:
                 desc[p, j] = True
                 p = self.parents[p]
         self.descendants = desc
+        self.ancestors = desc.T.astype(np.float64)  # ancestors[j, a] = 1: a is j or above it
         self.dof_membership = desc[self.dofs.joints].T.astype(np.float64)  # (J, D): joint j moves with DOF d
         self.faces = asset.faces.astype(np.int64)
         self.dof_unit = np.eye(3)[self.dofs.axes]
@@ -330,8 +331,8 @@ class BodyModel:
                          self.dominant_joint[ids])
 
     # ------------------------------------------------------------- forward
-    def kinematics(self, params: np.ndarray, shape_jacobian: bool = True) -> Kinematics:
-        """The skeleton posed for ``params`` (P,); ``shape_jacobian`` also gives the joints' shape term."""
+    def kinematics(self, params: np.ndarray) -> Kinematics:
+        """The skeleton posed for ``params`` (P,)."""
         params = np.asarray(params, dtype=np.float64)
         D = self.n_dof
         t, w, angles, b = params[:3], params[3:6], params[6:6 + D], params[6 + D:]
@@ -342,18 +343,16 @@ class BodyModel:
         pose[self.dofs.joints, self.dofs.axes] = angles
         local = self.frames @ rodrigues(pose) @ self.frames_t
         rot = np.empty((J, 3, 3))
-        pos = np.empty((J, 3))
-        r = self.root
-        rot[r] = local[r]
-        pos[r] = j_rest[r] + t
-        off = (j_rest - j_rest[np.maximum(self.parents, 0)])[:, :, None]
+        rot[self.root] = local[self.root]
         for level, p in self.level_parents:
-            rp = rot[p]
-            rot[level] = rp @ local[level]
-            pos[level] = (rp @ off[level])[:, :, 0] + pos[p]
+            rot[level] = rot[p] @ local[level]
+        # a joint's position: the sum over its ancestors a (itself included) of R_parent(a) (J_a - J_parent(a))
+        parent_rot = np.concatenate([rot, np.eye(3)[None]])[self.parents]  # the root's "parent" is the identity
+        off = j_rest - np.where(self.parents[:, None] >= 0, j_rest[self.parents], 0.0)
+        pos = self.ancestors @ np.einsum("jab,jb->ja", parent_rot, off) + t
         A = np.empty((J, 3, 4))
         A[:, :, :3] = rot
-        A[:, :, 3] = pos - (rot @ j_rest[:, :, None])[:, :, 0]
+        A[:, :, 3] = pos - np.einsum("jab,jb->ja", rot, j_rest)
         # world axes of the DOFs: rot[parent] @ frame @ J_l(theta) e_axis, with
         # J_l(theta) e = e + c1 theta x e + c2 theta x (theta x e)
         th = pose[self.dofs.joints]
@@ -365,15 +364,14 @@ class BodyModel:
         e = self.dof_unit
         te = cross(th, e)
         col = e + c1 * te + c2 * cross(th, te)
-        dof_axes = ((rot[self.dof_parents] @ self.dof_frames) @ col[:, :, None])[:, :, 0]
-        term = None
-        if shape_jacobian and self.n_shape:
-            dpos = np.empty((J, 3, self.n_shape))
-            dpos[r] = self.joint_basis_jt[r]
-            for level, p in self.level_parents:
-                dpos[level] = rot[p] @ self.joint_basis_offsets[level] + dpos[p]
-            term = (dpos - rot @ self.joint_basis_jt).reshape(J, -1)
-        return Kinematics(params, j_rest, rot, pos, A, dof_axes, left_jacobian(w).T, term)
+        dof_axes = np.einsum("dab,db->da", parent_rot[self.dofs.joints] @ self.dof_frames, col)
+        return Kinematics(params, j_rest, rot, pos, A, dof_axes, left_jacobian(w).T)
+
+    def joint_shape_term(self, kin: Kinematics) -> np.ndarray:
+        """(J, 3 t): d P_j/d b - R_j d J_j/d b, how shape moves each posed joint beyond its rotation."""
+        parent_rot = np.concatenate([kin.rot, np.eye(3)[None]])[self.parents]
+        dpos = self.ancestors @ (parent_rot @ self.joint_basis_offsets).reshape(self.n_joints, -1)
+        return dpos - (kin.rot @ self.joint_basis_jt).reshape(self.n_joints, -1)
 
     def skin(self, kin: Kinematics, vset: VertexSet) -> PosedBody:
         """Linear blend skinning of the vertices of ``vset`` by ``kin``."""
@@ -386,10 +384,10 @@ class BodyModel:
         v = np.einsum("nij,nj->ni", rot, rest) + blended[:, :, 3]
         return PosedBody(vset, kin, v, rest, rot)
 
-    def evaluate(self, params: np.ndarray, vids: np.ndarray | None = None, shape_jacobian: bool = True) -> PosedBody:
+    def evaluate(self, params: np.ndarray, vids: np.ndarray | None = None) -> PosedBody:
         """Pose the body for ``params`` (P,); vertices only for ``vids`` (n,) when given (else all)."""
         vset = self.all_vertices if vids is None else self.vertex_set(vids)
-        return self.skin(self.kinematics(params, shape_jacobian), vset)
+        return self.skin(self.kinematics(params), vset)
 
     def joints(self, body: PosedBody) -> np.ndarray:
         """(J, 3) posed joint centres."""
@@ -400,9 +398,8 @@ class BodyModel:
         """Rows ``force_i . d v_i / d params`` (n, P), one per vertex of ``body``, for 3-vectors ``force`` (n, 3).
 
         With ``force = J_proj^T grad(distance)`` these are the Jacobian rows of the distance residuals.
-        Shape columns are zero when ``with_shape`` is False (or the kinematics has no shape term);
-        ``seed_shape`` gives the seed's shape rows ``(R_i^T force_i) . e_i`` (PCA directions at the
-        vertex, rotated, joints' shape motion ignored).
+        Shape columns are zero when ``with_shape`` is False; ``seed_shape`` gives the seed's shape rows
+        ``(R_i^T force_i) . e_i`` (PCA directions at the vertex, rotated, joints' shape motion ignored).
         """
         kin, vs, f = body.kin, body.vset, force
         N = f.shape[0]
@@ -420,12 +417,12 @@ class BodyModel:
             t1 = ((g.reshape(-1, 3) @ kin.dof_axes.T).reshape(N, -1, D) * vs.dof_weights).sum(axis=1)
             c = cross(kin.dof_axes, kin.pos[self.dofs.joints])  # u_d x P_d  (D, 3)
             out[:, 6:6 + D] = t1 - vs.dof_weight_sums * (f @ c.T)
-        if with_shape and self.n_shape and (seed_shape or kin.joint_shape_term is not None):
+        if with_shape and self.n_shape:
             # d v_i / d b = sum_s w_s (R_s (B_i - dJ_s) + dP_s) = Rb_i B_i + W_i (dP - R dJ)
             rbf = np.einsum("nyx,ny->nx", body.blended_rot, f)  # Rb^T f
             rows_b = np.einsum("nc,nct->nt", rbf, vs.basis)
             if not seed_shape:
-                jt = (vs.weights @ kin.joint_shape_term).reshape(N, 3, self.n_shape)
+                jt = (vs.weights @ self.joint_shape_term(kin)).reshape(N, 3, self.n_shape)
                 rows_b += np.einsum("nc,nct->nt", f, jt)
             out[:, 6 + D:] = rows_b
         return out

@@ -40,7 +40,7 @@ class Camera:
 
     Attributes:
         name: camera name (as in the calibration and the image folders).
-        K: (3, 3) float64 intrinsic matrix, pixels.
+        K: (3, 3) float64 intrinsic matrix, pixels (no skew: K[0, 1] = 0).
         dist: (5,) float64 distortion (k1, k2, p1, p2, k3).
         R: (3, 3) float64 world-to-camera rotation.
         T: (3,) float64 world-to-camera translation, metres (``x_cam = R X + T``).
@@ -79,7 +79,9 @@ class Camera:
         return self._project(points, jacobian=True)
 
     def _project(self, points, jacobian):
-        return _project(np.asarray(points, dtype=np.float64), self.K, self.dist, self.R, self.T, jacobian)
+        K = self.K
+        return _project(np.asarray(points, dtype=np.float64), (K[0, 0], K[1, 1], K[0, 2], K[1, 2]), self.dist, self.R,
+                        self.T, jacobian)
 
     def pixel_rays(self, uv: np.ndarray) -> np.ndarray:
         """Unit world-space ray directions (N, 3) through pixels (N, 2), distortion removed."""
@@ -106,10 +108,21 @@ class CameraStack:
         self.centres = np.stack([c.centre for c in cameras])
         self.sizes = np.array([[c.width, c.height] for c in cameras], dtype=np.float64)
 
+    def project_all(self, points: np.ndarray, cams: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixels (C, N, 2) and in-front mask (C, N) of every point (N, 3) in each of the cameras ``cams`` (C,)."""
+        cams = np.asarray(cams, dtype=np.intp)
+        xc = points @ self.R[cams].transpose(0, 2, 1) + self.T[cams][:, None, :]
+        K = self.K[cams]
+        intr = np.stack([K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]])[:, :, None]
+        uv, _, valid = _pixels(xc, intr, self.dist[cams].T[:, :, None])
+        return uv, valid
+
     def rows(self, cam: np.ndarray) -> RowCameras:
         """The parameters of camera ``cam[i]`` (N,) for each row i, gathered once for repeated projections."""
         cam = np.asarray(cam, dtype=np.intp)
-        return RowCameras(self.K[cam], self.dist[cam], self.R[cam], self.T[cam])
+        K = self.K[cam]
+        intr = np.stack([K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]])
+        return RowCameras(intr, np.ascontiguousarray(self.dist[cam].T), self.R[cam], self.T[cam])
 
     def project_rows(self, points: np.ndarray, cam: np.ndarray, jacobian: bool = True):
         """Pixels (N, 2), d(uv)/dX (N, 2, 3) (None without ``jacobian``) and in-front mask (N,) of world
@@ -119,9 +132,10 @@ class CameraStack:
 
 @dataclass(frozen=True, eq=False)
 class RowCameras:
-    """Per-row camera parameters: K (N, 3, 3), dist (N, 5), R (N, 3, 3), T (N, 3)."""
+    """Per-row camera parameters: intrinsics (4, N) fx, fy, cx, cy; dist (5, N) k1, k2, p1, p2, k3;
+    R (N, 3, 3); T (N, 3)."""
 
-    K: np.ndarray
+    intrinsics: np.ndarray
     dist: np.ndarray
     R: np.ndarray
     T: np.ndarray
@@ -129,50 +143,45 @@ class RowCameras:
     def project(self, points: np.ndarray, jacobian: bool = True):
         """Pixels (N, 2), d(uv)/dX (N, 2, 3) (None without ``jacobian``) and in-front mask (N,) of
         ``points`` (N, 3), row i by its own camera."""
-        return _project(points, self.K, self.dist, self.R, self.T, jacobian)
+        return _project(points, self.intrinsics, self.dist, self.R, self.T, jacobian)
 
 
-def _project(X, K, dist, R, T, jacobian):
-    """Projection with distortion; K (.., 3, 3), dist (.., 5), R (.., 3, 3), T (.., 3) per row or shared."""
+def _project(X, intrinsics, dist, R, T, jacobian):
+    """Projection with distortion of points X (N, 3): intrinsics fx, fy, cx, cy and dist k1, k2, p1, p2,
+    k3 as scalars (one camera) or (N,) rows (a camera per point), R (3, 3) or (N, 3, 3), T (3,) or (N, 3)."""
     xc = np.einsum("nij,nj->ni", R, X) + T if R.ndim == 3 else X @ R.T + T
-    z = xc[:, 2]
+    return _pixels(xc, intrinsics, dist, R if jacobian else None)
+
+
+def _pixels(xc, intrinsics, dist, R=None):
+    """Pixels (..., 2), d(uv)/dX (..., 2, 3) (None without ``R``, the rotation(s) that gave ``xc``) and
+    in-front mask (...) of camera coordinates ``xc`` (..., 3); camera parameters broadcast against
+    ``xc[..., 0]``."""
+    z = xc[..., 2]
     valid = z > 1e-6
     iz = 1.0 / np.where(valid, z, 1.0)
-    x = xc[:, 0] * iz
-    y = xc[:, 1] * iz
-    d = dist.T if dist.ndim == 2 else dist
-    k1, k2, p1, p2, k3 = d[0], d[1], d[2], d[3], d[4]
+    x = xc[..., 0] * iz
+    y = xc[..., 1] * iz
+    fx, fy, cx, cy = intrinsics
+    k1, k2, p1, p2, k3 = dist
     x2, y2, xy = x * x, y * y, x * y
     r2 = x2 + y2
     radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
     xd = x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * x2)
     yd = y * radial + p1 * (r2 + 2.0 * y2) + 2.0 * p2 * xy
-    if K.ndim == 3:
-        fx, s, cx, fy, cy = K[:, 0, 0], K[:, 0, 1], K[:, 0, 2], K[:, 1, 1], K[:, 1, 2]
-    else:
-        fx, s, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
-    uv = np.empty((xc.shape[0], 2))
-    uv[:, 0] = fx * xd + s * yd + cx
-    uv[:, 1] = fy * yd + cy
-    if not jacobian:
+    uv = np.stack([fx * xd + cx, fy * yd + cy], axis=-1)
+    if R is None:
         return uv, None, valid
+    # d(uv)/dX = A N R: A = d(uv)/d(x, y) (distortion and focal lengths), N R = d(x, y)/dX, whose rows are
+    # (R_0 - x R_2) / z and (R_1 - y R_2) / z
     drad = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
-    cross_term = 2.0 * xy * drad + 2.0 * p1 * x + 2.0 * p2 * y
-    dxd_dx = radial + 2.0 * x2 * drad + 2.0 * p1 * y + 6.0 * p2 * x
-    dyd_dy = radial + 2.0 * y2 * drad + 6.0 * p1 * y + 2.0 * p2 * x
-    a00 = fx * dxd_dx + s * cross_term
-    a01 = fx * cross_term + s * dyd_dy
-    a10 = fy * cross_term
-    a11 = fy * dyd_dy
-    # d(x, y)/d(xc) = [[iz, 0, -x iz], [0, iz, -y iz]]; then d(xc)/dX = R
-    j = np.empty((xc.shape[0], 2, 3))
-    j[:, 0, 0] = a00 * iz
-    j[:, 0, 1] = a01 * iz
-    j[:, 0, 2] = -(a00 * x + a01 * y) * iz
-    j[:, 1, 0] = a10 * iz
-    j[:, 1, 1] = a11 * iz
-    j[:, 1, 2] = -(a10 * x + a11 * y) * iz
-    return uv, j @ R, valid
+    c = 2.0 * xy * drad + 2.0 * p1 * x + 2.0 * p2 * y  # d xd/dy = d yd/dx
+    a00 = fx * (radial + 2.0 * x2 * drad + 2.0 * p1 * y + 6.0 * p2 * x)
+    a11 = fy * (radial + 2.0 * y2 * drad + 6.0 * p1 * y + 2.0 * p2 * x)
+    q0 = (R[..., 0, :] - x[..., None] * R[..., 2, :]) * iz[..., None]
+    q1 = (R[..., 1, :] - y[..., None] * R[..., 2, :]) * iz[..., None]
+    j = np.stack([a00[..., None] * q0 + (fx * c)[..., None] * q1, (fy * c)[..., None] * q0 + a11[..., None] * q1], axis=-2)
+    return uv, j, valid
 
 
 # ------------------------------------------------------------------ checks

@@ -137,40 +137,33 @@ def rasterise(uv: np.ndarray, faces: np.ndarray, shape: tuple[int, int], origin=
 _CLOSE = cv2.getStructuringElement(cv2.MORPH_RECT, (3, 3))
 
 
-def coverage_grid(uv: np.ndarray, faces: np.ndarray, box, cell: float) -> np.ndarray:
-    """Coarse (h, w) uint8 occupancy of the projected mesh over ``box`` (x0, y0, x1, y1): every vertex
-    and face centre splatted into cells of ``cell`` pixels, then closed (one cell)."""
-    x0, y0, x1, y1 = box
-    w = max(1, int(np.ceil((x1 - x0) / cell)) + 1)
-    h = max(1, int(np.ceil((y1 - y0) / cell)) + 1)
-    cen = (uv[faces[:, 0]] + uv[faces[:, 1]] + uv[faces[:, 2]]) * (1.0 / 3.0)
-    pts = np.concatenate([uv, cen])
-    ix = ((pts[:, 0] - x0) * (1.0 / cell)).astype(np.intp)
-    iy = ((pts[:, 1] - y0) * (1.0 / cell)).astype(np.intp)
-    ok = (ix >= 0) & (iy >= 0) & (ix < w) & (iy < h)
-    grid = np.zeros((h, w), dtype=np.uint8)
-    grid[iy[ok], ix[ok]] = 255
-    return cv2.morphologyEx(grid, cv2.MORPH_CLOSE, _CLOSE)
-
-
-def on_outline(uv_vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray, outward: np.ndarray,
-               cell: float = 4.0, probe: float = 2.0) -> np.ndarray:
-    """(n,) bool: which contour points ``uv`` (n, 2) lie on the model's outer outline.
+def on_outline(uv_vertices: np.ndarray, faces: np.ndarray, cam: np.ndarray, uv: np.ndarray, outward: np.ndarray,
+               image_size: tuple[int, int], cell: float = 4.0, probe: float = 2.0) -> np.ndarray:
+    """(n,) bool: which contour points ``uv`` (n, 2), seen in cameras ``cam`` (n,), lie on the model's
+    outer outline.
 
     A point is on the outline when the cell ``probe`` cells beyond it along its projected outward normal
-    ``outward`` (n, 2, unit) is not covered by the projected model (``coverage_grid`` of all vertices
-    ``uv_vertices`` (k, 2) and ``faces``). Folds shallower than about ``probe * cell`` pixels are not
-    detected; this replaces exact rasterisation, which costs ~100x more.
+    ``outward`` (n, 2, unit) is not covered by the projected model in its camera: all vertices
+    ``uv_vertices`` (C, k, 2) and the centres of ``faces`` splatted into cells of ``cell`` pixels over the
+    model's box plus a margin, then closed by one cell. The C cameras' grids are stacked in one image, so
+    that one splat and one closing serve them all. Folds shallower than about ``probe * cell`` pixels are
+    not detected; this replaces exact rasterisation, which costs ~100x more.
     """
-    lo = uv.min(axis=0) - 2 * probe * cell
-    hi = uv.max(axis=0) + 2 * probe * cell
-    box = (lo[0], lo[1], hi[0], hi[1])
-    grid = coverage_grid(uv_vertices, faces, box, cell)
-    p = uv + (probe * cell) * outward
-    ix = ((p[:, 0] - box[0]) * (1.0 / cell)).astype(np.intp)
-    iy = ((p[:, 1] - box[1]) * (1.0 / cell)).astype(np.intp)
-    h, w = grid.shape
-    inside = (ix >= 0) & (iy >= 0) & (ix < w) & (iy < h)
+    C = uv_vertices.shape[0]
+    centres = (np.take(uv_vertices, faces[:, 0], axis=1) + np.take(uv_vertices, faces[:, 1], axis=1)
+               + np.take(uv_vertices, faces[:, 2], axis=1)) * (1.0 / 3.0)
+    pts = np.concatenate([uv_vertices, centres], axis=1)
+    margin = 2.0 * probe * cell
+    lo = pts.min(axis=1) - margin  # (C, 2) grid origin of each camera
+    size = np.ceil((pts.max(axis=1) + margin - lo) / cell).astype(int) + 1
+    w, h = size.max(axis=0)
+    h += 1  # an empty row between the cameras' grids, which the closing does not cross
+    cells = ((pts - lo[:, None, :]) * (1.0 / cell)).astype(np.intp)
+    grid = np.zeros((C * h, w), dtype=np.uint8)
+    grid[cells[:, :, 1] + (h * np.arange(C))[:, None], cells[:, :, 0]] = 255
+    grid = cv2.morphologyEx(grid, cv2.MORPH_CLOSE, _CLOSE)
+    p = ((uv + (probe * cell) * outward - lo[cam]) * (1.0 / cell)).astype(np.intp)
+    inside = (p[:, 0] >= 0) & (p[:, 1] >= 0) & (p[:, 0] < size[cam, 0]) & (p[:, 1] < size[cam, 1])
     covered = np.zeros(uv.shape[0], dtype=bool)
-    covered[inside] = grid[iy[inside], ix[inside]] > 0
+    covered[inside] = grid[p[inside, 1] + h * cam[inside], p[inside, 0]] > 0
     return ~covered

@@ -1,10 +1,13 @@
 """Signed 2D distance fields to a silhouette's contour, and their bilinear sampling with gradients.
 
 Values are pixels, negative inside the silhouette and positive outside; the zero level lies half-way
-between the last person pixel and the first background pixel. Two methods:
+between the last person pixel and the first background pixel. Three methods:
 
 - ``edt``: exact Euclidean distance transform (OpenCV ``distanceTransform``, ``DIST_MASK_PRECISE``) to
   the silhouette's boundary pixels, signed by the mask (one transform per camera);
+- ``chamfer``: the same with OpenCV's 5x5 chamfer approximation of the Euclidean distance
+  (``DIST_MASK_5``), ~3x faster; it departs from the exact distance by under 0.1 px within 5 px of the
+  contour, where the fit's points end up, and by ~2 % of the distance farther out;
 - ``fmm``: the Fast Marching Method (scikit-fmm), the seed's choice, with sub-pixel interpolation of the
   zero level; optionally limited to a narrow band.
 
@@ -21,7 +24,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-METHODS = ("edt", "fmm")
+METHODS = ("edt", "chamfer", "fmm")
 _CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 
 
@@ -131,14 +134,14 @@ def crop_box(bbox, shape, margin: int) -> tuple[int, int, int, int]:
     return max(0, x0 - margin), max(0, y0 - margin), min(w, x1 + margin), min(h, y1 + margin)
 
 
-def signed_edt(mask: np.ndarray) -> np.ndarray:
-    """Signed exact Euclidean distance (H, W) float32 to the boundary of ``mask`` (uint8, 255 = inside)."""
+def signed_edt(mask: np.ndarray, exact: bool = True) -> np.ndarray:
+    """Signed Euclidean distance (H, W) float32 to the boundary of ``mask`` (uint8, 255 = inside): exact,
+    or (``exact=False``) by the 5x5 chamfer approximation."""
     inner = cv2.erode(mask, _CROSS, borderType=cv2.BORDER_REPLICATE)
     seeds = cv2.bitwise_not(cv2.subtract(mask, inner))  # 0 on the boundary pixels, 255 elsewhere
-    d = cv2.distanceTransform(seeds, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    d = cv2.distanceTransform(seeds, cv2.DIST_L2, cv2.DIST_MASK_PRECISE if exact else cv2.DIST_MASK_5)
     out = d - 0.5
-    inside = mask > 0
-    out[inside] = -(d[inside] + 0.5)
+    np.subtract(-0.5, d, out=out, where=mask > 0)
     return out
 
 
@@ -158,7 +161,8 @@ def signed_fmm(mask: np.ndarray, narrow: float | None = None) -> np.ndarray:
 def distance_field(mask: np.ndarray, bbox, method: str = "edt", margin: int = 48, narrow: float | None = None) -> DistanceField | None:
     """Signed distance field of ``mask`` (H, W) uint8 around ``bbox`` (x0, y0, x1, y1); None when empty.
 
-    ``method`` is ``edt`` or ``fmm``; ``margin`` pixels of background are kept around the person.
+    ``method`` is ``edt``, ``chamfer`` or ``fmm``; ``margin`` pixels of background are kept around the
+    person; ``narrow``: the FMM's band (pixels).
     """
     if method not in METHODS:
         raise ValueError(f"unknown distance method {method!r}; expected one of {', '.join(METHODS)}")
@@ -166,10 +170,5 @@ def distance_field(mask: np.ndarray, bbox, method: str = "edt", margin: int = 48
         return None
     x0, y0, x1, y1 = crop_box(bbox, mask.shape, margin)
     crop = mask[y0:y1, x0:x1]
-    values = signed_edt(crop) if method == "edt" else signed_fmm(crop, narrow)
+    values = signed_fmm(crop, narrow) if method == "fmm" else signed_edt(crop, exact=method == "edt")
     return DistanceField(values, x0, y0)
-
-
-def full_frame_distance(mask: np.ndarray, method: str = "edt") -> np.ndarray:
-    """The bare signed distance transform of a whole frame (H, W) float32 (reference timing)."""
-    return signed_edt(mask) if method == "edt" else signed_fmm(mask)

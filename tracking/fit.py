@@ -32,15 +32,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from .body import BodyModel, Kinematics, PosedBody, VertexSet
 from .cameras import Camera, CameraStack, RowCameras
-from .contour import EdgeTopology, decimated_subset, edge_topology, face_normals, rasterise, vertex_normals
+from .contour import EdgeTopology, decimated_subset, edge_topology, face_normals, on_outline, rasterise, vertex_normals
 from .distance import DistanceField, FieldStack
 
-_CLOSE3 = cv2.getStructuringElement(cv2.MORPH_RECT, (3, 3))
 
 SOLVERS = ("lm", "seed")
 LOSSES = ("huber", "cauchy", "l2")
@@ -53,9 +51,6 @@ class FitConfig:
 
     iterations: solver steps per frame (seed: 5); refresh: re-select correspondences every this many
         iterations (0 = once per frame); solver: ``lm`` or ``seed``; shape: estimate the shape.
-    tolerance_deg: stop a frame's iterations early once an accepted step moves no joint angle and no
-        rotation by more than this (degrees) and the translation by less than 1 mm per degree of it
-        (0 = always run ``iterations``).
     loss / loss_scale_px: robust loss on the residuals and its scale (pixels).
     damping: initial Levenberg-Marquardt damping (relative to the diagonal).
     shape_prior: weight of ``|b|^2`` (b in sigma) against the mean squared residual (px^2).
@@ -80,7 +75,6 @@ class FitConfig:
     refresh: int = 2
     solver: str = "lm"
     shape: bool = True
-    tolerance_deg: float = 0.0
     loss: str = "huber"
     loss_scale_px: float = 2.0
     damping: float = 1e-3
@@ -107,8 +101,8 @@ class FitConfig:
             raise ValueError(f"unknown loss {self.loss!r}; expected one of {', '.join(LOSSES)}")
         if self.visibility not in VISIBILITY:
             raise ValueError(f"unknown visibility {self.visibility!r}; expected one of {', '.join(VISIBILITY)}")
-        if self.iterations < 0 or self.refresh < 0 or self.tolerance_deg < 0:
-            raise ValueError("iterations, refresh and tolerance_deg must be >= 0")
+        if self.iterations < 0 or self.refresh < 0:
+            raise ValueError("iterations and refresh must be >= 0")
 
 
 @dataclass
@@ -290,90 +284,77 @@ class Fitter:
 
     # ------------------------------------------------------------- correspondences
     def correspondences(self, proxy: PosedBody, views: list[View], stack: CameraStack) -> Correspondences:
-        """Residual rows chosen on ``proxy``, the posed proxy mesh (``self.proxy``), camera by camera."""
+        """Residual rows chosen on ``proxy``, the posed proxy mesh (``self.proxy``), for all cameras at once."""
         cfg = self.config
         topo = self.topo
         v = proxy.vertices
+        active = np.array([c for c, view in enumerate(views) if view.field is not None], dtype=np.intp)
         normals = face_normals(v, topo.faces)
-        active = [c for c, view in enumerate(views) if view.field is not None]
-        # front-facing triangles per camera, then contour-generator edges
+        # front-facing triangles per camera, then contour-generator edges and their vertices
         facing = (np.einsum("ij,ij->i", np.take(v, topo.faces[:, 0], axis=0), normals)[None, :]
                   - stack.centres[active] @ normals.T) < 0.0
         fa = facing[:, topo.edge_faces[:, 0]]
         on = (fa != facing[:, topo.edge_faces[:, 1]]) | (topo.boundary[None, :] & fa)
-        field_rows, image_rows = [], []  # (proxy vertex positions, camera, normals[, targets]) per camera
+        ce, ee = np.nonzero(on)
+        flags = np.zeros((active.size, v.shape[0]), dtype=bool)
+        flags[ce, topo.edges[ee, 0]] = True
+        flags[ce, topo.edges[ee, 1]] = True
+        gc, gv = np.nonzero(flags)  # generator rows, camera by camera: position in ``active``, proxy vertex
+        uv_all, front = stack.project_all(v, active)
+        uv = uv_all[gc, gv]
+        # outward image normals: the image direction of each skinned normal (a 1 cm step along it)
+        vn = np.einsum("nij,nj->ni", np.take(proxy.blended_rot, gv, axis=0), self.proxy_rest_normals[gv])
+        out = stack.rows(active[gc]).project(np.take(v, gv, axis=0) + 0.01 * vn, jacobian=False)[0] - uv
+        out /= np.maximum(np.sqrt((out * out).sum(axis=1, keepdims=True)), 1e-12)
+        size = stack.sizes[active[gc]] - 1.0 - cfg.border_px
+        keep = front[gc, gv] & (uv[:, 0] >= cfg.border_px) & (uv[:, 1] >= cfg.border_px) & (uv[:, 0] <= size[:, 0]) & (uv[:, 1] <= size[:, 1])
+        if cfg.visibility == "grid":
+            keep &= on_outline(uv_all, topo.faces, gc, uv, out, tuple(stack.sizes[active].max(axis=0)))
+        elif cfg.visibility == "raster":
+            keep &= self._outline_raster(uv_all, gc, uv, out)
+        # per camera: evenly spaced outline points, and its observed contour samples, each matched to the
+        # nearest projected contour generator (visible or not)
+        bounds = np.searchsorted(gc, np.arange(active.size + 1))
+        field, image, targets = [], [], []
         for i, c in enumerate(active):
-            cam = stack.cameras[c]
-            gen = np.unique(topo.edges[on[i]])  # contour-generator vertices (positions in the proxy)
-            if gen.size == 0:
-                continue
-            uv, jp, front = cam.project_jacobian(np.take(v, gen, axis=0))
-            vn = np.einsum("nij,nj->ni", np.take(proxy.blended_rot, gen, axis=0), self.proxy_rest_normals[gen])
-            out = np.einsum("nij,nj->ni", jp, vn)  # outward image normals
-            out /= np.maximum(np.sqrt((out * out).sum(axis=1, keepdims=True)), 1e-12)
-            b = cfg.border_px
-            keep = front & (uv[:, 0] >= b) & (uv[:, 1] >= b) & (uv[:, 0] <= cam.width - 1 - b) & (uv[:, 1] <= cam.height - 1 - b)
-            if cfg.visibility == "grid":
-                keep &= self._outline_grid(cam, v, uv, out)
-            elif cfg.visibility == "raster":
-                keep &= self._outline_raster(cam, v, uv, out)
-            sel = np.flatnonzero(keep)
+            lo, hi = bounds[i], bounds[i + 1]
+            sel = lo + np.flatnonzero(keep[lo:hi])
             if cfg.max_points and sel.size > cfg.max_points:
                 sel = sel[np.linspace(0, sel.size - 1, cfg.max_points).astype(np.intp)]
-            field_rows.append((gen[sel], np.full(sel.size, c), out[sel], np.zeros((sel.size, 2))))
+            field.append(sel)
             q = views[c].contour
-            if cfg.image_points and q is not None and len(q):
+            if cfg.image_points and q is not None and len(q) and hi > lo:
                 if len(q) > cfg.image_points:
                     q = q[np.linspace(0, len(q) - 1, cfg.image_points).astype(np.intp)]
-                # nearest projected contour generator (visible or not) of each observed contour point
-                d2 = (q * q).sum(axis=1)[:, None] - 2.0 * (q @ uv.T) + (uv * uv).sum(axis=1)[None, :]
+                u = uv[lo:hi]
+                d2 = (q * q).sum(axis=1)[:, None] - 2.0 * (q @ u.T) + (u * u).sum(axis=1)[None, :]
                 j = np.argmin(d2, axis=1)
                 ok = d2[np.arange(len(q)), j] <= cfg.match_px ** 2
-                j = j[ok]
-                image_rows.append((gen[j], np.full(j.size, c), out[j], q[ok]))
-        rows = field_rows + image_rows
-        if not rows:
-            rows = [(np.zeros(0, np.intp), np.zeros(0, np.intp), np.zeros((0, 2)), np.zeros((0, 2)))]
-        pos, cam, normal, target = (np.concatenate(a) for a in zip(*rows))
-        n_field = int(sum(r[0].size for r in field_rows))
-        N = cam.size
+                image.append(lo + j[ok])
+                targets.append(q[ok])
+        rows = np.concatenate(field + image) if field else np.zeros(0, np.intp)
+        n_field = int(sum(f.size for f in field))
+        target = np.concatenate([np.zeros((n_field, 2))] + targets).astype(np.float64)
+        N = rows.size
         row_weight = np.full(N, cfg.image_weight / max(N, 1))
         row_weight[:n_field] = 1.0 / max(N, 1)
-        return Correspondences(self.proxy.take(pos), cam, n_field, target.astype(np.float64), normal, row_weight,
-                               stack.rows(cam))
+        cam = active[gc[rows]]
+        return Correspondences(self.proxy.take(gv[rows]), cam, n_field, target, out[rows], row_weight, stack.rows(cam))
 
-    def _outline_grid(self, cam: Camera, v: np.ndarray, uv: np.ndarray, out: np.ndarray,
-                      cell: float = 4.0, probe: float = 2.0) -> np.ndarray:
-        """(n,) bool: which contour points ``uv`` (n, 2) are on the model's outer outline: the cell
-        ``probe`` cells beyond each point along its image normal ``out`` (n, 2) must not be covered by the
-        proxy's vertices ``v`` and face centres, projected and splatted into ``cell``-pixel cells over the
-        image plus a margin, then closed by one cell (``contour.on_outline``; folds shallower than ~8 px
-        are missed)."""
-        u, _ = cam.project(v)
-        f = self.topo.faces
-        u = np.concatenate([u, (np.take(u, f[:, 0], axis=0) + np.take(u, f[:, 1], axis=0) + np.take(u, f[:, 2], axis=0)) * (1.0 / 3.0)])
-        margin = 2.0 * probe * cell
-        lo = np.array([u[:, 0].min(), u[:, 1].min()]) - margin
-        w, h = (np.ceil((np.array([u[:, 0].max(), u[:, 1].max()]) + margin - lo) / cell).astype(int) + 1)
-        cells = ((u - lo) * (1.0 / cell)).astype(np.intp)
-        grid = np.zeros((h, w), dtype=np.uint8)
-        grid[cells[:, 1], cells[:, 0]] = 255
-        grid = cv2.morphologyEx(grid, cv2.MORPH_CLOSE, _CLOSE3)
-        p = ((uv + (probe * cell) * out - lo) * (1.0 / cell)).astype(np.intp)
-        inside = (p[:, 0] >= 0) & (p[:, 1] >= 0) & (p[:, 0] < w) & (p[:, 1] < h)
-        covered = np.zeros(uv.shape[0], dtype=bool)
-        covered[inside] = grid[p[inside, 1], p[inside, 0]] > 0
-        return ~covered
-
-    def _outline_raster(self, cam: Camera, v: np.ndarray, uv: np.ndarray, out: np.ndarray) -> np.ndarray:
+    def _outline_raster(self, uv_all: np.ndarray, cam: np.ndarray, uv: np.ndarray, out: np.ndarray) -> np.ndarray:
         """(n,) bool: contour points on the outer outline by exact rasterisation (slow reference)."""
-        uv_all, _ = cam.project(v)
-        lo = np.floor(uv.min(axis=0)) - 8
-        hi = np.ceil(uv.max(axis=0)) + 8
-        shape = (int(hi[1] - lo[1]) + 1, int(hi[0] - lo[0]) + 1)
-        m = rasterise(uv_all, self.topo.faces, shape, (lo[0], lo[1]))
-        p = np.clip(np.round(uv + 1.5 * out - lo).astype(int), 0, [shape[1] - 1, shape[0] - 1])
-        return m[p[:, 1], p[:, 0]] == 0
+        keep = np.ones(uv.shape[0], dtype=bool)
+        for i in range(uv_all.shape[0]):
+            sel = np.flatnonzero(cam == i)
+            if sel.size == 0:
+                continue
+            lo = np.floor(uv[sel].min(axis=0)) - 8
+            hi = np.ceil(uv[sel].max(axis=0)) + 8
+            shape = (int(hi[1] - lo[1]) + 1, int(hi[0] - lo[0]) + 1)
+            m = rasterise(uv_all[i], self.topo.faces, shape, (lo[0], lo[1]))
+            p = np.clip(np.round(uv[sel] + 1.5 * out[sel] - lo).astype(int), 0, [shape[1] - 1, shape[0] - 1])
+            keep[sel] = m[p[:, 1], p[:, 0]] == 0
+        return keep
 
     # ------------------------------------------------------------- residuals
     def residuals(self, kin: Kinematics, corr: Correspondences, fields: FieldStack, priors: Priors) -> Evaluation:
@@ -429,16 +410,14 @@ class Fitter:
         m = self.model
         do_shape = (cfg.shape if shape is None else shape) and m.n_shape > 0
         n_iter = cfg.iterations if iterations is None else iterations
-        shape_terms = do_shape and cfg.solver == "lm"  # the joints' shape motion enters the LM shape rows
         x = np.clip(np.asarray(params0, float), self.lower, self.upper)
         priors = Priors(x.copy() if prediction is None else np.asarray(prediction, float), self.pose_prior,
                         self.rest_prior, cfg.shape_prior, memory if do_shape else None, self.n_pose)
         stack = CameraStack([v.camera for v in views])
         fields = FieldStack([v.field for v in views])
-        kin = m.kinematics(x, shape_terms)
+        kin = m.kinematics(x)
         corr = self.correspondences(m.skin(kin, self.proxy), views, stack)
         ev = self.residuals(kin, corr, fields, priors)
-        tol = np.radians(cfg.tolerance_deg)
         mu = cfg.damping
         steps = it = 0
         shape_info = ne = None
@@ -448,12 +427,9 @@ class Fitter:
                 ne = self.normal_equations(ev, do_shape)
             step, info = self._step(ne, ev, mu, do_shape, priors)
             x_new = np.clip(x + step, self.lower, self.upper)
-            kin_new = m.kinematics(x_new, shape_terms)
+            kin_new = m.kinematics(x_new)
             ev_new = self.residuals(kin_new, corr, fields, priors)
-            converged = False
             if ev_new.cost <= ev.cost:
-                d = np.abs(x_new - x)
-                converged = bool(tol > 0 and d[3:self.n_pose].max(initial=0.0) < tol and d[:3].max() < tol * 0.057)
                 x, kin, ev = x_new, kin_new, ev_new
                 mu = max(mu / 3.0, 1e-7)
                 steps += 1
@@ -461,8 +437,6 @@ class Fitter:
                 ne = None
             else:
                 mu *= 8.0
-            if converged:
-                break
             if cfg.refresh and it % cfg.refresh == 0 and it < n_iter:
                 corr = self.correspondences(m.skin(kin, self.proxy), views, stack)
                 ev = self.residuals(kin, corr, fields, priors)

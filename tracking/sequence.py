@@ -29,6 +29,7 @@ from formats.atomic import OutputError, atomic_path, check_writable, write_bytes
 
 from .body import BodyModel, skeleton_roles, standing_pose, stature
 from .cameras import Camera, CalibrationError, estimate_up, load_calibration
+from .distance import METHODS as DISTANCE_METHODS
 from .distance import distance_field
 from .fit import FitConfig, Fitter, ShapeMemory, View
 from .frames import SequenceFrames, find_background, list_camera_sources, read_image
@@ -86,8 +87,8 @@ class TrackConfig:
             raise ValueError(f"unknown contour mode {self.contour!r}; expected one of {', '.join(CONTOURS)}")
         if self.background not in BACKGROUNDS:
             raise ValueError(f"unknown background mode {self.background!r}; expected one of {', '.join(BACKGROUNDS)}")
-        if self.distance not in ("edt", "fmm"):
-            raise ValueError(f"unknown distance method {self.distance!r}; expected edt or fmm")
+        if self.distance not in DISTANCE_METHODS:
+            raise ValueError(f"unknown distance method {self.distance!r}; expected one of {', '.join(DISTANCE_METHODS)}")
 
 
 # ------------------------------------------------------------------ inputs
@@ -537,7 +538,7 @@ def _track(seq_dir: Path, out_dir: Path, asset: BodyAsset, config: TrackConfig, 
         if fr.params is not None:
             params[f] = fr.params
         if config.overlays and res is not None:
-            verts = model.evaluate(res.params, shape_jacobian=False).vertices
+            verts = model.evaluate(res.params).vertices
             write_overlays(overlay_dir, f, images, cams, fr.silhouettes, verts, model, overwrite)
         per_frame.append({
             "frame": f, "status": fr.status,
