@@ -12,7 +12,7 @@ from formats import load_asset
 from tracking.body import BodyModel, dof_set, skeleton_roles, standing_pose, stature
 from tracking.cameras import (Camera, CameraStack, CalibrationError, estimate_up, load_easymocap, load_rig, look_at,
                               rig_dict, write_easymocap)
-from tracking.contour import contour_generators, decimated_subset, edge_topology, face_normals, vertex_normals
+from tracking.contour import contour_generators, decimated_subset, edge_topology, face_normals, on_outline, vertex_normals
 from tracking.distance import DistanceField, FieldStack, distance_field, signed_edt, signed_fmm
 from tracking.silhouette import SilhouetteConfig, median_background, segment
 
@@ -46,6 +46,8 @@ def test_projection_matches_opencv_and_jacobian_matches_finite_differences():
     uv2, J2, _ = stack.project_rows(X, which)
     assert np.allclose(uv2[which == 0], uv[which == 0]) and np.allclose(J2[which == 0], J[which == 0])
     assert np.allclose(uv2[which == 1], other.project(X[which == 1])[0])
+    every, front_all = stack.project_all(X, np.array([1, 0]))  # every point in each camera
+    assert np.allclose(every[0], other.project(X)[0]) and np.allclose(every[1], uv) and front_all.all()
     # rays through the projections point back at the points
     d = X - cam.centre
     assert np.allclose(cam.pixel_rays(uv), d / np.linalg.norm(d, axis=1, keepdims=True), atol=1e-7)
@@ -160,8 +162,10 @@ def test_signed_distance_fields_are_accurate_and_sampled_with_gradients():
     mask = ((xx - cx) ** 2 + (yy - cy) ** 2 <= R * R).astype(np.uint8) * 255
     true = np.hypot(xx - cx, yy - cy) - R
     band = np.abs(true) < 10
-    for values in (signed_edt(mask), signed_fmm(mask)):
+    for values in (signed_edt(mask), signed_edt(mask, exact=False), signed_fmm(mask)):
         assert np.abs(values - true)[band].mean() < 0.3
+    near = np.abs(true) < 5  # the chamfer approximation departs from the exact EDT by < 0.1 px near the contour
+    assert np.abs(signed_edt(mask, exact=False) - signed_edt(mask))[near].max() < 0.1
     f = distance_field(mask, (40, 30, 180, 160), "edt", margin=8)
     uv = np.stack([cx + (R + 3) * np.cos(np.linspace(0, 6, 40)), cy + (R + 3) * np.sin(np.linspace(0, 6, 40))], axis=1)
     d, g = f.sample(uv)
@@ -191,6 +195,13 @@ def test_silhouette_of_a_rendered_person_and_an_empty_scene():
     m, t = sil.mask > 0, truth > 0
     assert (m & t).sum() / (m | t).sum() > 0.97
     assert not sil.touches_border()
+    # looking in a box around the person gives the same silhouette; a box that cuts the person falls
+    # back to the whole image
+    x0, y0, x1, y1 = sil.bbox
+    for roi in ((x0 - 20, y0 - 20, x1 + 20, y1 + 20), (x0 + 10, y0 + 10, x1 - 10, y1 - 10)):
+        boxed = segment(img, noisy_bg, SilhouetteConfig(), roi=roi)
+        assert np.array_equal(boxed.mask, sil.mask) and boxed.bbox == sil.bbox and boxed.area == sil.area
+        assert [c.tolist() for c in boxed.contours] == [c.tolist() for c in sil.contours]
     assert segment(noisy_bg, bg).empty
     est = median_background([img, noisy_bg, noisy_bg])
     assert np.abs(est.astype(int) - bg.astype(int)).mean() < 4
@@ -212,3 +223,18 @@ def test_contour_generators_lie_on_the_rim(asset):
     view /= np.linalg.norm(view, axis=1, keepdims=True)
     cosines = np.abs((vn * view).sum(axis=1))
     assert np.median(cosines) < 0.3  # normals nearly perpendicular to the view rays
+    # outline test: the probes of the outline points of a front view are uncovered, probes pointing
+    # into the body are covered; several cameras in one call give the same answers as one at a time
+    cams = [Camera("f", np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]]), np.zeros(5), *look_at(c, np.array([0.0, 0, 0.9])), 640, 480)
+            for c in (centre, np.array([4.0, 0.0, 0.9]))]
+    stack = CameraStack(cams)
+    uv_all, _ = stack.project_all(vp, np.arange(2))
+    rows_c, rows_v = np.repeat([0, 1], gen.size), np.tile(gen, 2)
+    uv = uv_all[rows_c, rows_v]
+    mid = uv_all.mean(axis=1)[rows_c]
+    out = (uv - mid) / np.linalg.norm(uv - mid, axis=1, keepdims=True)  # roughly outward from the body's centre
+    both = on_outline(uv_all, faces, rows_c, uv, out, (640, 480))
+    for c in range(2):
+        sel = rows_c == c
+        assert np.array_equal(both[sel], on_outline(uv_all[c:c + 1], faces, np.zeros(sel.sum(), int), uv[sel], out[sel], (640, 480)))
+    assert both.mean() > 0.3 and not on_outline(uv_all, faces, rows_c, uv, -out, (640, 480)).mean() > 0.3

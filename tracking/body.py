@@ -278,6 +278,9 @@ class BodyModel:
         self.dof_membership = desc[self.dofs.joints].T.astype(np.float64)  # (J, D): joint j moves with DOF d
         self.faces = asset.faces.astype(np.int64)
         self.dof_unit = np.eye(3)[self.dofs.axes]
+        self.dof_rows = np.arange(self.dofs.size)
+        # theta x e = dof_cross @ theta for each DOF's unit axis e
+        self.dof_cross = np.stack([np.cross(np.eye(3), e).T for e in self.dof_unit])
         self.dof_parents = self.parents[self.dofs.joints]
         self.dof_frames = self.frames[self.dofs.joints]
         self.all_vertices = self.vertex_set()
@@ -354,16 +357,15 @@ class BodyModel:
         A[:, :, :3] = rot
         A[:, :, 3] = pos - np.einsum("jab,jb->ja", rot, j_rest)
         # world axes of the DOFs: rot[parent] @ frame @ J_l(theta) e_axis, with
-        # J_l(theta) e = e + c1 theta x e + c2 theta x (theta x e)
+        # J_l(theta) e = e + c1 theta x e + c2 theta x (theta x e), theta x (theta x e) = theta theta_e - e |theta|^2
         th = pose[self.dofs.joints]
-        phi = np.sqrt((th * th).sum(axis=1))[:, None]
-        small = phi < 1e-6
-        ps = np.where(small, 1.0, phi)
+        phi2 = (th * th).sum(axis=1)[:, None]
+        small = phi2 < 1e-12
+        ps = np.sqrt(np.where(small, 1.0, phi2))
         c1 = np.where(small, 0.5, (1.0 - np.cos(ps)) / ps**2)
         c2 = np.where(small, 1.0 / 6.0, (ps - np.sin(ps)) / ps**3)
         e = self.dof_unit
-        te = cross(th, e)
-        col = e + c1 * te + c2 * cross(th, te)
+        col = e + c1 * np.einsum("dij,dj->di", self.dof_cross, th) + c2 * (th * th[self.dof_rows, self.dofs.axes][:, None] - e * phi2)
         dof_axes = np.einsum("dab,db->da", parent_rot[self.dofs.joints] @ self.dof_frames, col)
         return Kinematics(params, j_rest, rot, pos, A, dof_axes, left_jacobian(w).T)
 
@@ -414,7 +416,7 @@ class BodyModel:
             vr = body.rest_vertices[:, None, :]
             y = A[..., 0] * vr[..., 0:1] + A[..., 1] * vr[..., 1:2] + A[..., 2] * vr[..., 2:3] + A[..., 3]
             g = cross(y, f[:, None, :])  # (N, s, 3)
-            t1 = ((g.reshape(-1, 3) @ kin.dof_axes.T).reshape(N, -1, D) * vs.dof_weights).sum(axis=1)
+            t1 = np.einsum("nsd,nsd->nd", (g.reshape(-1, 3) @ kin.dof_axes.T).reshape(N, -1, D), vs.dof_weights)
             c = cross(kin.dof_axes, kin.pos[self.dofs.joints])  # u_d x P_d  (D, 3)
             out[:, 6:6 + D] = t1 - vs.dof_weight_sums * (f @ c.T)
         if with_shape and self.n_shape:

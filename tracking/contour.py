@@ -154,8 +154,9 @@ def on_outline(uv_vertices: np.ndarray, faces: np.ndarray, cam: np.ndarray, uv: 
                + np.take(uv_vertices, faces[:, 2], axis=1)) * (1.0 / 3.0)
     pts = np.concatenate([uv_vertices, centres], axis=1)
     margin = 2.0 * probe * cell
-    lo = pts.min(axis=1) - margin  # (C, 2) grid origin of each camera
-    size = np.ceil((pts.max(axis=1) + margin - lo) / cell).astype(int) + 1
+    coords = np.ascontiguousarray(uv_vertices.transpose(0, 2, 1))  # (C, 2, k); face centres lie inside their box
+    lo = coords.min(axis=2) - margin  # (C, 2) grid origin of each camera
+    size = np.ceil((coords.max(axis=2) + margin - lo) / cell).astype(int) + 1
     w, h = size.max(axis=0)
     h += 1  # an empty row between the cameras' grids, which the closing does not cross
     cells = ((pts - lo[:, None, :]) * (1.0 / cell)).astype(np.intp)

@@ -366,7 +366,7 @@ class Fitter:
         g = np.empty((corr.size, 2))
         r[:n0], g[:n0] = fields.sample(uv[:n0], corr.cam[:n0])
         n = corr.normal[n0:]
-        r[n0:] = ((uv[n0:] - corr.target[n0:]) * n).sum(axis=1)
+        r[n0:] = np.einsum("ij,ij->i", uv[n0:] - corr.target[n0:], n)
         g[n0:] = n
         force = np.einsum("nij,ni->nj", jp, g)
         w = self.weights(r) * corr.row_weight

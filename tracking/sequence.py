@@ -25,7 +25,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from formats import BodyAsset, load_asset, rodrigues
-from formats.atomic import OutputError, atomic_path, check_writable, write_bytes, write_json
+from formats.atomic import atomic_path, check_writable, write_bytes, write_json
 
 from .body import BodyModel, skeleton_roles, standing_pose, stature
 from .cameras import Camera, CalibrationError, estimate_up, load_calibration
@@ -198,7 +198,8 @@ def observe(images: dict, rig: Rig, config: TrackConfig, timings: dict, rois: di
     """
     views, sils, flags = [], [], []
     scfg = config.silhouette if config.contour == "silhouette" else dataclasses.replace(config.silhouette, refine=True)
-    t_sil = t_dist = 0.0
+    t_sil = np.zeros(2)  # wall, CPU seconds
+    t_dist = np.zeros(2)
     for cam in rig.cameras:
         img = images.get(cam.name)
         if img is None:
@@ -210,11 +211,11 @@ def observe(images: dict, rig: Rig, config: TrackConfig, timings: dict, rois: di
             views.append(View(cam, None))
             sils.append(None)
             continue
-        t0 = time.perf_counter()
+        t0 = _clocks()
         sil = segment(img, rig.backgrounds[cam.name], scfg, (rois or {}).get(cam.name))
-        t1 = time.perf_counter()
+        t1 = _clocks()
         fld = distance_field(sil.mask, sil.bbox, config.distance, config.margin_px) if not sil.empty else None
-        t2 = time.perf_counter()
+        t2 = _clocks()
         t_sil += t1 - t0
         t_dist += t2 - t1
         if sil.empty:
@@ -223,9 +224,20 @@ def observe(images: dict, rig: Rig, config: TrackConfig, timings: dict, rois: di
             flags.append(f"{cam.name}: the person is partly out of view")
         views.append(View(cam, fld, contour_samples(sil, cam) if not sil.empty else None))
         sils.append(sil)
-    timings["silhouette"] = 1e3 * t_sil
-    timings["distance"] = 1e3 * t_dist
+    _record(timings, "silhouette", t_sil)
+    _record(timings, "distance", t_dist)
     return views, sils, flags
+
+
+def _clocks() -> np.ndarray:
+    """(wall, CPU of this thread) seconds: on a shared machine the CPU time is the cost, the wall time
+    includes waiting for a core."""
+    return np.array([time.perf_counter(), time.thread_time()])
+
+
+def _record(timings: dict, stage: str, seconds: np.ndarray) -> None:
+    timings[stage] = 1e3 * float(seconds[0])
+    timings[stage + "_cpu"] = 1e3 * float(seconds[1])
 
 
 # ------------------------------------------------------------------ initialisation
@@ -450,13 +462,13 @@ class Tracker:
         D = model.n_dof
         flags = list(flags or [])
         timings = {}
-        t1 = time.perf_counter()
+        t1 = _clocks()
         views, sils, obs_flags = observe(images, self.rig, config, timings, self.rois)
         flags += obs_flags
         m = config.roi_margin_px
         self.rois = {c.name: (s.bbox[0] - m, s.bbox[1] - m, s.bbox[2] + m, s.bbox[3] + m)
                      for c, s in zip(self.cams, sils) if m > 0 and s is not None and not s.empty}
-        t2 = time.perf_counter()
+        t2 = _clocks()
         f = self.frame
         self.frame += 1
         shape_on = config.shape and (config.freeze_shape_after is None or f < config.freeze_shape_after)
@@ -481,8 +493,9 @@ class Tracker:
             pred = np.clip(pred, fitter.lower, fitter.upper)
             res = fitter.fit(views, pred, memory, shape=shape_on)
             self.prev = self.x
-        timings["fit"] = 1e3 * (time.perf_counter() - t2)
-        timings["total"] = 1e3 * (time.perf_counter() - t1)
+        t3 = _clocks()
+        _record(timings, "fit", t3 - t2)
+        _record(timings, "total", t3 - t1)
         if res is not None:
             self.x = res.params
             self.need_init = False
@@ -574,7 +587,6 @@ def _fill_missing(params: np.ndarray) -> np.ndarray:
 def _write_outputs(out_dir: Path, seq_dir: Path, asset: BodyAsset, model: BodyModel, config: TrackConfig, rig: Rig,
                    params: np.ndarray, contour_err: np.ndarray, lost: np.ndarray, per_frame: list, overwrite: bool) -> dict:
     D = model.n_dof
-    F = params.shape[0]
     tracked = np.isfinite(params).all(axis=1)
     filled = _fill_missing(params)
     fps = config.fps or _video_fps(rig) or 30.0
@@ -624,7 +636,7 @@ def _summary(seq_dir, asset, model, config, rig, params, tracked, contour_err, l
     D = model.n_dof
     totals = np.array([p["timings_ms"].get("total", np.nan) for p in per_frame])
     ok = np.array([p["status"] == "tracked" for p in per_frame])
-    stages = ("silhouette", "distance", "fit", "total", "decode")
+    stages = ("silhouette", "distance", "fit", "total", "decode", "silhouette_cpu", "distance_cpu", "fit_cpu", "total_cpu")
     med = {s: _num(np.median([p["timings_ms"][s] for p in per_frame if p["status"] == "tracked" and s in p["timings_ms"]]))
            if ok.any() else None for s in stages}
     statures = [p["stature_m"] for p in per_frame]
