@@ -215,7 +215,7 @@ def add_track(sub) -> None:
     p.add_argument("--freeze-shape-after", type=int, metavar="N", help="stop updating the shape after N frames")
     p.add_argument("--solver", choices=["lm", "seed"], default="lm",
                    help="lm: Levenberg-Marquardt over pose and shape; seed: LM on pose + the seed's delta b = sum F_j e_j (default: %(default)s)")
-    p.add_argument("--distance", choices=["edt", "fmm"], default="edt", help="distance transform: exact EDT (OpenCV) or fast marching (scikit-fmm) (default: %(default)s)")
+    p.add_argument("--distance", choices=["edt", "chamfer", "fmm"], default="edt", help="distance transform: exact EDT (OpenCV), its 5x5 chamfer approximation (~3x faster) or fast marching (scikit-fmm) (default: %(default)s)")
     p.add_argument("--contour", choices=["silhouette", "levelset"], default="silhouette", help="silhouette outline, or refined by a level set (default: %(default)s)")
     p.add_argument("--background", choices=["auto", "median", "mog2"], default="auto",
                    help="auto: background/<cam>.* images if present, else temporal median; or force an estimate (default: %(default)s)")
