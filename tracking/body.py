@@ -189,8 +189,8 @@ class VertexSet:
     that posing and differentiating them costs no index lookups into the whole mesh.
 
     mean (n, 3) and basis (n, 3, t): rest positions and PCA directions; weights (n, J) dense skin weights;
-    influences, influence_weights (n, s): the non-zero skin weights; dof_weights (n, s, D): influence
-    weight where that influence moves with DOF d, else 0; dof_weight_sums (n, D); dominant_joint (n,).
+    influences (n, s): the joints of the non-zero skin weights; dof_weights (n, s, D): the weight of each
+    influence where it moves with DOF d, else 0; dof_weight_sums (n, D); dominant_joint (n,).
     """
 
     vids: np.ndarray
@@ -198,7 +198,6 @@ class VertexSet:
     basis: np.ndarray
     weights: np.ndarray
     influences: np.ndarray
-    influence_weights: np.ndarray
     dof_weights: np.ndarray
     dof_weight_sums: np.ndarray
     dominant_joint: np.ndarray
@@ -330,7 +329,7 @@ class BodyModel:
         idx = self.skin_idx[ids]
         w = self.skin_w[ids]
         dof_w = self.dof_membership[idx] * w[:, :, None]
-        return VertexSet(ids, self.mean[ids], self.basis_vt[ids], self.weights[ids], idx, w, dof_w, dof_w.sum(axis=1),
+        return VertexSet(ids, self.mean[ids], self.basis_vt[ids], self.weights[ids], idx, dof_w, dof_w.sum(axis=1),
                          self.dominant_joint[ids])
 
     # ------------------------------------------------------------- forward

@@ -79,9 +79,7 @@ class Camera:
         return self._project(points, jacobian=True)
 
     def _project(self, points, jacobian):
-        K = self.K
-        return _project(np.asarray(points, dtype=np.float64), (K[0, 0], K[1, 1], K[0, 2], K[1, 2]), self.dist, self.R,
-                        self.T, jacobian)
+        return _project(np.asarray(points, dtype=np.float64), _lens(self.K, self.dist), self.R, self.T, jacobian)
 
     def pixel_rays(self, uv: np.ndarray) -> np.ndarray:
         """Unit world-space ray directions (N, 3) through pixels (N, 2), distortion removed."""
@@ -112,17 +110,14 @@ class CameraStack:
         """Pixels (C, N, 2) and in-front mask (C, N) of every point (N, 3) in each of the cameras ``cams`` (C,)."""
         cams = np.asarray(cams, dtype=np.intp)
         xc = points @ self.R[cams].transpose(0, 2, 1) + self.T[cams][:, None, :]
-        K = self.K[cams]
-        intr = np.stack([K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]])[:, :, None]
-        uv, _, valid = _pixels(xc, intr, self.dist[cams].T[:, :, None])
+        focal, centre, radial, tangential = _lens(self.K[cams], self.dist[cams])
+        uv, _, valid = _pixels(xc, (focal[:, None], centre[:, None], radial[:, :, None], tangential[:, None]))
         return uv, valid
 
     def rows(self, cam: np.ndarray) -> RowCameras:
         """The parameters of camera ``cam[i]`` (N,) for each row i, gathered once for repeated projections."""
         cam = np.asarray(cam, dtype=np.intp)
-        K = self.K[cam]
-        intr = np.stack([K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]])
-        return RowCameras(intr, np.ascontiguousarray(self.dist[cam].T), self.R[cam], self.T[cam])
+        return RowCameras(_lens(self.K[cam], self.dist[cam]), self.R[cam], self.T[cam])
 
     def project_rows(self, points: np.ndarray, cam: np.ndarray, jacobian: bool = True):
         """Pixels (N, 2), d(uv)/dX (N, 2, 3) (None without ``jacobian``) and in-front mask (N,) of world
@@ -132,56 +127,60 @@ class CameraStack:
 
 @dataclass(frozen=True, eq=False)
 class RowCameras:
-    """Per-row camera parameters: intrinsics (4, N) fx, fy, cx, cy; dist (5, N) k1, k2, p1, p2, k3;
-    R (N, 3, 3); T (N, 3)."""
+    """Per-row camera parameters: lens (``_lens`` of each row's camera), R (N, 3, 3), T (N, 3)."""
 
-    intrinsics: np.ndarray
-    dist: np.ndarray
+    lens: tuple
     R: np.ndarray
     T: np.ndarray
 
     def project(self, points: np.ndarray, jacobian: bool = True):
         """Pixels (N, 2), d(uv)/dX (N, 2, 3) (None without ``jacobian``) and in-front mask (N,) of
         ``points`` (N, 3), row i by its own camera."""
-        return _project(points, self.intrinsics, self.dist, self.R, self.T, jacobian)
+        return _project(points, self.lens, self.R, self.T, jacobian)
 
 
-def _project(X, intrinsics, dist, R, T, jacobian):
-    """Projection with distortion of points X (N, 3): intrinsics fx, fy, cx, cy and dist k1, k2, p1, p2,
-    k3 as scalars (one camera) or (N,) rows (a camera per point), R (3, 3) or (N, 3, 3), T (3,) or (N, 3)."""
+def _lens(K: np.ndarray, dist: np.ndarray) -> tuple:
+    """The intrinsics of camera matrices K (..., 3, 3) and distortions dist (..., 5) as ``_pixels`` uses
+    them: focal lengths (..., 2), principal point (..., 2), radial k1, k2, k3 (3, ...), tangential
+    p1, p2 (..., 2)."""
+    return (np.stack([K[..., 0, 0], K[..., 1, 1]], axis=-1), np.stack([K[..., 0, 2], K[..., 1, 2]], axis=-1),
+            np.stack([dist[..., 0], dist[..., 1], dist[..., 4]]), np.ascontiguousarray(dist[..., 2:4]))
+
+
+def _project(X, lens, R, T, jacobian):
+    """Projection with distortion of points X (N, 3) by one camera (``lens`` of one camera, R (3, 3),
+    T (3,)) or by a camera per point (``lens`` of N rows, R (N, 3, 3), T (N, 3))."""
     xc = np.einsum("nij,nj->ni", R, X) + T if R.ndim == 3 else X @ R.T + T
-    return _pixels(xc, intrinsics, dist, R if jacobian else None)
+    return _pixels(xc, lens, R if jacobian else None)
 
 
-def _pixels(xc, intrinsics, dist, R=None):
+def _pixels(xc, lens, R=None):
     """Pixels (..., 2), d(uv)/dX (..., 2, 3) (None without ``R``, the rotation(s) that gave ``xc``) and
-    in-front mask (...) of camera coordinates ``xc`` (..., 3); camera parameters broadcast against
-    ``xc[..., 0]``."""
+    in-front mask (...) of camera coordinates ``xc`` (..., 3); the ``lens`` parameters broadcast against
+    ``xc``. OpenCV's model: x' = x radial + tangential, u = f x' + c for the normalised (x, y)."""
+    focal, centre, (k1, k2, k3), tangential = lens
     z = xc[..., 2]
     valid = z > 1e-6
     iz = 1.0 / np.where(valid, z, 1.0)
-    x = xc[..., 0] * iz
-    y = xc[..., 1] * iz
-    fx, fy, cx, cy = intrinsics
-    k1, k2, p1, p2, k3 = dist
-    x2, y2, xy = x * x, y * y, x * y
-    r2 = x2 + y2
+    p = xc[..., :2] * iz[..., None]  # normalised image coordinates (x, y)
+    sq = p * p
+    r2 = sq[..., 0] + sq[..., 1]
+    xy = p[..., 0] * p[..., 1]
     radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    xd = x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * x2)
-    yd = y * radial + p1 * (r2 + 2.0 * y2) + 2.0 * p2 * xy
-    uv = np.stack([fx * xd + cx, fy * yd + cy], axis=-1)
+    swapped = tangential[..., ::-1]  # (p2, p1)
+    # tangential part: (2 p1 x y + p2 (r2 + 2 x^2), 2 p2 x y + p1 (r2 + 2 y^2))
+    d = p * radial[..., None] + 2.0 * xy[..., None] * tangential + swapped * (r2[..., None] + 2.0 * sq)
+    uv = focal * d + centre
     if R is None:
         return uv, None, valid
     # d(uv)/dX = A N R: A = d(uv)/d(x, y) (distortion and focal lengths), N R = d(x, y)/dX, whose rows are
     # (R_0 - x R_2) / z and (R_1 - y R_2) / z
     drad = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
-    c = 2.0 * xy * drad + 2.0 * p1 * x + 2.0 * p2 * y  # d xd/dy = d yd/dx
-    a00 = fx * (radial + 2.0 * x2 * drad + 2.0 * p1 * y + 6.0 * p2 * x)
-    a11 = fy * (radial + 2.0 * y2 * drad + 6.0 * p1 * y + 2.0 * p2 * x)
-    q0 = (R[..., 0, :] - x[..., None] * R[..., 2, :]) * iz[..., None]
-    q1 = (R[..., 1, :] - y[..., None] * R[..., 2, :]) * iz[..., None]
-    j = np.stack([a00[..., None] * q0 + (fx * c)[..., None] * q1, (fy * c)[..., None] * q0 + a11[..., None] * q1], axis=-2)
-    return uv, j, valid
+    off = 2.0 * (xy * drad + p[..., 0] * tangential[..., 0] + p[..., 1] * tangential[..., 1])  # d x'/dy = d y'/dx
+    diag = focal * (radial[..., None] + 2.0 * sq * drad[..., None] + 2.0 * tangential * p[..., ::-1] + 6.0 * swapped * p)
+    cross_ = focal * off[..., None]
+    q = (R[..., :2, :] - p[..., :, None] * R[..., 2:3, :]) * iz[..., None, None]
+    return uv, diag[..., :, None] * q + cross_[..., :, None] * q[..., ::-1, :], valid
 
 
 # ------------------------------------------------------------------ checks

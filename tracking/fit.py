@@ -289,6 +289,9 @@ class Fitter:
         topo = self.topo
         v = proxy.vertices
         active = np.array([c for c, view in enumerate(views) if view.field is not None], dtype=np.intp)
+        if active.size == 0:
+            z = np.zeros(0, np.intp)
+            return Correspondences(self.proxy.take(z), z, 0, np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), stack.rows(z))
         normals = face_normals(v, topo.faces)
         # front-facing triangles per camera, then contour-generator edges and their vertices
         facing = (np.einsum("ij,ij->i", np.take(v, topo.faces[:, 0], axis=0), normals)[None, :]

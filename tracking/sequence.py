@@ -29,6 +29,7 @@ from formats.atomic import atomic_path, check_writable, write_bytes, write_json
 
 from .body import BodyModel, skeleton_roles, standing_pose, stature
 from .cameras import Camera, CalibrationError, estimate_up, load_calibration
+from .contour import rasterise
 from .distance import METHODS as DISTANCE_METHODS
 from .distance import distance_field
 from .fit import FitConfig, Fitter, ShapeMemory, View
@@ -49,7 +50,8 @@ class TrackConfig:
     cameras: names to use (None = all calibrated cameras with images); background: ``auto`` (the
     sequence's ``background/`` images, else a temporal median), ``median`` or ``mog2`` (estimated from
     ``background_frames`` sampled frames); freeze_shape_after: stop updating the shape after this many
-    frames; init_iterations / init_headings: first-frame search; lost_px: a frame whose mean contour
+    frames; init_iterations / init_headings: first-frame search; recheck_every: every this many frames
+    the arms are re-searched by silhouette overlap (``recheck_arms``; 0 = never); lost_px: a frame whose mean contour
     error exceeds this is flagged (and ``reinit_after`` such frames in a row re-initialise);
     velocity: constant-velocity prediction factor (0 = previous frame); shape_memory: per-frame decay of
     the accumulated shape information; margin_px: distance-field margin around the person;
@@ -72,6 +74,7 @@ class TrackConfig:
     init_headings: int = 8
     lost_px: float = 5.0
     reinit_after: int = 3
+    recheck_every: int = 4
     velocity: float = 0.8
     shape_memory: float = 0.9
     margin_px: int = 32
@@ -359,46 +362,94 @@ def initial_guesses(model: BodyModel, hull: dict, up: np.ndarray, shape: np.ndar
 
 
 def initialise(fitter: Fitter, model: BodyModel, views, sils, cams, up, shape, config: TrackConfig, memory):
-    """Best fitted standing-pose start (params, FitResult) for this frame, or None without silhouettes."""
+    """Best fitted standing-pose start (params, FitResult) for this frame, or None without silhouettes:
+    the best heading by silhouette overlap, fitted with the shape, then each arm's variants."""
     hull = visual_hull(cams, sils, up)
     if hull is None:
         return None
     if shape is None:  # sized to the hull's height; without shape estimation the asset's mean body
         shape = shape_for_height(model, hull["height"]) if config.shape else np.zeros(model.n_shape)
-    def score(r):
-        return float(np.nanmean(r.contour_error)) if np.isfinite(r.contour_error).any() else math.inf
-
+    masks = half_masks(cams, sils)
     n_it = max(config.init_iterations // 2, 1)
     best = min((fitter.fit(views, x0, None, shape=False, iterations=n_it)
-                for x0 in initial_guesses(model, hull, up, shape, config.init_headings)), key=score)
-    # arm variants (forward, sideways) from the best heading: the standing pose may hide raised arms
-    for arms in arm_variants(model, best.params):
-        res = fitter.fit(views, arms, None, shape=False, iterations=n_it)
-        if score(res) < score(best):
-            best = res
+                for x0 in initial_guesses(model, hull, up, shape, config.init_headings)),
+               key=lambda r: silhouette_mismatch(fitter, r.params, cams, masks))
+    best = fitter.fit(views, best.params, None, shape=config.shape, iterations=config.init_iterations)
+    best, _ = search_arms(fitter, model, views, cams, masks, best, n_it)
     return fitter.fit(views, best.params, memory, shape=config.shape, iterations=config.init_iterations)
 
 
-def arm_variants(model: BodyModel, params: np.ndarray) -> list[np.ndarray]:
-    """Copies of ``params`` with both upper arms turned forward, sideways, or both (about local x / z)."""
+def recheck_arms(fitter: Fitter, model: BodyModel, views, sils, cams, res, memory, shape_on: bool):
+    """``res``, or a refit from one arm placed another way (``search_arms``) when that explains the
+    silhouettes clearly better: brings back an arm the fit has left hidden in front of or behind the body,
+    where the contour terms no longer see it."""
+    best, changed = search_arms(fitter, model, views, cams, half_masks(cams, sils), res, None, gain=0.85)
+    return fitter.fit(views, best.params, memory, shape=shape_on) if changed else res
+
+
+def search_arms(fitter: Fitter, model: BodyModel, views, cams, masks, res, iterations: int | None, gain: float = 1.0):
+    """Each arm in turn: fit (pose only, ``iterations``) from each of its ``arm_variants`` and keep the
+    first result whose ``silhouette_mismatch`` is below ``gain`` times the best so far. Returns the best
+    FitResult and whether it changed. An arm swung the wrong way (forward for backward) or hidden in
+    front of the torso is a local minimum of the contour terms, not of the overlap."""
+    best, best_score = res, silhouette_mismatch(fitter, res.params, cams, masks)
+    for arm in range(len(skeleton_roles(model.asset).arms)):
+        for trial in arm_variants(model, best.params, arm):
+            r = fitter.fit(views, trial, None, shape=False, iterations=iterations)
+            score = silhouette_mismatch(fitter, r.params, cams, masks)
+            if score < gain * best_score:
+                best, best_score = r, score
+    return best, best is not res
+
+
+def half_masks(cams: list[Camera], sils: list) -> list:
+    """Each camera's observed silhouette at half resolution, (h/2, w/2) bool, or None where empty."""
+    return [None if s is None or s.empty else
+            cv2.resize(s.mask, (c.width // 2, c.height // 2), interpolation=cv2.INTER_AREA) > 127
+            for c, s in zip(cams, sils)]
+
+
+def silhouette_mismatch(fitter: Fitter, params: np.ndarray, cams: list[Camera], masks: list, scale: float = 0.5) -> float:
+    """Pixels where the model's silhouette (the fitter's proxy mesh at ``params`` (P,), rasterised) and the
+    observed ``masks`` (per camera (h, w) bool at ``scale`` of the image, None = unused) disagree, over the
+    observed pixels. Unlike the contour error it sees an arm swung the wrong way inside the body's outline."""
+    model = fitter.model
+    v = model.skin(model.kinematics(params), fitter.proxy).vertices
+    wrong = seen = 0
+    for cam, mask in zip(cams, masks):
+        if mask is None:
+            continue
+        uv, front = cam.project(v)
+        if not front.all():
+            return math.inf
+        drawn = rasterise(uv, fitter.topo.faces, mask.shape, scale=scale) > 0
+        wrong += int(np.count_nonzero(drawn != mask))
+        seen += int(np.count_nonzero(mask))
+    return wrong / seen if seen else math.inf
+
+
+def arm_variants(model: BodyModel, params: np.ndarray, arm: int) -> list[np.ndarray]:
+    """Copies of ``params`` with arm ``arm`` (index into ``skeleton_roles(asset).arms``) hanging as in the
+    standing pose, or its upper arm turned forward, backward, sideways and forward-sideways (radians about
+    the shoulder's local x / z)."""
     asset = model.asset
-    roles = skeleton_roles(asset)
+    chain = skeleton_roles(asset).arms[arm]
+    s, elbow = chain[:2]
+    shape = params[6 + model.n_dof:]
     pose = model.asset_pose(params[3:6], params[6:6 + model.n_dof])
-    out = []
-    for fwd, side in ((1.2, 0.0), (0.0, -0.9), (0.8, -0.6)):
+    trial = pose.copy()
+    trial[s, 2] += 0.1
+    lowers = 1.0 if asset.evaluate(None, trial)[1][elbow, 2] < asset.evaluate(None, pose)[1][elbow, 2] else -1.0
+    hanging = pose.copy()
+    hanging[list(chain)] = standing_pose(asset, np.pad(shape, (0, asset.n_components - shape.size)))[list(chain)]
+    out = [hanging]
+    for fwd, side in ((0.8, 0.0), (-0.7, 0.0), (0.0, -0.9), (0.8, -0.6)):
         p = pose.copy()
-        for chain in roles.arms:
-            s = chain[0]
-            trial = np.zeros_like(p)
-            trial[s, 2] = 0.1
-            _, j0 = asset.evaluate(None, p)
-            _, j1 = asset.evaluate(None, p + trial)
-            lowers = 1.0 if j1[chain[1], 2] < j0[chain[1], 2] else -1.0
-            p[s, 0] += fwd
-            p[s, 2] += lowers * side  # negative: raise the arm sideways
-        out.append(np.clip(model.params_from_pose(params[:3], p, params[6 + model.n_dof:]),
-                           *model.lower_upper()))
-    return out
+        p[s, 0] += fwd
+        p[s, 2] += lowers * side  # negative: raise the arm sideways
+        out.append(p)
+    lo, hi = model.lower_upper()
+    return [np.clip(model.params_from_pose(params[:3], p, shape), lo, hi) for p in out]
 
 
 # ------------------------------------------------------------------ the loop
@@ -492,6 +543,8 @@ class Tracker:
                 pred[: 6 + D] += config.velocity * (self.x[: 6 + D] - self.prev[: 6 + D])
             pred = np.clip(pred, fitter.lower, fitter.upper)
             res = fitter.fit(views, pred, memory, shape=shape_on)
+            if config.recheck_every and f % config.recheck_every == 0:
+                res = recheck_arms(fitter, model, views, sils, self.cams, res, memory, shape_on)
             self.prev = self.x
         t3 = _clocks()
         _record(timings, "fit", t3 - t2)
