@@ -213,6 +213,8 @@ def add_track(sub) -> None:
                    "neck, head, ankles) or a comma list of joint names (default: %(default)s)")
     p.add_argument("--no-shape", action="store_true", help="keep the shape at its initial estimate (pose only)")
     p.add_argument("--freeze-shape-after", type=int, metavar="N", help="stop updating the shape after N frames")
+    p.add_argument("--recheck-every", type=int, default=4, metavar="N",
+                   help="every N frames re-search the arms by silhouette overlap (0 = never; default: %(default)s)")
     p.add_argument("--solver", choices=["lm", "seed"], default="lm",
                    help="lm: Levenberg-Marquardt over pose and shape; seed: LM on pose + the seed's delta b = sum F_j e_j (default: %(default)s)")
     p.add_argument("--distance", choices=["edt", "chamfer", "fmm"], default="edt", help="distance transform: exact EDT (OpenCV), its 5x5 chamfer approximation (~3x faster) or fast marching (scikit-fmm) (default: %(default)s)")
@@ -244,6 +246,7 @@ def run_track(args) -> int:
     cams = tuple(c.strip() for c in args.cameras.split(",") if c.strip()) if args.cameras else None
     config = TrackConfig(dof=args.dof, shape=not args.no_shape, distance=args.distance, contour=args.contour,
                          cameras=cams, background=args.background, freeze_shape_after=args.freeze_shape_after,
+                         recheck_every=args.recheck_every,
                          max_frames=args.max_frames, fps=args.fps, overlays=args.overlays, fit=fit)
     with _mapper(args) as mapper:
         results = track(args.seq_dir, args.out, args.asset, config, args.rig, args.overwrite, args.compare_no_shape,

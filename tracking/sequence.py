@@ -90,6 +90,8 @@ class TrackConfig:
             raise ValueError(f"unknown contour mode {self.contour!r}; expected one of {', '.join(CONTOURS)}")
         if self.background not in BACKGROUNDS:
             raise ValueError(f"unknown background mode {self.background!r}; expected one of {', '.join(BACKGROUNDS)}")
+        if self.recheck_every < 0:
+            raise ValueError(f"recheck_every must be >= 0 (0 = never), not {self.recheck_every}")
         if self.distance not in DISTANCE_METHODS:
             raise ValueError(f"unknown distance method {self.distance!r}; expected one of {', '.join(DISTANCE_METHODS)}")
 
