@@ -39,35 +39,7 @@ class DistanceField:
     def sample(self, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Bilinear distance (N,) and its gradient (N, 2) (d/du, d/dv) at image points ``uv`` (N, 2)."""
         h, w = self.values.shape
-        x = uv[:, 0] - self.x0
-        y = uv[:, 1] - self.y0
-        xc = np.clip(x, 0.0, w - 1.000001)
-        yc = np.clip(y, 0.0, h - 1.000001)
-        ix = xc.astype(np.intp)
-        iy = yc.astype(np.intp)
-        fx = xc - ix
-        fy = yc - iy
-        flat = self.values.reshape(-1)
-        i00 = iy * w + ix
-        d00 = flat[i00]
-        d10 = flat[i00 + 1]
-        d01 = flat[i00 + w]
-        d11 = flat[i00 + w + 1]
-        top = d00 + fx * (d10 - d00)
-        bottom = d01 + fx * (d11 - d01)
-        d = top + fy * (bottom - top)
-        grad = np.empty((uv.shape[0], 2))
-        grad[:, 0] = (d10 - d00) + fy * ((d11 - d01) - (d10 - d00))
-        grad[:, 1] = bottom - top
-        ox = x - xc
-        oy = y - yc
-        outside = (ox != 0.0) | (oy != 0.0)
-        if outside.any():
-            off = np.hypot(ox[outside], oy[outside])
-            d[outside] += off
-            grad[outside, 0] = ox[outside] / off
-            grad[outside, 1] = oy[outside] / off
-        return d, grad
+        return bilinear(self.values.reshape(-1), 0, w, h, self.x0, self.y0, uv)
 
 
 class FieldStack:
@@ -94,37 +66,43 @@ class FieldStack:
 
     def sample(self, uv: np.ndarray, cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Bilinear distance (N,) and gradient (N, 2) at points ``uv`` (N, 2) of cameras ``cam`` (N,)."""
-        w, h = self.w[cam], self.h[cam]
-        x = uv[:, 0] - self.x0[cam]
-        y = uv[:, 1] - self.y0[cam]
-        xc = np.clip(x, 0.0, w - 1.000001)
-        yc = np.clip(y, 0.0, h - 1.000001)
-        ix = xc.astype(np.intp)
-        iy = yc.astype(np.intp)
-        fx = xc - ix
-        fy = yc - iy
-        wi = w.astype(np.intp)
-        i00 = self.start[cam] + iy * wi + ix
-        flat = self.flat
-        d00 = flat[i00]
-        d10 = flat[i00 + 1]
-        d01 = flat[i00 + wi]
-        d11 = flat[i00 + wi + 1]
-        top = d00 + fx * (d10 - d00)
-        bottom = d01 + fx * (d11 - d01)
-        d = top + fy * (bottom - top)
-        grad = np.empty((uv.shape[0], 2))
-        grad[:, 0] = (d10 - d00) + fy * ((d11 - d01) - (d10 - d00))
-        grad[:, 1] = bottom - top
-        ox = x - xc
-        oy = y - yc
-        outside = (ox != 0.0) | (oy != 0.0)
-        if outside.any():
-            off = np.hypot(ox[outside], oy[outside])
-            d[outside] += off
-            grad[outside, 0] = ox[outside] / off
-            grad[outside, 1] = oy[outside] / off
-        return d, grad
+        return bilinear(self.flat, self.start[cam], self.w[cam], self.h[cam], self.x0[cam], self.y0[cam], uv)
+
+
+def bilinear(flat: np.ndarray, start, w, h, x0, y0, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear distance (N,) and gradient (N, 2) at image points ``uv`` (N, 2) of row-major fields stored
+    in ``flat`` from offset ``start``, ``w`` x ``h`` pixels with pixel (0, 0) at image point (x0, y0)
+    (scalars: one field; (N,) arrays: a field per point). Outside a field the distance grows by the
+    distance to its border and the gradient points away from it."""
+    x = uv[:, 0] - x0
+    y = uv[:, 1] - y0
+    xc = np.clip(x, 0.0, w - 1.000001)
+    yc = np.clip(y, 0.0, h - 1.000001)
+    ix = xc.astype(np.intp)
+    iy = yc.astype(np.intp)
+    fx = xc - ix
+    fy = yc - iy
+    wi = np.asarray(w).astype(np.intp)
+    i00 = start + iy * wi + ix
+    d00 = flat[i00]
+    d10 = flat[i00 + 1]
+    d01 = flat[i00 + wi]
+    d11 = flat[i00 + wi + 1]
+    top = d00 + fx * (d10 - d00)
+    bottom = d01 + fx * (d11 - d01)
+    d = top + fy * (bottom - top)
+    grad = np.empty((uv.shape[0], 2))
+    grad[:, 0] = (d10 - d00) + fy * ((d11 - d01) - (d10 - d00))
+    grad[:, 1] = bottom - top
+    ox = x - xc
+    oy = y - yc
+    outside = (ox != 0.0) | (oy != 0.0)
+    if outside.any():
+        off = np.hypot(ox[outside], oy[outside])
+        d[outside] += off
+        grad[outside, 0] = ox[outside] / off
+        grad[outside, 1] = oy[outside] / off
+    return d, grad
 
 
 def crop_box(bbox, shape, margin: int) -> tuple[int, int, int, int]:
