@@ -12,6 +12,12 @@ registers the set into ``--out`` first when it holds no finished run (or with ``
 run is resumed from its cache), then prints and writes ``<out>/correspondence.json``: median / p95 / mean
 correspondence error over all vertices of all non-reference scans, per-scan medians, surface distances,
 flipped triangles and per-scan times from ``metrics.json``, and the issue's targets met or not.
+
+``--diagnose`` adds where the error is (``diagnosis`` in the JSON): its component along the true surface
+normal vs tangential (sliding on the surface), medians by height band, the triangle distortion of the
+registration and of the truth relative to the template, and -- from the ground truth alone -- how far the
+true thigh points move along the thigh between the knee and trochanter landmarks from scan to scan, which
+no surface-based registration can observe on a smooth thigh.
 """
 
 from __future__ import annotations
@@ -68,6 +74,65 @@ def correspondence_errors(data: Path, out: Path, reference: str, ids: list[str],
     return (errors, oracle) if bound else errors
 
 
+BANDS = ((0.0, 0.1, "feet, ankles"), (0.1, 0.25, "shins"), (0.25, 0.4, "knees, lower thighs"),
+         (0.4, 0.5, "upper thighs, crotch"), (0.5, 0.6, "hips, hands"), (0.6, 0.7, "waist, forearms"),
+         (0.7, 0.8, "chest, elbows"), (0.8, 0.9, "shoulders, neck"), (0.9, 1.01, "head"))
+
+
+def diagnose(data: Path, out: Path, reference: str, ids: list[str]) -> dict:
+    """Where the correspondence error is (see the module docstring); lengths in mm."""
+    mesh = trimesh.load(out / "template.ply", process=False)
+    template, faces = np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)
+    ref_v, gt_faces = load_gt(data, reference)
+    with np.load(data / "gt" / f"{reference}.npz", allow_pickle=False) as z:
+        lm_vertex, lm_names = z["landmark_vertex"].astype(np.int64), [str(n) for n in z["landmark_names"]]
+    hits = SurfaceQuery(ref_v, gt_faces, threads=0).closest(template)
+    h = (template[:, 2] - template[:, 2].min()) / np.ptp(template[:, 2])
+    edges = np.unique(np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
+
+    def edge_log_ratio(v):
+        return np.log(np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1)
+                      / np.linalg.norm(template[edges[:, 0]] - template[edges[:, 1]], axis=1))
+
+    normal_part, tangential, err_all, dist_reg, dist_truth = [], [], [], [], []
+    for sid in ids:
+        gv, _ = load_gt(data, sid)
+        truth = points_on_faces(gv, gt_faces, hits.face_ids, hits.barycentrics)
+        d = read_ply(out / "registrations" / f"{sid}.ply") - truth
+        n = trimesh.Trimesh(truth, faces, process=False).vertex_normals
+        along = np.einsum("ij,ij->i", d, n)
+        normal_part.append(np.abs(along))
+        tangential.append(np.linalg.norm(d - along[:, None] * n, axis=1))
+        err_all.append(np.linalg.norm(d, axis=1))
+        dist_reg.append(edge_log_ratio(truth + d).std())
+        dist_truth.append(edge_log_ratio(truth).std())
+    err = np.stack(err_all)
+    bands = {f"{lo:.2f}-{min(hi, 1):.2f} {name}": round(float(np.median(err[:, (h >= lo) & (h < hi)])), 2)
+             for lo, hi, name in BANDS}
+    # ground truth only: where the reference's mid-thigh points lie between knee and trochanter, per scan
+    knee, troch = (lm_vertex[lm_names.index(n)] for n in ("tibiale_laterale_l", "trochanterion_l"))
+    thigh = (ref_v[:, 2] > ref_v[knee, 2] + 0.3 * (ref_v[troch, 2] - ref_v[knee, 2])) & \
+            (ref_v[:, 2] < ref_v[knee, 2] + 0.4 * (ref_v[troch, 2] - ref_v[knee, 2])) & (ref_v[:, 0] > ref_v[knee, 0] - 60)
+    position = {}
+    for sid in [reference, *ids]:
+        gv, _ = load_gt(data, sid)
+        position[sid] = float(np.median((gv[thigh, 2] - gv[knee, 2]) / (gv[troch, 2] - gv[knee, 2])))
+    pos = np.array([position[s] for s in ids])
+    return {
+        "normal_component_median_mm": round(float(np.median(np.concatenate(normal_part))), 3),
+        "tangential_component_median_mm": round(float(np.median(np.concatenate(tangential))), 3),
+        "median_by_height_band_mm": bands,
+        "edge_length_log_ratio_std_vs_template": {"registration": round(float(np.mean(dist_reg)), 4),
+                                                  "truth": round(float(np.mean(dist_truth)), 4)},
+        "truth_mid_thigh_position_between_knee_and_trochanter": {
+            "reference": round(position[reference], 3), "others_min": round(float(pos.min()), 3),
+            "others_max": round(float(pos.max()), 3),
+            "spread_mm_for_a_400mm_thigh": round(float(np.ptp(pos) * 400.0), 1),
+            "note": "ground truth only: the same body points sit at different heights along the smooth thigh "
+                    "from scan to scan; a tangential shift the scan surface does not show"},
+    }
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("data", type=Path, help="dataset folder with scans/, landmarks/ and gt/")
@@ -75,6 +140,7 @@ def main(argv=None) -> int:
     ap.add_argument("--register", action="store_true", help="(re)run the registration into --out first (resumes)")
     ap.add_argument("--workers", type=int, default=None, help="worker processes for the registration")
     ap.add_argument("--reference", help="reference scan id for the registration (default: automatic)")
+    ap.add_argument("--diagnose", action="store_true", help="also report where the error is (slow-ish: ~1 s per scan)")
     args = ap.parse_args(argv)
 
     if args.register or not (args.out / "metrics.json").is_file():
@@ -143,6 +209,8 @@ def main(argv=None) -> int:
         "flipped_triangles==0": result["flipped_triangles"] == 0,
         "median_cpu_time_per_scan_s<=3": result["median_cpu_time_per_scan_s"] <= TARGETS["median_time_per_scan_s"],
     }
+    if args.diagnose:
+        result["diagnosis"] = diagnose(args.data, args.out, reference, others)
     write_json(args.out / "correspondence.json", result, overwrite=True)
     print(json.dumps({k: v for k, v in result.items() if not k.startswith("per_scan")}, indent=1))
     worst = sorted(result["per_scan_median_mm"].items(), key=lambda kv: -kv[1])[:5]
