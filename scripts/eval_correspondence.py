@@ -4,7 +4,9 @@
 Correspondence error = distance between a registered vertex and the true position of the same body
 point on that subject. The template's vertices are mapped onto the reference scan's ground-truth surface
 (closest point -> barycentric coordinates in the shared ground-truth topology); for every other scan the
-registered vertex is compared with the same barycentric point on that scan's ground truth.
+registered vertex is compared with the same barycentric point on that scan's ground truth. In a group-wise
+run (``--passes 2``+, every scan's final registration started from a shape prior, not from the template)
+the reference scan's own registration takes the template's place in that mapping.
 
     python scripts/eval_correspondence.py ../shared/bodyscans/dev --out /tmp/reg-dev --workers 2
 
@@ -50,9 +52,13 @@ def read_ply(path: Path) -> np.ndarray:
     return np.asarray(trimesh.load(path, process=False).vertices, dtype=np.float64)
 
 
-def correspondence_errors(data: Path, out: Path, reference: str, ids: list[str], bound: bool = False
+def correspondence_errors(data: Path, out: Path, reference: str, ids: list[str], bound: bool = False,
+                          from_registration: bool = False
                           ) -> dict[str, np.ndarray] | tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """{scan id: (k,) error in the ground truth's units (mm)} for every registered scan in ``ids``.
+
+    ``from_registration``: the body points are defined by the reference scan's own registration instead of
+    the template (for runs whose final pass did not start from the template itself).
 
     With ``bound``, also the error of an *oracle* warp: a thin-plate spline through the exact (noise-free)
     ground-truth landmark positions, reference -> scan, applied to the template. It shows how much of the
@@ -62,7 +68,8 @@ def correspondence_errors(data: Path, out: Path, reference: str, ids: list[str],
     ref_v, gt_faces = load_gt(data, reference)
     with np.load(data / "gt" / f"{reference}.npz", allow_pickle=False) as z:
         lm_vertex = z["landmark_vertex"].astype(np.int64)
-    hits = SurfaceQuery(ref_v, gt_faces, threads=0).closest(template)
+    source = read_ply(out / "registrations" / f"{reference}.ply") if from_registration else template
+    hits = SurfaceQuery(ref_v, gt_faces, threads=0).closest(source)
     errors, oracle = {}, {}
     for sid in ids:
         gv, _ = load_gt(data, sid)
@@ -140,6 +147,7 @@ def main(argv=None) -> int:
     ap.add_argument("--register", action="store_true", help="(re)run the registration into --out first (resumes)")
     ap.add_argument("--workers", type=int, default=None, help="worker processes for the registration")
     ap.add_argument("--reference", help="reference scan id for the registration (default: automatic)")
+    ap.add_argument("--passes", type=int, default=1, help="registration passes (RegistrationConfig.passes)")
     ap.add_argument("--diagnose", action="store_true", help="also report where the error is (slow-ish: ~1 s per scan)")
     args = ap.parse_args(argv)
 
@@ -148,13 +156,16 @@ def main(argv=None) -> int:
         from shapemodel.registration import RegistrationConfig
         from statbody.jobs import make_mapper
 
-        register_dir(args.data, args.out, RegistrationConfig(), make_mapper(args.workers), reference=args.reference,
+        register_dir(args.data, args.out, RegistrationConfig(passes=args.passes), make_mapper(args.workers), reference=args.reference,
                      log=lambda m: print(m, file=sys.stderr))
     metrics = json.loads((args.out / "metrics.json").read_text())
     reference = metrics["template"]["chosen"]["id"]
     registered = sorted(s for s, e in metrics["scans"].items() if e.get("registration"))
     others = [s for s in registered if s != reference]
-    errors, oracle = correspondence_errors(args.data, args.out, reference, registered, bound=True)
+    passes = metrics["config"].get("passes", 1)
+    group_wise = metrics["summary"].get("shape_prior") is not None
+    errors, oracle = correspondence_errors(args.data, args.out, reference, registered, bound=True,
+                                           from_registration=group_wise)
     all_err = np.concatenate([errors[s] for s in others])
     all_oracle = np.concatenate([oracle[s] for s in others])
     gender = {}
@@ -172,7 +183,7 @@ def main(argv=None) -> int:
     s2r = [qa[s]["scan_to_registration_mm"]["mean"] for s in registered]
     r2s = [qa[s]["registration_to_scan_mm"]["mean"] for s in registered]
     times = [qa[s]["time_s"] for s in registered]
-    cpu_times = [qa[s]["cpu_time_s"] for s in registered]
+    cpu_times = [qa[s].get("cpu_time_all_passes_s", qa[s]["cpu_time_s"]) for s in registered]
     result = {
         "reference": reference,
         "scans_evaluated": len(others),
@@ -197,8 +208,11 @@ def main(argv=None) -> int:
         "degenerate_triangles": int(sum(qa[s]["degenerate_triangles"] for s in registered)),
         "median_time_per_scan_s": round(float(np.median(times)), 3),
         "median_cpu_time_per_scan_s": round(float(np.median(cpu_times)), 3),
+        "passes": passes, "shape_prior": metrics["summary"].get("shape_prior"),
+        "body_points_defined_by": "the reference scan's own registration" if group_wise else "the template",
         "time_note": "per scan inside its single-threaded worker: load + clean + warp + projection + QA; wall time "
-                     "depends on how busy the machine is, CPU time is the time on one core",
+                     "(last pass) depends on how busy the machine is, CPU time is the time on one core, summed "
+                     "over all passes",
         "qa_failures": metrics["summary"]["failed_qa"],
         "errors": metrics["summary"]["errors"],
     }

@@ -39,6 +39,7 @@ import numpy as np
 
 from formats.atomic import OutputError, atomic_path, write_json
 
+from .groupwise import ShapePrior, build_prior
 from .io import MESH_SUFFIXES, ScanError, ScanFrame, write_ply
 from .landmarks import LandmarkError, find_landmark_file, landmark_array, read_landmarks
 from .registration import RegistrationConfig, ScanResult, register_scan
@@ -111,11 +112,18 @@ class RegistrationJob:
     scan_path: str
     landmark_path: str
     config: RegistrationConfig
+    prior: ShapePrior | None = None  # passes after the first: start from this prior fitted to the scan
 
 
 def register_job(job: RegistrationJob) -> ScanResult:
     """Worker entry point (picklable): :func:`shapemodel.registration.register_scan` on one job."""
-    return register_scan(job.template, job.scan_path, job.config, job.landmark_path)
+    return register_scan(job.template, job.scan_path, job.config, job.landmark_path, job.prior)
+
+
+def _prior_digest(prior: ShapePrior) -> str:
+    h = hashlib.sha256(np.ascontiguousarray(prior.mean).tobytes())
+    h.update(np.ascontiguousarray(prior.basis).tobytes())
+    return h.hexdigest()[:16]
 
 
 # ------------------------------------------------------------------ cache
@@ -325,36 +333,26 @@ def register_dir(scans_dir: str | Path, out_dir: str | Path, config: Registratio
         _save_template(cache / "template.npz", template, template_key)
     write_template(template, out_dir, overwrite=True)
 
-    # ---- per-scan jobs (cached ones are reused)
+    # ---- per-scan jobs, pass by pass (cached ones are reused)
     results: dict[str, ScanResult] = {}
-    jobs: list[RegistrationJob] = []
-    job_keys: dict[str, str] = {}
-    for sid, lm_path in landmark_files.items():
-        key = _key(CACHE_VERSION, template.digest, config_dict, digests[sid], file_digest(lm_path))
-        job_keys[sid] = key
-        cached = _load_result(cache / f"{sid}.npz", key)
-        if cached is not None:
-            results[sid] = cached
-        else:
-            jobs.append(RegistrationJob(template, str(scans[sid]), str(lm_path), config))
-    if results:
-        say(f"{len(results)} scan(s) already registered in {cache}, {len(jobs)} to go")
-
-    def finish(result: ScanResult) -> None:
-        sid = result.scan_id
-        results[sid] = result
-        _save_result(cache / f"{sid}.npz", result, job_keys[sid])
-
-    from tqdm import tqdm
-
-    with tqdm(total=len(jobs), desc="registering", unit="scan", disable=not progress or not jobs) as bar:
-        for i, outcome in mapper(register_job, jobs):
-            sid = Path(jobs[i].scan_path).stem
-            if isinstance(outcome, BaseException):
-                errors[sid] = f"{outcome.__class__.__name__}: {outcome}" if not isinstance(outcome, ValueError) else str(outcome)
-            else:
-                finish(outcome)
-            bar.update(1)
+    prior, prior_info, cpu_before = None, None, {}
+    for pass_no in range(1, max(config.passes, 1) + 1):
+        if pass_no > 1:
+            basis_ids = sorted(i for i, r in results.items() if r.passed)
+            if len(basis_ids) < 2:
+                say(f"pass {pass_no} skipped: a shape prior needs at least 2 registrations that passed QA, "
+                    f"got {len(basis_ids)}")
+                break
+            prior = build_prior(np.stack([results[i].vertices_canonical for i in basis_ids]), template.vertices,
+                                config.prior_components)
+            prior_info = {"pass": pass_no, "scans": len(basis_ids), "components": prior.n_components}
+            say(f"pass {pass_no}: shape prior from {len(basis_ids)} registrations, {prior.n_components} components")
+            cpu_before = {i: r.qa.get("cpu_time_all_passes_s", r.qa["cpu_time_s"]) for i, r in results.items()}
+        results = _register_pass(template, scans, landmark_files, digests, config, config_dict, cache, mapper,
+                                 errors, prior, pass_no, progress, say)
+        for sid, r in results.items():
+            r.qa["pass"] = pass_no
+            r.qa["cpu_time_all_passes_s"] = round(r.qa["cpu_time_s"] + cpu_before.get(sid, 0.0), 4)
 
     # ---- outputs
     for sid, r in sorted(results.items()):
@@ -370,8 +368,47 @@ def register_dir(scans_dir: str | Path, out_dir: str | Path, config: Registratio
     warnings = _unit_warnings(results)
     run = RegistrationRun(template, results, errors, excluded, {}, out_dir, warnings)
     run.metrics = _metrics(run, scans_dir, config_dict, chosen, qa_strict, time.perf_counter() - t_start)
+    run.metrics["summary"]["shape_prior"] = prior_info
     write_json(out_dir / "metrics.json", run.metrics, overwrite=True)
     return run
+
+
+def _register_pass(template: Template, scans: dict[str, Path], landmark_files: dict[str, Path], digests: dict[str, str],
+                   config: RegistrationConfig, config_dict: dict, cache: Path, mapper: Mapper, errors: dict[str, str],
+                   prior: ShapePrior | None, pass_no: int, progress: bool, say: Callable[[str], None]
+                   ) -> dict[str, ScanResult]:
+    """One registration pass over the scans (from ``prior`` when given); finished scans from the cache."""
+    results: dict[str, ScanResult] = {}
+    jobs: list[RegistrationJob] = []
+    job_keys: dict[str, str] = {}
+    prior_key = _prior_digest(prior) if prior is not None else None
+    suffix = "" if pass_no == 1 else f".pass{pass_no}"
+    for sid, lm_path in landmark_files.items():
+        if sid in errors:  # unusable in an earlier pass: unusable now
+            continue
+        key = _key(CACHE_VERSION, template.digest, config_dict, digests[sid], file_digest(lm_path), prior_key)
+        job_keys[sid] = key
+        cached = _load_result(cache / f"{sid}{suffix}.npz", key)
+        if cached is not None:
+            results[sid] = cached
+        else:
+            jobs.append(RegistrationJob(template, str(scans[sid]), str(lm_path), config, prior))
+    if results:
+        say(f"{len(results)} scan(s) already registered (pass {pass_no}) in {cache}, {len(jobs)} to go")
+
+    from tqdm import tqdm
+
+    desc = "registering" if config.passes <= 1 else f"registering, pass {pass_no}/{config.passes}"
+    with tqdm(total=len(jobs), desc=desc, unit="scan", disable=not progress or not jobs) as bar:
+        for i, outcome in mapper(register_job, jobs):
+            sid = Path(jobs[i].scan_path).stem
+            if isinstance(outcome, BaseException):
+                errors[sid] = f"{outcome.__class__.__name__}: {outcome}" if not isinstance(outcome, ValueError) else str(outcome)
+            else:
+                results[sid] = outcome
+                _save_result(cache / f"{sid}{suffix}.npz", outcome, job_keys[sid])
+            bar.update(1)
+    return results
 
 
 def _unit_warnings(results: dict[str, ScanResult]) -> list[str]:

@@ -18,7 +18,9 @@ mean distance no longer improves or the iteration budget is spent; a step that f
 retried smoother, then rejected; (4) each vertex moves along its normal (both directions) onto the scan;
 hits too far, facing the wrong way, at a hole's rim or much farther than the closest point are rejected
 and those vertices get the displacement of their neighbours by biharmonic interpolation; (5) a sparse
-least-squares step fits the triangles to the scan points around them; (6) QA.
+least-squares step fits the triangles to the scan points around them; (6) QA. With ``prior`` (the
+group-wise passes of ``shapemodel.batch``, ``config.passes`` > 1) the start is not the template but a
+shape prior's instance fitted to the scan (``shapemodel.groupwise``), same faces and landmarks.
 
 All computation happens in the canonical frame (metres, +Z up); options are in millimetres.
 """
@@ -26,12 +28,13 @@ All computation happens in the canonical frame (metres, +Z up); options are in m
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from . import geometry
+from .groupwise import ShapePrior, fit_prior
 from .io import ScanError, ScanFrame, clean_mesh, detect_frame, load_mesh
 from .landmarks import DEFAULT_SCHEME, LandmarkScheme, load_scan_landmarks
 from .template import Template, check_landmarks_on_surface, layout_residuals
@@ -67,6 +70,12 @@ class RegistrationConfig:
     add_control_points: int = 30  # per iteration, where the warp is farther than add_distance_mm ...
     add_distance_mm: float = 3.0
     control_spacing_mm: float = 20.0  # ... and at least this far from every other control point
+    # group-wise passes (shapemodel.groupwise, run by shapemodel.batch): each pass after the first starts
+    # every scan from a shape prior (mean + PCA of the previous pass) fitted to it; 1 = single reference
+    passes: int = 1
+    prior_components: int = 10  # at most (and at most scans - 1)
+    prior_samples: int = 600  # template vertices used as surface correspondences for the prior fit
+    prior_noise_mm: float = 5.0  # residual scale weighing the Gaussian prior against the fit
     # normal projection
     projection_max_mm: float = 10.0
     projection_normal_agreement: float = 0.5
@@ -186,9 +195,16 @@ def _add_controls(points: np.ndarray, controls: np.ndarray, dist: np.ndarray, mi
     return np.concatenate([controls, np.asarray(added, dtype=np.int64)])
 
 
-def landmark_pairs(template: Template, scan: Scan, config: RegistrationConfig) -> tuple[np.ndarray, np.ndarray, dict]:
+def landmark_pairs(template: Template, scan: Scan, config: RegistrationConfig, scan_landmarks: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray, dict]:
     """Template and scan landmark positions (L', 3) each: the scheme's, plus the derived ones (crotch)
-    found on both; and what happened to each derived landmark."""
+    found on both; and what happened to each derived landmark. ``scan_landmarks``: the scan side found
+    before (L', 3), so only the template side is computed (for another template of the same topology)."""
+    if scan_landmarks is not None:
+        derived = template.derived_positions()
+        extra = [derived[n][None] for n in ("crotch",) if config.crotch_landmark and n in derived]
+        t_lm = np.vstack([template.landmark_positions, *extra])[: len(scan_landmarks)]
+        return t_lm, scan_landmarks, {}
     t_lm, s_lm, notes = [template.landmark_positions], [scan.landmarks], {}
     if config.crotch_landmark:
         from .features import find_crotch
@@ -258,6 +274,23 @@ def fit_warp(template: Template, scan: Scan, config: RegistrationConfig,
     info = {"iterations": iterations, "rejected_steps": rejected_steps,
             "mean_distance_mm_per_iteration": [round(h / MM, 3) for h in history]}
     return warped, info
+
+
+def start_from_prior(template: Template, prior: ShapePrior, scan: Scan, scan_landmarks: np.ndarray,
+                     config: RegistrationConfig) -> tuple[Template, dict]:
+    """The template with its vertices replaced by ``prior``'s instance fitted to ``scan`` (its landmarks
+    (L', 3) as from :func:`landmark_pairs`, and its surface); same faces and landmark barycentrics."""
+    n_lm = len(scan_landmarks)
+
+    def model_landmarks(v: np.ndarray) -> np.ndarray:
+        derived = template.derived_positions(v)
+        extra = [derived[n][None] for n in ("crotch",) if config.crotch_landmark and n in derived]
+        return np.vstack([template.landmarks_of(v), *extra])[:n_lm]
+
+    samples = geometry.farthest_point_order(prior.mean, min(config.prior_samples, template.n_vertices))
+    fit = fit_prior(prior, template.faces, model_landmarks, scan_landmarks, scan.query, samples,
+                    noise=config.prior_noise_mm * MM, normal_agreement=config.normal_agreement)
+    return replace(template, vertices=fit.vertices), fit.info
 
 
 # ------------------------------------------------------------------ normal projection
@@ -399,7 +432,7 @@ def qa_problems(qa: dict, config: RegistrationConfig) -> list[str]:
 
 # ------------------------------------------------------------------ one scan
 def register_scan(template: Template, scan_path: str | Path, config: RegistrationConfig = RegistrationConfig(),
-                  landmark_path: str | Path | None = None) -> ScanResult:
+                  landmark_path: str | Path | None = None, prior: ShapePrior | None = None) -> ScanResult:
     """Register one scan file onto ``template`` (see module docstring).
 
     Raises ScanError / LandmarkError (ValueError subclasses naming the file) for unusable input; a scan
@@ -413,8 +446,14 @@ def register_scan(template: Template, scan_path: str | Path, config: Registratio
     check_landmark_layout(template, scan, config)
     t1 = time.perf_counter()
     t_lm, s_lm, derived_notes = landmark_pairs(template, scan, config)
+    prior_info = None
+    if prior is not None:  # group-wise pass: start from the prior's instance fitted to this scan
+        template, prior_info = start_from_prior(template, prior, scan, s_lm, config)
+        t_lm = landmark_pairs(template, scan, config, s_lm)[0]
     warped, fit_info = fit_warp(template, scan, config, (t_lm, s_lm))
     fit_info["derived_landmarks"] = derived_notes
+    if prior_info is not None:
+        fit_info["prior"] = prior_info
     t2 = time.perf_counter()
     projected, filled, proj_info = project_onto_scan(template, warped, scan, config)
     vertices, surface_info = fit_surface(template, projected, scan, geometry.face_normals(warped, template.faces), config)

@@ -29,6 +29,7 @@ def _registration_args(p: argparse.ArgumentParser, scheme_help: str) -> None:
     p.add_argument("--up", choices=["auto", "x", "y", "z", "-x", "-y", "-z"], default="auto", help="scan up axis (default: detected from the head-top and heel landmarks)")
     p.add_argument("--landmark-scheme", metavar="FILE", help=scheme_help)
     p.add_argument("--exclude", nargs="+", default=[], metavar="ID", help="scan ids to leave out")
+    p.add_argument("--passes", type=int, default=1, metavar="N", help="registration passes: each after the first starts every scan from a shape prior (mean + PCA) of the previous pass fitted to it; each pass costs about as much as the first (default: %(default)s)")
 
 
 def _registration_config(args):
@@ -37,8 +38,10 @@ def _registration_config(args):
 
     if args.template and args.reference:
         raise ValueError("give either --reference or --template, not both")
+    if args.passes < 1:
+        raise ValueError(f"--passes must be at least 1, got {args.passes}")
     return RegistrationConfig(scheme=load_scheme(args.landmark_scheme), units=args.units, up=args.up,
-                              template_vertices=args.template_vertices)
+                              template_vertices=args.template_vertices, passes=args.passes)
 
 
 def _jobs_args(p: argparse.ArgumentParser, jobs: str) -> None:

@@ -328,3 +328,26 @@ def test_mixed_units_in_one_set_are_reported(run):
     (warning,) = _unit_warnings(results)
     assert "mixed units/axes" in warning and "mm, z-up: 2 (dev000, dev001)" in warning and "cm, y-up: 1 (dev002)" in warning
     assert _unit_warnings(run.results) == []
+
+
+def test_second_pass_starts_from_the_shape_prior(run, subset, truth_map, tmp_path):
+    template = dict(template_mesh=run.out_dir / "template.ply", template_landmarks=run.out_dir / "template_landmarks.json")
+    said = []
+    two = register_dir(subset, tmp_path / "two", replace(CONFIG, passes=2), serial_mapper, progress=False,
+                       log=said.append, **template)
+    assert two.metrics["summary"]["shape_prior"] == {"pass": 2, "scans": 3, "components": 2}
+    assert any("pass 2: shape prior from 3 registrations" in s for s in said)
+    for sid in ("dev001", "dev002"):
+        r, first = two.results[sid], run.results[sid]
+        assert r.qa["pass"] == 2 and r.qa["warp"]["prior"]["components"] == 2
+        assert r.qa["cpu_time_all_passes_s"] > r.qa["cpu_time_s"]
+        assert r.passed and r.qa["flipped_triangles"] == 0 and r.qa["scan_to_registration_mm"]["mean"] < 1.0
+        truth = truth_map(sid)  # body points from the template (dev000's own registration moves < 2 mm)
+        err, err1 = (np.median(np.linalg.norm(x.vertices - truth, axis=1)) for x in (r, first))
+        assert err < err1 + 1.0, (sid, err, err1)
+    # a single usable scan cannot make a prior: the second pass is skipped and said so
+    said.clear()
+    one = register_dir(subset, tmp_path / "one", replace(CONFIG, passes=2), serial_mapper, progress=False,
+                       exclude=["dev000", "dev002"], log=said.append, **template)
+    assert one.metrics["summary"]["shape_prior"] is None and one.results["dev001"].qa["pass"] == 1
+    assert any("pass 2 skipped: a shape prior needs at least 2" in s for s in said)
