@@ -11,12 +11,15 @@ with the sequence's evaluation-only files:
 
 Usage:
     python scripts/eval_tracking.py [SEQ_DIR ...] [--out DIR] [--asset default] [--frames N] [--json FILE]
-Default sequences: ../shared/sequences/dev-2cam and dev-4cam.
+                                    [--modes shape,no_shape] [--set KEY=VALUE ...]
+Default sequences: ../shared/sequences/dev-2cam and dev-4cam. ``--set`` overrides a TrackConfig field
+(``recheck_every=0``, ``distance=chamfer``) or, prefixed ``fit.``, a FitConfig field (``fit.refresh=0``).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -103,6 +106,19 @@ def evaluate_run(seq: Path, run_dir: Path) -> dict:
     }
 
 
+def parse_overrides(items: list[str]) -> tuple[dict, dict]:
+    """``KEY=VALUE`` strings -> (TrackConfig overrides, FitConfig overrides); values parsed as JSON when
+    they look like numbers, booleans or null, else kept as strings."""
+    track, fit = {}, {}
+    for kv in items:
+        k, sep, v = kv.partition("=")
+        if not sep:
+            raise SystemExit(f"--set expects KEY=VALUE, got {kv!r}")
+        val = json.loads(v) if v[:1] in "0123456789-[{tfn" else v
+        (fit if k.startswith("fit.") else track)[k.removeprefix("fit.")] = val
+    return track, fit
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("sequences", nargs="*", help="sequence folders with gt.npz and masks/")
@@ -112,15 +128,21 @@ def main(argv=None) -> int:
     ap.add_argument("--dof", default="paper")
     ap.add_argument("--solver", default="lm")
     ap.add_argument("--json", help="write the results here")
+    ap.add_argument("--modes", default="shape,no_shape", help="which runs: shape, no_shape or both")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="TrackConfig / fit.FitConfig override")
     args = ap.parse_args(argv)
+    track_over, fit_over = parse_overrides(args.set)
     seqs = [Path(s) for s in args.sequences] or [REPO.parent / "shared" / "sequences" / n for n in ("dev-2cam", "dev-4cam")]
     asset = load_asset(args.asset)
     results = {}
     for seq in seqs:
         results[seq.name] = {}
         for label, shape in (("shape", True), ("no_shape", False)):
+            if label not in args.modes.split(","):
+                continue
             run = Path(args.out) / seq.name / label
-            config = TrackConfig(dof=args.dof, shape=shape, max_frames=args.frames, fit=FitConfig(solver=args.solver, shape=shape))
+            fit = dataclasses.replace(FitConfig(solver=args.solver, shape=shape), **fit_over)
+            config = dataclasses.replace(TrackConfig(dof=args.dof, shape=shape, max_frames=args.frames, fit=fit), **track_over)
             track_sequence(seq, run, asset, config, overwrite=True, progress=False)
             r = evaluate_run(seq, run)
             results[seq.name][label] = r

@@ -13,12 +13,13 @@ any pose, not only near the rest pose.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, fields
 
 import numpy as np
 
-from formats import BodyAsset, rodrigues
+from formats import BodyAsset
+
+from . import kernels
 
 AXES = "xyz"
 
@@ -144,26 +145,6 @@ def standing_pose(asset: BodyAsset, shape: np.ndarray | None = None, arm_deg: fl
     return pose
 
 
-# ------------------------------------------------------------------ small vector helpers
-def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross product of (..., 3) arrays (faster than np.cross for small batches)."""
-    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
-    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]
-    return np.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=-1)
-
-
-def left_jacobian(aa: np.ndarray) -> np.ndarray:
-    """SO(3) left Jacobian (3, 3) of one axis-angle vector (3,): R(a + d) ~ exp([J_l d]x) R(a)."""
-    x, y, z = (float(c) for c in aa)
-    phi = math.sqrt(x * x + y * y + z * z)
-    k = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-    if phi < 1e-6:
-        c1, c2 = 0.5, 1.0 / 6.0
-    else:
-        c1, c2 = (1.0 - math.cos(phi)) / phi**2, (phi - math.sin(phi)) / phi**3
-    return np.eye(3) + c1 * k + c2 * (k @ k)
-
-
 # ------------------------------------------------------------------ the model
 @dataclass
 class Kinematics:
@@ -188,16 +169,16 @@ class VertexSet:
     """Vertices ``vids`` (n,) of the model (repeats allowed) with their skinning data gathered once, so
     that posing and differentiating them costs no index lookups into the whole mesh.
 
-    mean (n, 3) and basis (n, 3, t): rest positions and PCA directions; weights (n, J) dense skin weights;
-    influences (n, s): the joints of the non-zero skin weights; dof_weights (n, s, D): the weight of each
-    influence where it moves with DOF d, else 0; dof_weight_sums (n, D); dominant_joint (n,).
+    mean (n, 3) and basis (n, 3, t): rest positions and PCA directions; influences (n, s) and
+    influence_weights (n, s): the joints of the skin weights and the weights; dof_weights (n, s, D): the
+    weight of each influence where it moves with DOF d, else 0; dof_weight_sums (n, D); dominant_joint (n,).
     """
 
     vids: np.ndarray
     mean: np.ndarray
     basis: np.ndarray
-    weights: np.ndarray
     influences: np.ndarray
+    influence_weights: np.ndarray
     dof_weights: np.ndarray
     dof_weight_sums: np.ndarray
     dominant_joint: np.ndarray
@@ -209,7 +190,7 @@ class VertexSet:
     def take(self, positions: np.ndarray) -> VertexSet:
         """The vertices at ``positions`` (m,) of this set (a gather of every array)."""
         p = np.asarray(positions, dtype=np.intp)
-        return VertexSet(*(np.take(getattr(self, f.name), p, axis=0) for f in fields(self)))
+        return VertexSet(*(np.ascontiguousarray(np.take(getattr(self, f.name), p, axis=0)) for f in fields(self)))
 
 
 @dataclass
@@ -244,11 +225,9 @@ class BodyModel:
         self.n_vertices = k = asset.n_vertices
         u, _, vt = np.linalg.svd(asset.joint_orientations.astype(np.float64))
         self.frames = u @ vt  # (J, 3, 3) orthonormal rest frames
-        self.frames_t = np.ascontiguousarray(np.swapaxes(self.frames, -1, -2))
-        self.parents = asset.joint_parents.astype(int)
+        self.parents = asset.joint_parents.astype(np.intp)
         self.root = int(np.flatnonzero(self.parents < 0)[0])
-        self.levels = [lv for lv in asset.joint_depth_levels]
-        self.level_parents = [(lv, self.parents[lv]) for lv in self.levels[1:]]
+        self.order = np.concatenate(asset.joint_depth_levels).astype(np.intp)  # parents before children
         self.mean = asset.mean_vertices.astype(np.float64)
         self.basis = asset.shape_basis[: self.n_shape].reshape(self.n_shape, k, 3)  # (t, k, 3) per sigma
         self.basis_vt = np.ascontiguousarray(np.moveaxis(self.basis, 0, -1))  # (k, 3, t)
@@ -256,15 +235,13 @@ class BodyModel:
         self.joint_mean = np.asarray(reg @ self.mean)
         self.joint_basis = (np.stack([np.asarray(reg @ self.basis[i]) for i in range(self.n_shape)]) if self.n_shape
                             else np.zeros((0, J, 3)))
-        self.joint_basis_flat = self.joint_basis.reshape(self.n_shape, -1)
+        self.joint_basis_flat = np.ascontiguousarray(self.joint_basis.reshape(self.n_shape, 3 * J))
         self.joint_basis_jt = np.ascontiguousarray(np.moveaxis(self.joint_basis, 0, -1))  # (J, 3, t)
         # per joint the shape motion of its offset from the parent (the root: of its position)
         self.joint_basis_offsets = self.joint_basis_jt - np.where(self.parents[:, None, None] >= 0,
                                                                   self.joint_basis_jt[self.parents], 0.0)
         self.skin_idx = asset.skin_joint_indices.astype(np.intp)
         self.skin_w = asset.skin_joint_weights.astype(np.float64)
-        self.weights = np.zeros((k, J))  # (k, J) dense skin weights
-        np.add.at(self.weights, (np.arange(k)[:, None], self.skin_idx), self.skin_w)
         self.dominant_joint = self.skin_idx[np.arange(k), np.argmax(self.skin_w, axis=1)]
         desc = np.eye(J, dtype=bool)  # desc[a, j]: j is a or below a
         for j in range(J):
@@ -276,12 +253,8 @@ class BodyModel:
         self.ancestors = desc.T.astype(np.float64)  # ancestors[j, a] = 1: a is j or above it
         self.dof_membership = desc[self.dofs.joints].T.astype(np.float64)  # (J, D): joint j moves with DOF d
         self.faces = asset.faces.astype(np.int64)
-        self.dof_unit = np.eye(3)[self.dofs.axes]
-        self.dof_rows = np.arange(self.dofs.size)
-        # theta x e = dof_cross @ theta for each DOF's unit axis e
-        self.dof_cross = np.stack([np.cross(np.eye(3), e).T for e in self.dof_unit])
-        self.dof_parents = self.parents[self.dofs.joints]
-        self.dof_frames = self.frames[self.dofs.joints]
+        self.dof_joints = np.ascontiguousarray(self.dofs.joints, dtype=np.intp)
+        self.dof_axes_idx = np.ascontiguousarray(self.dofs.axes, dtype=np.intp)
         self.all_vertices = self.vertex_set()
 
     # ------------------------------------------------------------- layout
@@ -329,60 +302,27 @@ class BodyModel:
         idx = self.skin_idx[ids]
         w = self.skin_w[ids]
         dof_w = self.dof_membership[idx] * w[:, :, None]
-        return VertexSet(ids, self.mean[ids], self.basis_vt[ids], self.weights[ids], idx, dof_w, dof_w.sum(axis=1),
-                         self.dominant_joint[ids])
+        return VertexSet(ids, self.mean[ids], self.basis_vt[ids], idx, w, dof_w, dof_w.sum(axis=1), self.dominant_joint[ids])
 
     # ------------------------------------------------------------- forward
     def kinematics(self, params: np.ndarray) -> Kinematics:
         """The skeleton posed for ``params`` (P,)."""
-        params = np.asarray(params, dtype=np.float64)
-        D = self.n_dof
-        t, w, angles, b = params[:3], params[3:6], params[6:6 + D], params[6 + D:]
-        J = self.n_joints
-        j_rest = self.joint_mean + (b @ self.joint_basis_flat).reshape(J, 3) if self.n_shape else self.joint_mean
-        pose = np.zeros((J, 3))
-        pose[self.root] = self.frames[self.root].T @ w
-        pose[self.dofs.joints, self.dofs.axes] = angles
-        local = self.frames @ rodrigues(pose) @ self.frames_t
-        rot = np.empty((J, 3, 3))
-        rot[self.root] = local[self.root]
-        for level, p in self.level_parents:
-            rot[level] = rot[p] @ local[level]
-        # a joint's position: the sum over its ancestors a (itself included) of R_parent(a) (J_a - J_parent(a))
-        parent_rot = np.concatenate([rot, np.eye(3)[None]])[self.parents]  # the root's "parent" is the identity
-        off = j_rest - np.where(self.parents[:, None] >= 0, j_rest[self.parents], 0.0)
-        pos = self.ancestors @ np.einsum("jab,jb->ja", parent_rot, off) + t
-        A = np.empty((J, 3, 4))
-        A[:, :, :3] = rot
-        A[:, :, 3] = pos - np.einsum("jab,jb->ja", rot, j_rest)
-        # world axes of the DOFs: rot[parent] @ frame @ J_l(theta) e_axis, with
-        # J_l(theta) e = e + c1 theta x e + c2 theta x (theta x e), theta x (theta x e) = theta theta_e - e |theta|^2
-        th = pose[self.dofs.joints]
-        phi2 = (th * th).sum(axis=1)[:, None]
-        small = phi2 < 1e-12
-        ps = np.sqrt(np.where(small, 1.0, phi2))
-        c1 = np.where(small, 0.5, (1.0 - np.cos(ps)) / ps**2)
-        c2 = np.where(small, 1.0 / 6.0, (ps - np.sin(ps)) / ps**3)
-        e = self.dof_unit
-        col = e + c1 * np.einsum("dij,dj->di", self.dof_cross, th) + c2 * (th * th[self.dof_rows, self.dofs.axes][:, None] - e * phi2)
-        dof_axes = np.einsum("dab,db->da", parent_rot[self.dofs.joints] @ self.dof_frames, col)
-        return Kinematics(params, j_rest, rot, pos, A, dof_axes, left_jacobian(w).T)
+        params = np.ascontiguousarray(params, dtype=np.float64)
+        out = kernels.kinematics(params, self.n_dof, self.joint_mean, self.joint_basis_flat,
+                                 self.frames, self.parents, self.order, self.root, self.dof_joints, self.dof_axes_idx)
+        return Kinematics(params, *out)
 
     def joint_shape_term(self, kin: Kinematics) -> np.ndarray:
-        """(J, 3 t): d P_j/d b - R_j d J_j/d b, how shape moves each posed joint beyond its rotation."""
+        """(J, 3, t): d P_j/d b - R_j d J_j/d b, how shape moves each posed joint beyond its rotation."""
         parent_rot = np.concatenate([kin.rot, np.eye(3)[None]])[self.parents]
-        dpos = self.ancestors @ (parent_rot @ self.joint_basis_offsets).reshape(self.n_joints, -1)
-        return dpos - (kin.rot @ self.joint_basis_jt).reshape(self.n_joints, -1)
+        J, t = self.n_joints, self.n_shape
+        dpos = (self.ancestors @ (parent_rot @ self.joint_basis_offsets).reshape(J, -1)).reshape(J, 3, t)
+        return np.ascontiguousarray(dpos - kin.rot @ self.joint_basis_jt)
 
     def skin(self, kin: Kinematics, vset: VertexSet) -> PosedBody:
         """Linear blend skinning of the vertices of ``vset`` by ``kin``."""
-        rest = vset.mean
-        if self.n_shape:
-            b = kin.params[6 + self.n_dof:]
-            rest = rest + (vset.basis.reshape(-1, self.n_shape) @ b).reshape(-1, 3)
-        blended = (vset.weights @ kin.transforms.reshape(self.n_joints, 12)).reshape(-1, 3, 4)
-        rot = blended[:, :, :3]
-        v = np.einsum("nij,nj->ni", rot, rest) + blended[:, :, 3]
+        v, rest, rot = kernels.skin(kin.transforms, vset.influences, vset.influence_weights, vset.mean, vset.basis,
+                                    kin.params[6 + self.n_dof:])
         return PosedBody(vset, kin, v, rest, rot)
 
     def evaluate(self, params: np.ndarray, vids: np.ndarray | None = None) -> PosedBody:
@@ -402,28 +342,10 @@ class BodyModel:
         Shape columns are zero when ``with_shape`` is False; ``seed_shape`` gives the seed's shape rows
         ``(R_i^T force_i) . e_i`` (PCA directions at the vertex, rotated, joints' shape motion ignored).
         """
-        kin, vs, f = body.kin, body.vset, force
-        N = f.shape[0]
-        D = self.n_dof
-        out = np.zeros((N, self.n_params))
-        out[:, 0:3] = f
-        out[:, 3:6] = cross(body.vertices - kin.pos[self.root], f) @ kin.rot_axes.T
-        if D:
-            # d v_i / d theta_d = u_d x sum_s w_s [s moves with d] (y_s - P_d), y_s = A_s v_rest the
-            # position influence s gives the vertex; dotted with f: u_d . (y_s x f) - f . (u_d x P_d)
-            A = np.take(kin.transforms, vs.influences, axis=0)  # (N, s, 3, 4)
-            vr = body.rest_vertices[:, None, :]
-            y = A[..., 0] * vr[..., 0:1] + A[..., 1] * vr[..., 1:2] + A[..., 2] * vr[..., 2:3] + A[..., 3]
-            g = cross(y, f[:, None, :])  # (N, s, 3)
-            t1 = np.einsum("nsd,nsd->nd", (g.reshape(-1, 3) @ kin.dof_axes.T).reshape(N, -1, D), vs.dof_weights)
-            c = cross(kin.dof_axes, kin.pos[self.dofs.joints])  # u_d x P_d  (D, 3)
-            out[:, 6:6 + D] = t1 - vs.dof_weight_sums * (f @ c.T)
-        if with_shape and self.n_shape:
-            # d v_i / d b = sum_s w_s (R_s (B_i - dJ_s) + dP_s) = Rb_i B_i + W_i (dP - R dJ)
-            rbf = np.einsum("nyx,ny->nx", body.blended_rot, f)  # Rb^T f
-            rows_b = np.einsum("nc,nct->nt", rbf, vs.basis)
-            if not seed_shape:
-                jt = (vs.weights @ self.joint_shape_term(kin)).reshape(N, 3, self.n_shape)
-                rows_b += np.einsum("nc,nct->nt", f, jt)
-            out[:, 6 + D:] = rows_b
-        return out
+        kin, vs = body.kin, body.vset
+        shape_rows = with_shape and self.n_shape > 0
+        joint_shape = self.joint_shape_term(kin) if shape_rows and not seed_shape else np.zeros((1, 3, max(self.n_shape, 1)))
+        return kernels.jacobian_rows(np.ascontiguousarray(force, dtype=np.float64), body.vertices, body.rest_vertices,
+                                     body.blended_rot, kin.transforms, kin.pos, self.root, kin.rot_axes, kin.dof_axes,
+                                     self.dof_joints, vs.influences, vs.influence_weights, vs.dof_weights,
+                                     vs.dof_weight_sums, vs.basis, joint_shape, self.n_params, shape_rows, seed_shape)

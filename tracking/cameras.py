@@ -29,6 +29,8 @@ import numpy as np
 
 from formats.atomic import atomic_path
 
+from .kernels import project_rows
+
 
 class CalibrationError(ValueError):
     """A calibration file that cannot be used; the message names the file, the camera and the problem."""
@@ -79,7 +81,12 @@ class Camera:
         return self._project(points, jacobian=True)
 
     def _project(self, points, jacobian):
-        return _project(np.asarray(points, dtype=np.float64), _lens(self.K, self.dist), self.R, self.T, jacobian)
+        X = np.asarray(points, dtype=np.float64)
+        flat = np.ascontiguousarray(X.reshape(-1, 3))
+        uv, J, valid = project_rows(flat, np.zeros(flat.shape[0], np.intp), *_lens(self.K[None], self.dist[None]),
+                                    self.R[None], self.T[None], jacobian)
+        lead = X.shape[:-1]
+        return uv.reshape(lead + (2,)), J.reshape(lead + (2, 3)), valid.reshape(lead)
 
     def pixel_rays(self, uv: np.ndarray) -> np.ndarray:
         """Unit world-space ray directions (N, 3) through pixels (N, 2), distortion removed."""
@@ -105,19 +112,19 @@ class CameraStack:
         self.T = np.stack([c.T for c in cameras])
         self.centres = np.stack([c.centre for c in cameras])
         self.sizes = np.array([[c.width, c.height] for c in cameras], dtype=np.float64)
+        self.lens = _lens(self.K, self.dist)
 
     def project_all(self, points: np.ndarray, cams: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pixels (C, N, 2) and in-front mask (C, N) of every point (N, 3) in each of the cameras ``cams`` (C,)."""
         cams = np.asarray(cams, dtype=np.intp)
-        xc = points @ self.R[cams].transpose(0, 2, 1) + self.T[cams][:, None, :]
-        focal, centre, radial, tangential = _lens(self.K[cams], self.dist[cams])
-        uv, _, valid = _pixels(xc, (focal[:, None], centre[:, None], radial[:, :, None], tangential[:, None]))
-        return uv, valid
+        X = np.ascontiguousarray(points, dtype=np.float64)
+        n = X.shape[0]
+        uv, _, valid = project_rows(np.tile(X, (cams.size, 1)), np.repeat(cams, n), *self.lens, self.R, self.T, False)
+        return uv.reshape(cams.size, n, 2), valid.reshape(cams.size, n)
 
     def rows(self, cam: np.ndarray) -> RowCameras:
-        """The parameters of camera ``cam[i]`` (N,) for each row i, gathered once for repeated projections."""
-        cam = np.asarray(cam, dtype=np.intp)
-        return RowCameras(_lens(self.K[cam], self.dist[cam]), self.R[cam], self.T[cam])
+        """The cameras ``cam[i]`` (N,) of rows i, for repeated projections of N points."""
+        return RowCameras(self, np.ascontiguousarray(cam, dtype=np.intp))
 
     def project_rows(self, points: np.ndarray, cam: np.ndarray, jacobian: bool = True):
         """Pixels (N, 2), d(uv)/dX (N, 2, 3) (None without ``jacobian``) and in-front mask (N,) of world
@@ -127,60 +134,26 @@ class CameraStack:
 
 @dataclass(frozen=True, eq=False)
 class RowCameras:
-    """Per-row camera parameters: lens (``_lens`` of each row's camera), R (N, 3, 3), T (N, 3)."""
+    """The camera of each of N rows: the ``stack`` and the row's index into it, cam (N,)."""
 
-    lens: tuple
-    R: np.ndarray
-    T: np.ndarray
+    stack: CameraStack
+    cam: np.ndarray
 
     def project(self, points: np.ndarray, jacobian: bool = True):
         """Pixels (N, 2), d(uv)/dX (N, 2, 3) (None without ``jacobian``) and in-front mask (N,) of
         ``points`` (N, 3), row i by its own camera."""
-        return _project(points, self.lens, self.R, self.T, jacobian)
+        s = self.stack
+        uv, J, valid = project_rows(np.ascontiguousarray(points, dtype=np.float64), self.cam, *s.lens, s.R, s.T, jacobian)
+        return uv, (J if jacobian else None), valid
 
 
 def _lens(K: np.ndarray, dist: np.ndarray) -> tuple:
-    """The intrinsics of camera matrices K (..., 3, 3) and distortions dist (..., 5) as ``_pixels`` uses
-    them: focal lengths (..., 2), principal point (..., 2), radial k1, k2, k3 (3, ...), tangential
-    p1, p2 (..., 2)."""
-    return (np.stack([K[..., 0, 0], K[..., 1, 1]], axis=-1), np.stack([K[..., 0, 2], K[..., 1, 2]], axis=-1),
-            np.stack([dist[..., 0], dist[..., 1], dist[..., 4]]), np.ascontiguousarray(dist[..., 2:4]))
-
-
-def _project(X, lens, R, T, jacobian):
-    """Projection with distortion of points X (N, 3) by one camera (``lens`` of one camera, R (3, 3),
-    T (3,)) or by a camera per point (``lens`` of N rows, R (N, 3, 3), T (N, 3))."""
-    xc = np.einsum("nij,nj->ni", R, X) + T if R.ndim == 3 else X @ R.T + T
-    return _pixels(xc, lens, R if jacobian else None)
-
-
-def _pixels(xc, lens, R=None):
-    """Pixels (..., 2), d(uv)/dX (..., 2, 3) (None without ``R``, the rotation(s) that gave ``xc``) and
-    in-front mask (...) of camera coordinates ``xc`` (..., 3); the ``lens`` parameters broadcast against
-    ``xc``. OpenCV's model: x' = x radial + tangential, u = f x' + c for the normalised (x, y)."""
-    focal, centre, (k1, k2, k3), tangential = lens
-    z = xc[..., 2]
-    valid = z > 1e-6
-    iz = 1.0 / np.where(valid, z, 1.0)
-    p = xc[..., :2] * iz[..., None]  # normalised image coordinates (x, y)
-    sq = p * p
-    r2 = sq[..., 0] + sq[..., 1]
-    xy = p[..., 0] * p[..., 1]
-    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    swapped = tangential[..., ::-1]  # (p2, p1)
-    # tangential part: (2 p1 x y + p2 (r2 + 2 x^2), 2 p2 x y + p1 (r2 + 2 y^2))
-    d = p * radial[..., None] + 2.0 * xy[..., None] * tangential + swapped * (r2[..., None] + 2.0 * sq)
-    uv = focal * d + centre
-    if R is None:
-        return uv, None, valid
-    # d(uv)/dX = A N R: A = d(uv)/d(x, y) (distortion and focal lengths), N R = d(x, y)/dX, whose rows are
-    # (R_0 - x R_2) / z and (R_1 - y R_2) / z
-    drad = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
-    off = 2.0 * (xy * drad + p[..., 0] * tangential[..., 0] + p[..., 1] * tangential[..., 1])  # d x'/dy = d y'/dx
-    diag = focal * (radial[..., None] + 2.0 * sq * drad[..., None] + 2.0 * tangential * p[..., ::-1] + 6.0 * swapped * p)
-    cross_ = focal * off[..., None]
-    q = (R[..., :2, :] - p[..., :, None] * R[..., 2:3, :]) * iz[..., None, None]
-    return uv, diag[..., :, None] * q + cross_[..., :, None] * q[..., ::-1, :], valid
+    """The intrinsics of camera matrices K (C, 3, 3) and distortions dist (C, 5) as ``project_rows``
+    takes them: focal lengths (C, 2), principal points (C, 2), radial k1, k2, k3 (C, 3), tangential
+    p1, p2 (C, 2)."""
+    return (np.ascontiguousarray(np.stack([K[:, 0, 0], K[:, 1, 1]], axis=-1)),
+            np.ascontiguousarray(np.stack([K[:, 0, 2], K[:, 1, 2]], axis=-1)),
+            np.ascontiguousarray(dist[:, [0, 1, 4]]), np.ascontiguousarray(dist[:, 2:4]))
 
 
 # ------------------------------------------------------------------ checks

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .kernels import cover_triangles
+
 
 @dataclass(frozen=True)
 class EdgeTopology:
@@ -117,21 +119,12 @@ def vertex_normals(topo: EdgeTopology, normals: np.ndarray, vids: np.ndarray) ->
 
 
 def rasterise(uv: np.ndarray, faces: np.ndarray, shape: tuple[int, int], origin=(0, 0), scale: float = 1.0) -> np.ndarray:
-    """(h, w) uint8 mask of the union of the triangles ``faces`` with vertex pixels ``uv`` (k, 2) (exact,
-    one OpenCV ``fillConvexPoly`` per triangle: ~10 ms for 6000 triangles; for overlays, evaluation and
-    the ``raster`` visibility option), in an image of ``shape`` whose pixel (0, 0) is image point
-    ``origin``, at ``scale``. (A single ``fillPoly`` call would cancel overlapping triangles out.)"""
-    shift = 4
-    pts = np.round((uv - np.asarray(origin, float)) * (scale * (1 << shift))).astype(np.int32)
-    tri = pts[faces]
-    out = np.zeros(shape, dtype=np.uint8)
-    lo = tri.min(axis=1)
-    hi = tri.max(axis=1)
-    h, w = shape
-    ok = (hi[:, 0] >= 0) & (hi[:, 1] >= 0) & (lo[:, 0] < (w << shift)) & (lo[:, 1] < (h << shift))
-    for t in tri[ok]:
-        cv2.fillConvexPoly(out, t, 255, lineType=cv2.LINE_8, shift=shift)
-    return out
+    """(h, w) uint8 mask (255 = covered) of the union of the triangles ``faces`` with vertex pixels
+    ``uv`` (k, 2), in an image of ``shape`` whose pixel (0, 0) is image point ``origin``, at ``scale``:
+    a pixel is covered when its centre lies in a triangle (compiled, ``kernels.cover_triangles``; ~0.3 ms
+    for 6000 triangles over a person at 640 x 480)."""
+    pts = (np.asarray(uv, dtype=np.float64) - np.asarray(origin, dtype=np.float64)) * scale
+    return cover_triangles(np.ascontiguousarray(pts[faces]), int(shape[0]), int(shape[1]))
 
 
 _CLOSE = cv2.getStructuringElement(cv2.MORPH_RECT, (3, 3))

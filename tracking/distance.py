@@ -24,6 +24,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .kernels import bilinear
+
 METHODS = ("edt", "chamfer", "fmm")
 _CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 
@@ -36,10 +38,16 @@ class DistanceField:
     x0: int = 0
     y0: int = 0
 
+    def __post_init__(self):
+        if self.values.ndim != 2 or min(self.values.shape) < 2:
+            raise ValueError(f"a distance field needs at least 2 x 2 pixels, got shape {self.values.shape}")
+
     def sample(self, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Bilinear distance (N,) and its gradient (N, 2) (d/du, d/dv) at image points ``uv`` (N, 2)."""
         h, w = self.values.shape
-        return bilinear(self.values.reshape(-1), 0, w, h, self.x0, self.y0, uv)
+        one = np.zeros(1, np.intp)
+        return bilinear(np.ascontiguousarray(self.values, dtype=np.float32).reshape(-1), one, one + w, one + h, np.array([self.x0], float), np.array([self.y0], float),
+                        np.zeros(len(uv), np.intp), np.ascontiguousarray(uv, dtype=np.float64))
 
 
 class FieldStack:
@@ -51,58 +59,24 @@ class FieldStack:
     def __init__(self, fields: list[DistanceField | None]):
         vals, meta, start = [], [], 0
         for f in fields:
-            if f is None:
-                meta.append((start, 1, 1, 0, 0))
-                vals.append(np.zeros(1, np.float32))
-                start += 1
+            if f is None:  # a 2 x 2 stand-in keeps every offset valid
+                meta.append((start, 2, 2, 0, 0))
+                vals.append(np.zeros(4, np.float32))
+                start += 4
                 continue
             h, w = f.values.shape
             meta.append((start, w, h, f.x0, f.y0))
             vals.append(f.values.reshape(-1))
             start += w * h
-        self.flat = np.concatenate(vals) if vals else np.zeros(1, np.float32)
+        self.flat = np.ascontiguousarray(np.concatenate(vals) if vals else np.zeros(4, np.float32), dtype=np.float32)
         m = np.array(meta, dtype=np.float64).reshape(-1, 5)
-        self.start, self.w, self.h, self.x0, self.y0 = m[:, 0].astype(np.intp), m[:, 1], m[:, 2], m[:, 3], m[:, 4]
+        self.start, self.w, self.h = (m[:, i].astype(np.intp) for i in range(3))
+        self.x0, self.y0 = m[:, 3].copy(), m[:, 4].copy()
 
     def sample(self, uv: np.ndarray, cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Bilinear distance (N,) and gradient (N, 2) at points ``uv`` (N, 2) of cameras ``cam`` (N,)."""
-        return bilinear(self.flat, self.start[cam], self.w[cam], self.h[cam], self.x0[cam], self.y0[cam], uv)
-
-
-def bilinear(flat: np.ndarray, start, w, h, x0, y0, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Bilinear distance (N,) and gradient (N, 2) at image points ``uv`` (N, 2) of row-major fields stored
-    in ``flat`` from offset ``start``, ``w`` x ``h`` pixels with pixel (0, 0) at image point (x0, y0)
-    (scalars: one field; (N,) arrays: a field per point). Outside a field the distance grows by the
-    distance to its border and the gradient points away from it."""
-    x = uv[:, 0] - x0
-    y = uv[:, 1] - y0
-    xc = np.clip(x, 0.0, w - 1.000001)
-    yc = np.clip(y, 0.0, h - 1.000001)
-    ix = xc.astype(np.intp)
-    iy = yc.astype(np.intp)
-    fx = xc - ix
-    fy = yc - iy
-    wi = np.asarray(w).astype(np.intp)
-    i00 = start + iy * wi + ix
-    d00 = flat[i00]
-    d10 = flat[i00 + 1]
-    d01 = flat[i00 + wi]
-    d11 = flat[i00 + wi + 1]
-    top = d00 + fx * (d10 - d00)
-    bottom = d01 + fx * (d11 - d01)
-    d = top + fy * (bottom - top)
-    grad = np.empty((uv.shape[0], 2))
-    grad[:, 0] = (d10 - d00) + fy * ((d11 - d01) - (d10 - d00))
-    grad[:, 1] = bottom - top
-    ox = x - xc
-    oy = y - yc
-    outside = (ox != 0.0) | (oy != 0.0)
-    if outside.any():
-        off = np.hypot(ox[outside], oy[outside])
-        d[outside] += off
-        grad[outside, 0] = ox[outside] / off
-        grad[outside, 1] = oy[outside] / off
-    return d, grad
+        return bilinear(self.flat, self.start, self.w, self.h, self.x0, self.y0, np.ascontiguousarray(cam, dtype=np.intp),
+                        np.ascontiguousarray(uv, dtype=np.float64))
 
 
 def crop_box(bbox, shape, margin: int) -> tuple[int, int, int, int]:

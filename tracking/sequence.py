@@ -13,6 +13,7 @@ Outputs in ``out_dir`` (written atomically, never over existing files unless ``o
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import math
@@ -51,7 +52,8 @@ class TrackConfig:
     sequence's ``background/`` images, else a temporal median), ``median`` or ``mog2`` (estimated from
     ``background_frames`` sampled frames); freeze_shape_after: stop updating the shape after this many
     frames; init_iterations / init_headings: first-frame search; recheck_every: every this many frames
-    the arms are re-searched by silhouette overlap (``recheck_arms``; 0 = never); lost_px: a frame whose mean contour
+    the fit's silhouette overlap is checked and, when it is worse than ``recheck_rise`` times the best
+    of the last 8 checks, the arms are re-searched (``recheck_arms``; 0 = never); lost_px: a frame whose mean contour
     error exceeds this is flagged (and ``reinit_after`` such frames in a row re-initialise);
     velocity: constant-velocity prediction factor (0 = previous frame); shape_memory: per-frame decay of
     the accumulated shape information; margin_px: distance-field margin around the person;
@@ -75,6 +77,7 @@ class TrackConfig:
     lost_px: float = 5.0
     reinit_after: int = 3
     recheck_every: int = 4
+    recheck_rise: float = 1.1
     velocity: float = 0.8
     shape_memory: float = 0.9
     margin_px: int = 32
@@ -90,6 +93,8 @@ class TrackConfig:
             raise ValueError(f"unknown contour mode {self.contour!r}; expected one of {', '.join(CONTOURS)}")
         if self.background not in BACKGROUNDS:
             raise ValueError(f"unknown background mode {self.background!r}; expected one of {', '.join(BACKGROUNDS)}")
+        if self.recheck_rise < 1.0:
+            raise ValueError(f"recheck_rise must be >= 1 (1 = search at every check), not {self.recheck_rise}")
         if self.recheck_every < 0:
             raise ValueError(f"recheck_every must be >= 0 (0 = never), not {self.recheck_every}")
         if self.distance not in DISTANCE_METHODS:
@@ -381,27 +386,39 @@ def initialise(fitter: Fitter, model: BodyModel, views, sils, cams, up, shape, c
     return fitter.fit(views, best.params, memory, shape=config.shape, iterations=config.init_iterations)
 
 
-def recheck_arms(fitter: Fitter, model: BodyModel, views, sils, cams, res, memory, shape_on: bool):
+def recheck_arms(fitter: Fitter, model: BodyModel, views, sils, cams, res, memory, shape_on: bool,
+                 history: collections.deque, rise: float):
     """``res``, or a refit from one arm placed another way (``search_arms``) when that explains the
     silhouettes clearly better: brings back an arm the fit has left hidden in front of or behind the body,
-    where the contour terms no longer see it."""
-    best, changed = search_arms(fitter, model, views, cams, half_masks(cams, sils), res, None, gain=0.85)
-    return fitter.fit(views, best.params, memory, shape=shape_on) if changed else res
+    where the contour terms no longer see it. The search runs only when the ``silhouette_mismatch`` of
+    ``res`` exceeds ``rise`` times the lowest of the recent checks in ``history`` (which gets this
+    check's outcome), so a frame that is explained as well as the recent ones costs one rasterisation."""
+    masks = half_masks(cams, sils)
+    score = silhouette_mismatch(fitter, res.params, cams, masks)
+    if history and score > rise * min(history):
+        best, best_score = search_arms(fitter, model, views, cams, masks, res, None, gain=0.85, score=score)
+        if best is not res:
+            res, score = fitter.fit(views, best.params, memory, shape=shape_on), best_score
+    history.append(score)
+    return res
 
 
-def search_arms(fitter: Fitter, model: BodyModel, views, cams, masks, res, iterations: int | None, gain: float = 1.0):
+def search_arms(fitter: Fitter, model: BodyModel, views, cams, masks, res, iterations: int | None, gain: float = 1.0,
+                score: float | None = None):
     """Each arm in turn: fit (pose only, ``iterations``) from each of its ``arm_variants`` and keep the
-    first result whose ``silhouette_mismatch`` is below ``gain`` times the best so far. Returns the best
-    FitResult and whether it changed. An arm swung the wrong way (forward for backward) or hidden in
-    front of the torso is a local minimum of the contour terms, not of the overlap."""
-    best, best_score = res, silhouette_mismatch(fitter, res.params, cams, masks)
+    first result whose ``silhouette_mismatch`` is below ``gain`` times the best so far (``score``: that
+    of ``res``, when known). Returns the best FitResult and its mismatch. An arm swung the wrong way
+    (forward for backward) or hidden in front of the torso is a local minimum of the contour terms, not
+    of the overlap."""
+    best = res
+    best_score = silhouette_mismatch(fitter, res.params, cams, masks) if score is None else score
     for arm in range(len(skeleton_roles(model.asset).arms)):
         for trial in arm_variants(model, best.params, arm):
             r = fitter.fit(views, trial, None, shape=False, iterations=iterations)
-            score = silhouette_mismatch(fitter, r.params, cams, masks)
-            if score < gain * best_score:
-                best, best_score = r, score
-    return best, best is not res
+            sc = silhouette_mismatch(fitter, r.params, cams, masks)
+            if sc < gain * best_score:
+                best, best_score = r, sc
+    return best, best_score
 
 
 def half_masks(cams: list[Camera], sils: list) -> list:
@@ -508,6 +525,7 @@ class Tracker:
         self.need_init = True
         self.frame = 0
         self.rois: dict[str, tuple[int, int, int, int]] = {}  # camera -> where to look for the person next
+        self.mismatch: collections.deque = collections.deque(maxlen=8)  # silhouette mismatch of recent rechecks
 
     def process(self, images: dict, flags: list | None = None) -> FrameResult:
         """Track one frame from its images (camera name -> (H, W, 3) uint8 or None)."""
@@ -538,6 +556,8 @@ class Tracker:
                 flags.append("the silhouettes do not intersect in 3D (no visual hull); frame marked lost")
             else:
                 status = "initialised"
+                self.mismatch.clear()
+                self.mismatch.append(silhouette_mismatch(fitter, res.params, self.cams, half_masks(self.cams, sils)))
                 self.prev = res.params
         else:
             pred = self.x.copy()
@@ -546,7 +566,7 @@ class Tracker:
             pred = np.clip(pred, fitter.lower, fitter.upper)
             res = fitter.fit(views, pred, memory, shape=shape_on)
             if config.recheck_every and f % config.recheck_every == 0:
-                res = recheck_arms(fitter, model, views, sils, self.cams, res, memory, shape_on)
+                res = recheck_arms(fitter, model, views, sils, self.cams, res, memory, shape_on, self.mismatch, config.recheck_rise)
             self.prev = self.x
         t3 = _clocks()
         _record(timings, "fit", t3 - t2)

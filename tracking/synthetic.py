@@ -22,7 +22,7 @@ import numpy as np
 from formats import BodyAsset, rodrigues
 from formats.atomic import OutputError, atomic_path, write_bytes, write_json
 
-from .body import skeleton_roles, stature
+from .body import BodyModel, skeleton_roles, stature
 from .cameras import Camera, look_at, write_easymocap
 
 MOTIONS = ("walk", "wave", "squat")
@@ -351,3 +351,42 @@ def synth_sequence(asset: BodyAsset, out_dir: str | Path, config: SynthConfig = 
             "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(config).items()}}
     write_json(out / "meta.json", json.loads(json.dumps(meta)), overwrite)
     return out
+
+
+# ------------------------------------------------------------------ evaluation against the simulation
+def angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Angles (deg) between the vectors of a and b (..., 3)."""
+    c = (a * b).sum(-1) / np.linalg.norm(a, axis=-1) / np.linalg.norm(b, axis=-1)
+    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def recovery_errors(asset: BodyAsset, seq: Path, tr) -> tuple[dict, dict, dict, np.ndarray, float, float]:
+    """How well a track ``tr`` (the arrays of its ``track.npz``) recovers the simulated sequence ``seq``
+    (its ``gt.npz``), over the second half of the sequence: per limb bone the direction (deg, world), per elbow
+    and knee the flexion (deg, the angle between its two bones), the hip and knee DOFs (deg), the shape
+    (sigma per component), posed vertices (mm) and stature (mm).
+
+    Bone directions and flexion are compared rather than raw axis-angle values of the shoulders: the
+    rest direction of a bone moves with the shape, so the same arm direction has different shoulder
+    angles for a slightly different shape.
+    """
+    gt = np.load(seq / "gt.npz", allow_pickle=False)
+    roles = skeleton_roles(asset)
+    F = gt["joints"].shape[0]
+    half = slice(F // 2, F)
+    J, Jt = tr["joints"][half], gt["joints"][half]
+    bones, flex = {}, {}
+    for chain in roles.arms + roles.legs:
+        for a, b in zip(chain[:2], chain[1:3]):
+            bones[str(asset.joint_names[a])] = angle_deg(J[:, b] - J[:, a], Jt[:, b] - Jt[:, a]).mean()
+        a, b, c = chain[:3]
+        flex[str(asset.joint_names[b])] = np.abs(angle_deg(J[:, a] - J[:, b], J[:, c] - J[:, b])
+                                                 - angle_deg(Jt[:, a] - Jt[:, b], Jt[:, c] - Jt[:, b])).mean()
+    m = BodyModel(asset, "paper")
+    true = np.stack([m.params_from_pose(t, p, gt["shape"]) for t, p in zip(gt["translations"], gt["poses"])])
+    err = np.degrees(np.abs(tr["joint_angles"] - true[:, 6:6 + m.n_dof]))[half].mean(axis=0)
+    dof_err = dict(zip([str(n) for n in tr["dof_names"]], err))
+    b_err = np.abs(tr["shape"][-1] - gt["shape"])
+    v_err = np.linalg.norm(tr["vertices"] - gt["vertices"], axis=2)[half].mean() * 1000.0
+    stature_err = abs(stature(asset, tr["shape"][-1]) - float(gt["stature_m"])) * 1000.0
+    return bones, flex, dof_err, b_err, v_err, stature_err

@@ -1,0 +1,371 @@
+"""Compiled (numba) inner loops of the tracker: projection, field sampling, skeleton, skinning, Jacobian
+rows, triangle coverage.
+
+Each function here is the one implementation of its computation; the modules that own the concepts
+(``cameras``, ``distance``, ``body``, ``contour``) call them with plain float64 / intp arrays and keep the
+documented APIs. They are compiled on first use and cached beside this file (``cache=True``), so a fresh
+install pays the compilation (a few seconds) once. Loops are per row, with no temporaries: the tracker
+works on a few hundred rows per step, where numpy's per-call overhead dominated.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+_JIT = dict(cache=True, nogil=True, error_model="numpy")
+
+
+# ------------------------------------------------------------------ cameras
+@njit(**_JIT)
+def project_rows(X, cam, focal, centre, radial, tangential, R, T, jacobian):
+    """Distorted pinhole projection of points X (N, 3), row i by camera ``cam[i]`` of the stacked camera
+    parameters focal (C, 2), centre (C, 2), radial (C, 3) (k1, k2, k3), tangential (C, 2) (p1, p2),
+    R (C, 3, 3), T (C, 3) (x_cam = R X + T, OpenCV's model). Returns pixels (N, 2), d(uv)/dX (N, 2, 3)
+    (zeros unless ``jacobian``) and the in-front mask (N,)."""
+    N = X.shape[0]
+    uv = np.empty((N, 2))
+    J = np.zeros((N, 2, 3))
+    valid = np.empty(N, dtype=np.bool_)
+    for i in range(N):
+        c = cam[i]
+        xc0 = R[c, 0, 0] * X[i, 0] + R[c, 0, 1] * X[i, 1] + R[c, 0, 2] * X[i, 2] + T[c, 0]
+        xc1 = R[c, 1, 0] * X[i, 0] + R[c, 1, 1] * X[i, 1] + R[c, 1, 2] * X[i, 2] + T[c, 1]
+        z = R[c, 2, 0] * X[i, 0] + R[c, 2, 1] * X[i, 1] + R[c, 2, 2] * X[i, 2] + T[c, 2]
+        ok = z > 1e-6
+        valid[i] = ok
+        iz = 1.0 / z if ok else 1.0
+        x = xc0 * iz
+        y = xc1 * iz
+        k1, k2, k3 = radial[c, 0], radial[c, 1], radial[c, 2]
+        p1, p2 = tangential[c, 0], tangential[c, 1]
+        xx, yy, xy = x * x, y * y, x * y
+        r2 = xx + yy
+        rad = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        dx = x * rad + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx)
+        dy = y * rad + 2.0 * p2 * xy + p1 * (r2 + 2.0 * yy)
+        fx, fy = focal[c, 0], focal[c, 1]
+        uv[i, 0] = fx * dx + centre[c, 0]
+        uv[i, 1] = fy * dy + centre[c, 1]
+        if jacobian:
+            drad = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
+            off = 2.0 * (xy * drad + x * p1 + y * p2)  # d x'/dy = d y'/dx
+            a00 = fx * (rad + 2.0 * xx * drad + 2.0 * p1 * y + 6.0 * p2 * x)  # d u / d x
+            a11 = fy * (rad + 2.0 * yy * drad + 2.0 * p2 * x + 6.0 * p1 * y)  # d v / d y
+            a01 = fx * off
+            a10 = fy * off
+            for k in range(3):
+                qx = (R[c, 0, k] - x * R[c, 2, k]) * iz  # d x / d X_k
+                qy = (R[c, 1, k] - y * R[c, 2, k]) * iz
+                J[i, 0, k] = a00 * qx + a01 * qy
+                J[i, 1, k] = a10 * qx + a11 * qy
+    return uv, J, valid
+
+
+# ------------------------------------------------------------------ distance fields
+@njit(**_JIT)
+def bilinear(flat, start, w, h, x0, y0, cam, uv):
+    """Bilinear distance (N,) and gradient (N, 2) at image points uv (N, 2), row i in the field of
+    ``cam[i]``: fields stored row-major in ``flat`` from offset start[c], w[c] x h[c] pixels, pixel
+    (0, 0) at image point (x0[c], y0[c]). Outside a field the distance grows by the distance to its
+    border and the gradient points away from it."""
+    N = uv.shape[0]
+    d = np.empty(N)
+    grad = np.empty((N, 2))
+    for i in range(N):
+        c = cam[i]
+        wc, hc = w[c], h[c]
+        x = uv[i, 0] - x0[c]
+        y = uv[i, 1] - y0[c]
+        xc = min(max(x, 0.0), wc - 1.000001)
+        yc = min(max(y, 0.0), hc - 1.000001)
+        ix = int(xc)
+        iy = int(yc)
+        fx = xc - ix
+        fy = yc - iy
+        i00 = start[c] + iy * wc + ix
+        d00 = flat[i00]
+        d10 = flat[i00 + 1]
+        d01 = flat[i00 + wc]
+        d11 = flat[i00 + wc + 1]
+        top = d00 + fx * (d10 - d00)
+        bottom = d01 + fx * (d11 - d01)
+        d[i] = top + fy * (bottom - top)
+        grad[i, 0] = (d10 - d00) + fy * ((d11 - d01) - (d10 - d00))
+        grad[i, 1] = bottom - top
+        ox = x - xc
+        oy = y - yc
+        if ox != 0.0 or oy != 0.0:
+            off = math.sqrt(ox * ox + oy * oy)
+            d[i] += off
+            grad[i, 0] = ox / off
+            grad[i, 1] = oy / off
+    return d, grad
+
+
+# ------------------------------------------------------------------ skeleton
+@njit(**_JIT)
+def _rodrigues(ax, ay, az, out):
+    angle = math.sqrt(ax * ax + ay * ay + az * az)
+    if angle < 1e-12:
+        x = y = z = 0.0
+    else:
+        x, y, z = ax / angle, ay / angle, az / angle
+    s, c = math.sin(angle), math.cos(angle)
+    t = 1.0 - c
+    out[0, 0] = c + x * x * t
+    out[0, 1] = x * y * t - z * s
+    out[0, 2] = x * z * t + y * s
+    out[1, 0] = x * y * t + z * s
+    out[1, 1] = c + y * y * t
+    out[1, 2] = y * z * t - x * s
+    out[2, 0] = x * z * t - y * s
+    out[2, 1] = y * z * t + x * s
+    out[2, 2] = c + z * z * t
+
+
+@njit(**_JIT)
+def _matmul3(a, b, out):
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = a[i, 0] * b[0, j] + a[i, 1] * b[1, j] + a[i, 2] * b[2, j]
+
+
+@njit(**_JIT)
+def kinematics(params, n_dof, joint_mean, joint_basis_flat, frames, parents, order, root, dof_joints, dof_axes_idx):
+    """The skeleton posed for ``params`` (P,) = [translation 3, rotation 3, angles D, shape t].
+
+    joint_mean (J, 3) and joint_basis_flat (t, 3J): regressed rest joints and their shape motion;
+    frames (J, 3, 3) orthonormal rest frames; parents (J,) (-1 = root); order (J,) joints parents first;
+    dof_joints, dof_axes_idx (D,): the joint and local axis of each DOF. Returns rest joints (J, 3),
+    world rotations (J, 3, 3), posed joint centres (J, 3), skinning transforms (J, 3, 4), world DOF
+    axes (D, 3) (``R_parent frame J_l(theta) e``) and the world axes of the rotation parameters (3, 3).
+    """
+    J = joint_mean.shape[0]
+    nb = joint_basis_flat.shape[0]
+    b = params[6 + n_dof:]
+    j_rest = joint_mean.copy()
+    for t in range(nb):
+        bt = b[t]
+        if bt != 0.0:
+            for j in range(J):
+                for k in range(3):
+                    j_rest[j, k] += bt * joint_basis_flat[t, 3 * j + k]
+    pose = np.zeros((J, 3))
+    w0, w1, w2 = params[3], params[4], params[5]
+    for k in range(3):  # root: frames[root]^T w
+        pose[root, k] = frames[root, 0, k] * w0 + frames[root, 1, k] * w1 + frames[root, 2, k] * w2
+    for d in range(n_dof):
+        pose[dof_joints[d], dof_axes_idx[d]] = params[6 + d]
+    rot = np.empty((J, 3, 3))
+    pos = np.empty((J, 3))
+    A = np.empty((J, 3, 4))
+    r = np.empty((3, 3))
+    fr = np.empty((3, 3))
+    local = np.empty((3, 3))
+    for n in range(J):
+        j = order[n]
+        _rodrigues(pose[j, 0], pose[j, 1], pose[j, 2], r)
+        _matmul3(frames[j], r, fr)
+        _matmul3(fr, frames[j].T, local)
+        p = parents[j]
+        if p < 0:
+            rot[j] = local
+            for k in range(3):
+                pos[j, k] = j_rest[j, k] + params[k]
+        else:
+            _matmul3(rot[p], local, rot[j])
+            for k in range(3):
+                s = 0.0
+                for m in range(3):
+                    s += rot[p, k, m] * (j_rest[j, m] - j_rest[p, m])
+                pos[j, k] = pos[p, k] + s
+        for k in range(3):
+            A[j, k, 0] = rot[j, k, 0]
+            A[j, k, 1] = rot[j, k, 1]
+            A[j, k, 2] = rot[j, k, 2]
+            A[j, k, 3] = pos[j, k] - (rot[j, k, 0] * j_rest[j, 0] + rot[j, k, 1] * j_rest[j, 1] + rot[j, k, 2] * j_rest[j, 2])
+    # DOF axes: R_parent frame J_l(theta) e, J_l(theta) e = e + c1 theta x e + c2 (theta theta_e - e |theta|^2)
+    dof_axes = np.empty((n_dof, 3))
+    col = np.empty(3)
+    for d in range(n_dof):
+        j = dof_joints[d]
+        a = dof_axes_idx[d]
+        th = pose[j]
+        phi2 = th[0] * th[0] + th[1] * th[1] + th[2] * th[2]
+        if phi2 < 1e-12:
+            c1, c2 = 0.5, 1.0 / 6.0
+        else:
+            ps = math.sqrt(phi2)
+            c1, c2 = (1.0 - math.cos(ps)) / phi2, (ps - math.sin(ps)) / (phi2 * ps)
+        e0 = 1.0 if a == 0 else 0.0
+        e1 = 1.0 if a == 1 else 0.0
+        e2 = 1.0 if a == 2 else 0.0
+        col[0] = e0 + c1 * (th[1] * e2 - th[2] * e1) + c2 * (th[0] * th[a] - e0 * phi2)
+        col[1] = e1 + c1 * (th[2] * e0 - th[0] * e2) + c2 * (th[1] * th[a] - e1 * phi2)
+        col[2] = e2 + c1 * (th[0] * e1 - th[1] * e0) + c2 * (th[2] * th[a] - e2 * phi2)
+        p = parents[j]
+        for k in range(3):
+            f = frames[j, k, 0] * col[0] + frames[j, k, 1] * col[1] + frames[j, k, 2] * col[2]
+            fr[0, k] = f  # frame @ col, kept in a scratch row
+        for k in range(3):
+            if p < 0:
+                dof_axes[d, k] = fr[0, k]
+            else:
+                dof_axes[d, k] = rot[p, k, 0] * fr[0, 0] + rot[p, k, 1] * fr[0, 1] + rot[p, k, 2] * fr[0, 2]
+    # world axes of the rotation parameters: rows of J_l(w)^T
+    rot_axes = np.empty((3, 3))
+    phi2 = w0 * w0 + w1 * w1 + w2 * w2
+    if phi2 < 1e-12:
+        c1, c2 = 0.5, 1.0 / 6.0
+    else:
+        ps = math.sqrt(phi2)
+        c1, c2 = (1.0 - math.cos(ps)) / phi2, (ps - math.sin(ps)) / (phi2 * ps)
+    wv = (w0, w1, w2)
+    for i in range(3):
+        for j in range(3):
+            kij = 0.0  # [w]x entry (i, j)
+            if i == 0 and j == 1:
+                kij = -w2
+            elif i == 0 and j == 2:
+                kij = w1
+            elif i == 1 and j == 0:
+                kij = w2
+            elif i == 1 and j == 2:
+                kij = -w0
+            elif i == 2 and j == 0:
+                kij = -w1
+            elif i == 2 and j == 1:
+                kij = w0
+            kk = wv[i] * wv[j] - (phi2 if i == j else 0.0)  # ([w]x^2)_ij
+            rot_axes[j, i] = (1.0 if i == j else 0.0) + c1 * kij + c2 * kk
+    return j_rest, rot, pos, A, dof_axes, rot_axes
+
+
+# ------------------------------------------------------------------ skinning
+@njit(**_JIT)
+def skin(A, influences, influence_weights, mean, basis, b):
+    """Linear blend skinning of n vertices: transforms A (J, 3, 4), influences / influence_weights (n, s)
+    (joint index, weight), rest positions mean (n, 3), PCA directions basis (n, 3, t), shape b (t,).
+    Returns posed vertices (n, 3), shaped rest vertices (n, 3), blended rotations (n, 3, 3)."""
+    n, s = influences.shape
+    nb = b.shape[0]
+    v = np.empty((n, 3))
+    rest = np.empty((n, 3))
+    blended = np.empty((n, 3, 3))
+    m = np.empty((3, 4))
+    for i in range(n):
+        for k in range(3):
+            acc = mean[i, k]
+            for t in range(nb):
+                acc += basis[i, k, t] * b[t]
+            rest[i, k] = acc
+        m[:] = 0.0
+        for q in range(s):
+            wq = influence_weights[i, q]
+            if wq != 0.0:
+                a = influences[i, q]
+                for r in range(3):
+                    for c in range(4):
+                        m[r, c] += wq * A[a, r, c]
+        for r in range(3):
+            v[i, r] = m[r, 0] * rest[i, 0] + m[r, 1] * rest[i, 1] + m[r, 2] * rest[i, 2] + m[r, 3]
+            for c in range(3):
+                blended[i, r, c] = m[r, c]
+    return v, rest, blended
+
+
+# ------------------------------------------------------------------ Jacobian rows
+@njit(**_JIT)
+def jacobian_rows(force, vertices, rest, blended, A, pos, root, rot_axes, dof_axes, dof_joints, influences,
+                  influence_weights, dof_weights, dof_weight_sums, basis, joint_shape, n_params, with_shape, seed_shape):
+    """Rows ``force_i . d v_i / d params`` (N, P) of posed vertices (N, 3) for 3-vectors force (N, 3).
+
+    Translation: f; rotation: ((v - P_root) x f) . axes; DOF d: u_d . sum_s w_sd (y_s x f) -
+    W_d f . (u_d x P_d) with y_s = A_s v_rest (dof_weights (N, s, D): the weight of influence s where it
+    moves with DOF d; dof_weight_sums (N, D)); shape (``with_shape``): (Rb^T f) . B_i plus, unless
+    ``seed_shape``, f . sum_s w_s joint_shape[s] (joint_shape (J, 3, t): how the shape moves each posed
+    joint beyond its rotation).
+    """
+    N = force.shape[0]
+    D = dof_axes.shape[0]
+    s_n = influences.shape[1]
+    nb = basis.shape[2]
+    out = np.zeros((N, n_params))
+    ud_x_pd = np.empty((D, 3))
+    for d in range(D):
+        u = dof_axes[d]
+        p = pos[dof_joints[d]]
+        ud_x_pd[d, 0] = u[1] * p[2] - u[2] * p[1]
+        ud_x_pd[d, 1] = u[2] * p[0] - u[0] * p[2]
+        ud_x_pd[d, 2] = u[0] * p[1] - u[1] * p[0]
+    g = np.empty(3)
+    for i in range(N):
+        f0, f1, f2 = force[i, 0], force[i, 1], force[i, 2]
+        out[i, 0], out[i, 1], out[i, 2] = f0, f1, f2
+        r0 = vertices[i, 0] - pos[root, 0]
+        r1 = vertices[i, 1] - pos[root, 1]
+        r2 = vertices[i, 2] - pos[root, 2]
+        c0, c1, c2 = r1 * f2 - r2 * f1, r2 * f0 - r0 * f2, r0 * f1 - r1 * f0
+        for k in range(3):
+            out[i, 3 + k] = c0 * rot_axes[k, 0] + c1 * rot_axes[k, 1] + c2 * rot_axes[k, 2]
+        for d in range(D):
+            out[i, 6 + d] = -dof_weight_sums[i, d] * (f0 * ud_x_pd[d, 0] + f1 * ud_x_pd[d, 1] + f2 * ud_x_pd[d, 2])
+        for q in range(s_n):
+            if influence_weights[i, q] == 0.0:
+                continue
+            a = influences[i, q]
+            y0 = A[a, 0, 0] * rest[i, 0] + A[a, 0, 1] * rest[i, 1] + A[a, 0, 2] * rest[i, 2] + A[a, 0, 3]
+            y1 = A[a, 1, 0] * rest[i, 0] + A[a, 1, 1] * rest[i, 1] + A[a, 1, 2] * rest[i, 2] + A[a, 1, 3]
+            y2 = A[a, 2, 0] * rest[i, 0] + A[a, 2, 1] * rest[i, 1] + A[a, 2, 2] * rest[i, 2] + A[a, 2, 3]
+            g[0], g[1], g[2] = y1 * f2 - y2 * f1, y2 * f0 - y0 * f2, y0 * f1 - y1 * f0
+            for d in range(D):
+                wd = dof_weights[i, q, d]
+                if wd != 0.0:
+                    out[i, 6 + d] += wd * (g[0] * dof_axes[d, 0] + g[1] * dof_axes[d, 1] + g[2] * dof_axes[d, 2])
+        if with_shape and nb:
+            b0 = blended[i, 0, 0] * f0 + blended[i, 1, 0] * f1 + blended[i, 2, 0] * f2  # Rb^T f
+            b1 = blended[i, 0, 1] * f0 + blended[i, 1, 1] * f1 + blended[i, 2, 1] * f2
+            b2 = blended[i, 0, 2] * f0 + blended[i, 1, 2] * f1 + blended[i, 2, 2] * f2
+            for t in range(nb):
+                out[i, 6 + D + t] = b0 * basis[i, 0, t] + b1 * basis[i, 1, t] + b2 * basis[i, 2, t]
+            if not seed_shape:
+                for q in range(s_n):
+                    wq = influence_weights[i, q]
+                    if wq == 0.0:
+                        continue
+                    a = influences[i, q]
+                    for t in range(nb):
+                        out[i, 6 + D + t] += wq * (f0 * joint_shape[a, 0, t] + f1 * joint_shape[a, 1, t] + f2 * joint_shape[a, 2, t])
+    return out
+
+
+# ------------------------------------------------------------------ triangle coverage
+@njit(**_JIT)
+def cover_triangles(tri, h, w):
+    """(h, w) uint8 mask, 255 at the pixels whose centre (integer coordinates) lies in any of the
+    triangles tri (m, 3, 2) (pixel coordinates of this mask; either winding; edges included)."""
+    out = np.zeros((h, w), dtype=np.uint8)
+    for n in range(tri.shape[0]):
+        ax, ay = tri[n, 0, 0], tri[n, 0, 1]
+        bx, by = tri[n, 1, 0], tri[n, 1, 1]
+        cx, cy = tri[n, 2, 0], tri[n, 2, 1]
+        area = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+        if area == 0.0:
+            continue
+        sgn = 1.0 if area > 0.0 else -1.0
+        x0 = max(int(math.ceil(min(ax, bx, cx))), 0)
+        x1 = min(int(math.floor(max(ax, bx, cx))), w - 1)
+        y0 = max(int(math.ceil(min(ay, by, cy))), 0)
+        y1 = min(int(math.floor(max(ay, by, cy))), h - 1)
+        eps = -1e-9 * abs(area)
+        for y in range(y0, y1 + 1):
+            for x in range(x0, x1 + 1):
+                e0 = sgn * ((bx - ax) * (y - ay) - (by - ay) * (x - ax))
+                e1 = sgn * ((cx - bx) * (y - by) - (cy - by) * (x - bx))
+                e2 = sgn * ((ax - cx) * (y - cy) - (ay - cy) * (x - cx))
+                if e0 >= eps and e1 >= eps and e2 >= eps:
+                    out[y, x] = 255
+    return out
