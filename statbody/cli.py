@@ -220,7 +220,7 @@ def add_track(sub) -> None:
                    help="every N frames re-search the arms by silhouette overlap (0 = never; default: %(default)s)")
     p.add_argument("--solver", choices=["lm", "seed"], default="lm",
                    help="lm: Levenberg-Marquardt over pose and shape; seed: LM on pose + the seed's delta b = sum F_j e_j (default: %(default)s)")
-    p.add_argument("--distance", choices=["edt", "chamfer", "fmm"], default="edt", help="distance transform: exact EDT (OpenCV), its 5x5 chamfer approximation (~3x faster) or fast marching (scikit-fmm) (default: %(default)s)")
+    p.add_argument("--distance", choices=["edt", "chamfer", "fmm"], default="chamfer", help="distance transform: exact EDT (OpenCV), its 5x5 chamfer approximation (~2.5x faster, within 0.1 px near the contour) or fast marching (scikit-fmm) (default: %(default)s)")
     p.add_argument("--contour", choices=["silhouette", "levelset"], default="silhouette", help="silhouette outline, or refined by a level set (default: %(default)s)")
     p.add_argument("--background", choices=["auto", "median", "mog2"], default="auto",
                    help="auto: background/<cam>.* images if present, else temporal median; or force an estimate (default: %(default)s)")

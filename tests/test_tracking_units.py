@@ -217,7 +217,7 @@ def test_contour_generators_lie_on_the_rim(asset):
     vp = v[ids]
     n = face_normals(vp, faces)
     centre = np.array([0.0, -4.0, 0.9])
-    gen = contour_generators(vp, n, topo, centre)
+    gen = contour_generators(vp, topo, centre)
     vn = vertex_normals(topo, n, gen)
     view = vp[gen] - centre
     view /= np.linalg.norm(view, axis=1, keepdims=True)
@@ -233,8 +233,8 @@ def test_contour_generators_lie_on_the_rim(asset):
     uv = uv_all[rows_c, rows_v]
     mid = uv_all.mean(axis=1)[rows_c]
     out = (uv - mid) / np.linalg.norm(uv - mid, axis=1, keepdims=True)  # roughly outward from the body's centre
-    both = on_outline(uv_all, faces, rows_c, uv, out, (640, 480))
+    both = on_outline(uv_all, faces, rows_c, uv, out)
     for c in range(2):
         sel = rows_c == c
-        assert np.array_equal(both[sel], on_outline(uv_all[c:c + 1], faces, np.zeros(sel.sum(), int), uv[sel], out[sel], (640, 480)))
-    assert both.mean() > 0.3 and not on_outline(uv_all, faces, rows_c, uv, -out, (640, 480)).mean() > 0.3
+        assert np.array_equal(both[sel], on_outline(uv_all[c:c + 1], faces, np.zeros(sel.sum(), int), uv[sel], out[sel]))
+    assert both.mean() > 0.3 and not on_outline(uv_all, faces, rows_c, uv, -out).mean() > 0.3

@@ -2,19 +2,19 @@
 
 A contour-generator edge joins a front-facing and a back-facing triangle (seen from the camera centre);
 its end vertices project onto the mesh's image outline or onto an interior fold (a limb in front of the
-torso). ``outline_mask`` keeps the ones on the outer outline by rasterising the model's projection (OpenCV
-``fillPoly``) and testing a point just outside each vertex along its projected normal.
-Edge-face adjacency is precomputed once per topology (``EdgeTopology``); everything per frame is vectorised.
+torso). ``on_outline`` keeps the ones on the outer outline by splatting the model's projection into a coarse
+grid and testing a point just outside each vertex along its projected normal.
+Edge-face adjacency is precomputed once per topology (``EdgeTopology``); the per-frame loops are compiled
+(``kernels``).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
-from .kernels import cover_triangles
+from .kernels import cover_triangles, generator_flags, outline_points
 
 
 @dataclass(frozen=True)
@@ -94,21 +94,14 @@ def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=1)
 
 
-def contour_generators(vertices: np.ndarray, normals: np.ndarray, topo: EdgeTopology, centre: np.ndarray) -> np.ndarray:
-    """Indices (n,) of the vertices on contour-generator edges seen from camera ``centre`` (3,).
-
-    ``normals`` (m, 3) face normals of ``vertices`` (k, 3). Boundary edges of open meshes count when
-    their face is front-facing.
-    """
-    f0 = topo.faces[:, 0]
-    view = vertices[f0] - centre
-    front = np.einsum("ij,ij->i", view, normals) < 0.0
-    fa = front[topo.edge_faces[:, 0]]
-    fb = front[topo.edge_faces[:, 1]]
-    on = (fa != fb) | (topo.boundary & fa)
-    flags = np.zeros(topo.n_vertices, dtype=bool)
-    flags[topo.edges[on].reshape(-1)] = True
-    return np.flatnonzero(flags)
+def contour_generators(vertices: np.ndarray, topo: EdgeTopology, centre: np.ndarray) -> np.ndarray:
+    """Indices (n,) of the vertices of ``vertices`` (k, 3) on contour-generator edges seen from camera
+    ``centre`` (3,): edges between a front- and a back-facing triangle, and boundary edges of open meshes
+    whose face is front-facing (``kernels.generator_flags``, which does many cameras at once)."""
+    v = np.ascontiguousarray(vertices, dtype=np.float64)
+    flags = generator_flags(v, topo.faces, topo.edge_faces, topo.edges, topo.boundary,
+                            np.asarray(centre, dtype=np.float64).reshape(1, 3))
+    return np.flatnonzero(flags[0])
 
 
 def vertex_normals(topo: EdgeTopology, normals: np.ndarray, vids: np.ndarray) -> np.ndarray:
@@ -127,37 +120,17 @@ def rasterise(uv: np.ndarray, faces: np.ndarray, shape: tuple[int, int], origin=
     return cover_triangles(np.ascontiguousarray(pts[faces]), int(shape[0]), int(shape[1]))
 
 
-_CLOSE = cv2.getStructuringElement(cv2.MORPH_RECT, (3, 3))
-
-
 def on_outline(uv_vertices: np.ndarray, faces: np.ndarray, cam: np.ndarray, uv: np.ndarray, outward: np.ndarray,
-               image_size: tuple[int, int], cell: float = 4.0, probe: float = 2.0) -> np.ndarray:
+               cell: float = 4.0, probe: float = 2.0) -> np.ndarray:
     """(n,) bool: which contour points ``uv`` (n, 2), seen in cameras ``cam`` (n,), lie on the model's
     outer outline.
 
     A point is on the outline when the cell ``probe`` cells beyond it along its projected outward normal
     ``outward`` (n, 2, unit) is not covered by the projected model in its camera: all vertices
     ``uv_vertices`` (C, k, 2) and the centres of ``faces`` splatted into cells of ``cell`` pixels over the
-    model's box plus a margin, then closed by one cell. The C cameras' grids are stacked in one image, so
-    that one splat and one closing serve them all. Folds shallower than about ``probe * cell`` pixels are
-    not detected; this replaces exact rasterisation, which costs ~100x more.
+    model's box plus a margin, then closed by one cell (``kernels.outline_points``). Folds shallower than
+    about ``probe * cell`` pixels are not detected; this replaces exact rasterisation, which costs more.
     """
-    C = uv_vertices.shape[0]
-    centres = (np.take(uv_vertices, faces[:, 0], axis=1) + np.take(uv_vertices, faces[:, 1], axis=1)
-               + np.take(uv_vertices, faces[:, 2], axis=1)) * (1.0 / 3.0)
-    pts = np.concatenate([uv_vertices, centres], axis=1)
-    margin = 2.0 * probe * cell
-    coords = np.ascontiguousarray(uv_vertices.transpose(0, 2, 1))  # (C, 2, k); face centres lie inside their box
-    lo = coords.min(axis=2) - margin  # (C, 2) grid origin of each camera
-    size = np.ceil((coords.max(axis=2) + margin - lo) / cell).astype(int) + 1
-    w, h = size.max(axis=0)
-    h += 1  # an empty row between the cameras' grids, which the closing does not cross
-    cells = ((pts - lo[:, None, :]) * (1.0 / cell)).astype(np.intp)
-    grid = np.zeros((C * h, w), dtype=np.uint8)
-    grid[cells[:, :, 1] + (h * np.arange(C))[:, None], cells[:, :, 0]] = 255
-    grid = cv2.morphologyEx(grid, cv2.MORPH_CLOSE, _CLOSE)
-    p = ((uv + (probe * cell) * outward - lo[cam]) * (1.0 / cell)).astype(np.intp)
-    inside = (p[:, 0] >= 0) & (p[:, 1] >= 0) & (p[:, 0] < size[cam, 0]) & (p[:, 1] < size[cam, 1])
-    covered = np.zeros(uv.shape[0], dtype=bool)
-    covered[inside] = grid[p[inside, 1] + h * cam[inside], p[inside, 0]] > 0
-    return ~covered
+    return outline_points(np.ascontiguousarray(uv_vertices, dtype=np.float64), faces, np.ascontiguousarray(cam, dtype=np.intp),
+                          np.ascontiguousarray(uv, dtype=np.float64), np.ascontiguousarray(outward, dtype=np.float64),
+                          float(cell), float(probe))

@@ -33,11 +33,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg.blas import dsyrk
 
 from .body import BodyModel, Kinematics, PosedBody, VertexSet
 from .cameras import Camera, CameraStack, RowCameras
 from .contour import EdgeTopology, decimated_subset, edge_topology, face_normals, on_outline, rasterise, vertex_normals
 from .distance import DistanceField, FieldStack
+from .kernels import generator_flags, nearest_points
 
 
 SOLVERS = ("lm", "seed")
@@ -177,10 +179,10 @@ class Evaluation:
 
 @dataclass
 class NormalEquations:
-    """Jacobian (N, P), its rows times the IRLS weights, and ``J^T W J`` (P, P), ``J^T W r`` (P,)."""
+    """Jacobian (N, P), the IRLS weights (N,), and ``J^T W J`` (P, P), ``J^T W r`` (P,)."""
 
     J: np.ndarray
-    Jw: np.ndarray
+    w: np.ndarray
     H: np.ndarray
     g: np.ndarray
 
@@ -292,16 +294,7 @@ class Fitter:
         if active.size == 0:
             z = np.zeros(0, np.intp)
             return Correspondences(self.proxy.take(z), z, 0, np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), stack.rows(z))
-        normals = face_normals(v, topo.faces)
-        # front-facing triangles per camera, then contour-generator edges and their vertices
-        facing = (np.einsum("ij,ij->i", np.take(v, topo.faces[:, 0], axis=0), normals)[None, :]
-                  - stack.centres[active] @ normals.T) < 0.0
-        fa = facing[:, topo.edge_faces[:, 0]]
-        on = (fa != facing[:, topo.edge_faces[:, 1]]) | (topo.boundary[None, :] & fa)
-        ce, ee = np.nonzero(on)
-        flags = np.zeros((active.size, v.shape[0]), dtype=bool)
-        flags[ce, topo.edges[ee, 0]] = True
-        flags[ce, topo.edges[ee, 1]] = True
+        flags = generator_flags(v, topo.faces, topo.edge_faces, topo.edges, topo.boundary, stack.centres[active])
         gc, gv = np.nonzero(flags)  # generator rows, camera by camera: position in ``active``, proxy vertex
         uv_all, front = stack.project_all(v, active)
         uv = uv_all[gc, gv]
@@ -312,7 +305,7 @@ class Fitter:
         size = stack.sizes[active[gc]] - 1.0 - cfg.border_px
         keep = front[gc, gv] & (uv[:, 0] >= cfg.border_px) & (uv[:, 1] >= cfg.border_px) & (uv[:, 0] <= size[:, 0]) & (uv[:, 1] <= size[:, 1])
         if cfg.visibility == "grid":
-            keep &= on_outline(uv_all, topo.faces, gc, uv, out, tuple(stack.sizes[active].max(axis=0)))
+            keep &= on_outline(uv_all, topo.faces, gc, uv, out)
         elif cfg.visibility == "raster":
             keep &= self._outline_raster(uv_all, gc, uv, out)
         # per camera: evenly spaced outline points, and its observed contour samples, each matched to the
@@ -329,10 +322,8 @@ class Fitter:
             if cfg.image_points and q is not None and len(q) and hi > lo:
                 if len(q) > cfg.image_points:
                     q = q[np.linspace(0, len(q) - 1, cfg.image_points).astype(np.intp)]
-                u = uv[lo:hi]
-                d2 = (q * q).sum(axis=1)[:, None] - 2.0 * (q @ u.T) + (u * u).sum(axis=1)[None, :]
-                j = np.argmin(d2, axis=1)
-                ok = d2[np.arange(len(q)), j] <= cfg.match_px ** 2
+                j, d2 = nearest_points(np.ascontiguousarray(q, dtype=np.float64), uv[lo:hi])
+                ok = d2 <= cfg.match_px ** 2
                 image.append(lo + j[ok])
                 targets.append(q[ok])
         rows = np.concatenate(field + image) if field else np.zeros(0, np.intp)
@@ -377,14 +368,15 @@ class Fitter:
         return Evaluation(kin.params, body, corr, r, force, w, cost, uv)
 
     def normal_equations(self, ev: Evaluation, shape: bool) -> NormalEquations:
-        """The weighted normal equations of ``ev``'s rows, by one product of ``[J r]`` with itself."""
+        """The weighted normal equations of ``ev``'s rows, by one symmetric product (BLAS ``syrk``) of
+        ``W^1/2 [J r]`` with itself."""
         P = self.model.n_params
         Jr = np.empty((ev.r.size, P + 1))
         Jr[:, :P] = self.model.jacobian(ev.body, ev.force, with_shape=shape, seed_shape=self.config.solver == "seed")
         Jr[:, P] = ev.r
-        Jw = Jr * ev.weight[:, None]
-        M = Jw.T @ Jr
-        return NormalEquations(Jr[:, :P], Jw[:, :P], M[:P, :P], M[:P, P])
+        M = dsyrk(1.0, (Jr * np.sqrt(ev.weight)[:, None]).T)  # upper triangle of [J r]^T W [J r]
+        M = np.triu(M) + np.triu(M, 1).T
+        return NormalEquations(Jr[:, :P], ev.weight, M[:P, :P], M[:P, P])
 
     # ------------------------------------------------------------- gating
     def shape_row_mask(self, step: np.ndarray, joints: np.ndarray) -> np.ndarray | None:
@@ -468,10 +460,9 @@ class Fitter:
             if len(q) > 200:
                 q = q[np.linspace(0, len(q) - 1, 200).astype(int)]
             u = ev.uv[sel]
-            d2 = (q * q).sum(axis=1)[:, None] - 2.0 * (q @ u.T) + (u * u).sum(axis=1)[None, :]
-            j = np.argmin(d2, axis=1)
+            j, d2 = nearest_points(np.ascontiguousarray(q, dtype=np.float64), u)
             along = np.abs(((q - u[j]) * ev.corr.normal[sel][j]).sum(axis=1))
-            to_model = float(np.minimum(along, np.sqrt(np.maximum(d2[np.arange(len(q)), j], 0.0))).mean())
+            to_model = float(np.minimum(along, np.sqrt(d2)).mean())
             err[c] = 0.5 * (to_image + to_model)
         return err, pts
 
@@ -502,7 +493,8 @@ class Fitter:
         H, g = ne.H, ne.g
         if not rows.all():  # remove the shape columns' share of the gated rows
             off = ~rows
-            Jo, Jwo = ne.J[off], ne.Jw[off]
+            Jo = ne.J[off]
+            Jwo = Jo * ne.w[off, None]
             Ho = Jo[:, n_pose:].T @ Jwo
             H = H.copy()
             H[n_pose:, :] -= Ho

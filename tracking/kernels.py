@@ -369,3 +369,107 @@ def cover_triangles(tri, h, w):
                 if e0 >= eps and e1 >= eps and e2 >= eps:
                     out[y, x] = 255
     return out
+
+
+# ------------------------------------------------------------------ contour generators and the outline
+@njit(**_JIT)
+def generator_flags(v, faces, edge_faces, edges, boundary, centres):
+    """(C, k) bool: vertices of v (k, 3) on a contour-generator edge seen from each camera centre
+    centres (C, 3): an edge (E, 2) whose two faces edge_faces (E, 2) of faces (m, 3) face the camera
+    differently, or a boundary edge (E,) of a front-facing face."""
+    C = centres.shape[0]
+    m = faces.shape[0]
+    facing = np.empty((C, m), dtype=np.bool_)
+    for f in range(m):
+        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+        ax, ay, az = v[b, 0] - v[a, 0], v[b, 1] - v[a, 1], v[b, 2] - v[a, 2]
+        bx, by, bz = v[c, 0] - v[a, 0], v[c, 1] - v[a, 1], v[c, 2] - v[a, 2]
+        nx, ny, nz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+        for q in range(C):
+            facing[q, f] = ((v[a, 0] - centres[q, 0]) * nx + (v[a, 1] - centres[q, 1]) * ny
+                            + (v[a, 2] - centres[q, 2]) * nz) < 0.0
+    flags = np.zeros((C, v.shape[0]), dtype=np.bool_)
+    for e in range(edges.shape[0]):
+        for q in range(C):
+            fa = facing[q, edge_faces[e, 0]]
+            if fa != facing[q, edge_faces[e, 1]] or (boundary[e] and fa):
+                flags[q, edges[e, 0]] = True
+                flags[q, edges[e, 1]] = True
+    return flags
+
+
+@njit(**_JIT)
+def outline_points(uv_vertices, faces, cam, uv, outward, cell, probe):
+    """(n,) bool: which points uv (n, 2), seen in cameras cam (n,), lie on the outer outline of the
+    projected mesh uv_vertices (C, k, 2): the cell ``probe`` cells beyond the point along its outward
+    image normal outward (n, 2) is not covered. Coverage: every vertex and face centre splatted into
+    cells of ``cell`` pixels over each camera's box plus a margin, closed by one cell (3 x 3)."""
+    C, k = uv_vertices.shape[0], uv_vertices.shape[1]
+    margin = 2.0 * probe * cell
+    lo = np.empty((C, 2))
+    size = np.empty((C, 2), dtype=np.intp)
+    for c in range(C):
+        for a in range(2):
+            mn, mx = np.inf, -np.inf
+            for i in range(k):
+                x = uv_vertices[c, i, a]
+                mn = min(mn, x)
+                mx = max(mx, x)
+            lo[c, a] = mn - margin
+            size[c, a] = int(math.ceil((mx + margin - lo[c, a]) / cell)) + 1
+    W = 1
+    H = 1
+    for c in range(C):
+        W = max(W, size[c, 0])
+        H = max(H, size[c, 1])
+    grid = np.zeros((C, H, W), dtype=np.uint8)
+    inv = 1.0 / cell
+    for c in range(C):
+        for i in range(k):
+            grid[c, int((uv_vertices[c, i, 1] - lo[c, 1]) * inv), int((uv_vertices[c, i, 0] - lo[c, 0]) * inv)] = 1
+        for f in range(faces.shape[0]):
+            a, b, d = faces[f, 0], faces[f, 1], faces[f, 2]
+            x = (uv_vertices[c, a, 0] + uv_vertices[c, b, 0] + uv_vertices[c, d, 0]) * (1.0 / 3.0)
+            y = (uv_vertices[c, a, 1] + uv_vertices[c, b, 1] + uv_vertices[c, d, 1]) * (1.0 / 3.0)
+            grid[c, int((y - lo[c, 1]) * inv), int((x - lo[c, 0]) * inv)] = 1
+    dil = np.zeros_like(grid)  # closing = dilation then erosion, 3 x 3, cells outside the grid ignored
+    for c in range(C):
+        for y in range(H):
+            for x in range(W):
+                if grid[c, y, x]:
+                    for yy in range(max(y - 1, 0), min(y + 2, H)):
+                        for xx in range(max(x - 1, 0), min(x + 2, W)):
+                            dil[c, yy, xx] = 1
+    keep = np.empty(uv.shape[0], dtype=np.bool_)
+    for i in range(uv.shape[0]):
+        c = cam[i]
+        px = int(math.floor((uv[i, 0] + probe * cell * outward[i, 0] - lo[c, 0]) * inv))
+        py = int(math.floor((uv[i, 1] + probe * cell * outward[i, 1] - lo[c, 1]) * inv))
+        covered = False
+        if 0 <= px < size[c, 0] and 0 <= py < size[c, 1]:
+            covered = True  # eroded value: every in-grid neighbour of the dilated grid set
+            for yy in range(max(py - 1, 0), min(py + 2, H)):
+                for xx in range(max(px - 1, 0), min(px + 2, W)):
+                    if not dil[c, yy, xx]:
+                        covered = False
+        keep[i] = not covered
+    return keep
+
+
+@njit(**_JIT)
+def nearest_points(q, u):
+    """For each point q (m, 2): the index of the nearest of u (n, 2) (n >= 1) and the squared distance."""
+    m = q.shape[0]
+    idx = np.empty(m, dtype=np.intp)
+    d2 = np.empty(m)
+    for i in range(m):
+        best, bj = np.inf, 0
+        for j in range(u.shape[0]):
+            dx = q[i, 0] - u[j, 0]
+            dy = q[i, 1] - u[j, 1]
+            dd = dx * dx + dy * dy
+            if dd < best:
+                best, bj = dd, j
+        idx[i] = bj
+        d2[i] = best
+    return idx, d2

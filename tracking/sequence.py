@@ -47,7 +47,8 @@ class TrackConfig:
     """Settings of ``track_sequence``.
 
     dof: DOF preset (``paper`` | ``full`` | comma list of joints); shape: estimate the shape;
-    distance: ``edt`` | ``fmm``; contour: ``silhouette`` | ``levelset`` (level-set refined silhouettes);
+    distance: ``chamfer`` (OpenCV 5x5 chamfer EDT, the fastest; within 0.1 px of the exact distance near the
+    contour) | ``edt`` (exact, OpenCV) | ``fmm`` (scikit-fmm); contour: ``silhouette`` | ``levelset`` (level-set refined silhouettes);
     cameras: names to use (None = all calibrated cameras with images); background: ``auto`` (the
     sequence's ``background/`` images, else a temporal median), ``median`` or ``mog2`` (estimated from
     ``background_frames`` sampled frames); freeze_shape_after: stop updating the shape after this many
@@ -66,7 +67,7 @@ class TrackConfig:
 
     dof: str = "paper"
     shape: bool = True
-    distance: str = "edt"
+    distance: str = "chamfer"
     contour: str = "silhouette"
     cameras: tuple[str, ...] | None = None
     background: str = "auto"

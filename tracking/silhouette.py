@@ -88,11 +88,11 @@ def colour_difference(image: np.ndarray, background: np.ndarray) -> np.ndarray:
 
 def auto_threshold(image: np.ndarray, background: np.ndarray, config: SilhouetteConfig) -> float:
     """Threshold from the image's own noise: ``noise_factor`` x the median channel difference over every
-    4th pixel of every 4th row of the whole image (most pixels are background)."""
+    8th pixel of every 8th row of the whole image (most pixels are background; 4800 samples at 640 x 480)."""
     if config.threshold is not None:
         return float(config.threshold)
     h, w = image.shape[:2]
-    size = (max(1, w // 4), max(1, h // 4))
+    size = (max(1, w // 8), max(1, h // 8))
     small = cv2.absdiff(cv2.resize(image, size, interpolation=cv2.INTER_NEAREST),
                         cv2.resize(background, size, interpolation=cv2.INTER_NEAREST))
     hist = cv2.calcHist([small.reshape(size[1], -1)], [0], None, [256], [0, 256]).ravel()
