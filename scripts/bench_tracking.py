@@ -7,12 +7,13 @@ run, the bare distance transforms of each frame's silhouettes: the signed exact 
 unsigned OpenCV ``distanceTransform`` per full frame, and on the tracker's crops the exact EDT, the 5x5
 chamfer EDT and the Fast Marching Method (scikit-fmm).
 
-Everything runs on one core (OpenCV and BLAS limited to one thread). Both wall-clock and CPU time
+The frames are tracked ``--repeat`` times (a fresh tracker each time) and the repeat with the lowest
+median total is reported, with every repeat's median beside it. Everything runs on one core (OpenCV and BLAS limited to one thread). Both wall-clock and CPU time
 (``time.thread_time``) are reported; on a shared machine the wall time includes waiting for a core, so
 the CPU times and the ratios, which come from the same run, are the figures to compare.
 
 Usage:
-    python scripts/bench_tracking.py [--seq SEQ_DIR] [--frames 60] [--fmm-frames 10] [--distance edt]
+    python scripts/bench_tracking.py [--seq SEQ_DIR] [--frames 60] [--fmm-frames 10] [--repeat 3] [--distance chamfer]
                                      [--json FILE] [key=value ...]
 Default: ../shared/sequences/dev-2cam (2 cameras, 640x480). Extra ``key=value`` pairs override FitConfig.
 """
@@ -82,11 +83,33 @@ def bare_transforms(sils, margin: int, fmm: bool) -> dict:
     return out
 
 
+def run_once(tracker: Tracker, decoded: list, margin: int, fmm_frames: int) -> tuple[dict, dict, dict]:
+    """Track the decoded frames once: per stage the wall and CPU ms of every tracked frame, and the bare
+    distance transforms of the same frames."""
+    wall = {s: [] for s in STAGES}
+    cpu = {s: [] for s in STAGES}
+    bare = {}
+    with threadpool_limits(limits=1):
+        for images in decoded:
+            fr = tracker.process(images)
+            if fr.status != "tracked":  # initialisation and lost frames are not steady-state tracking
+                continue
+            for s in STAGES:
+                wall[s].append(fr.timings[s])
+                cpu[s].append(fr.timings[s + "_cpu"])
+            sils = [s for s in fr.silhouettes if s is not None and not s.empty]
+            for k, v in bare_transforms(sils, margin, len(cpu["total"]) <= fmm_frames).items():
+                bare.setdefault(k, []).append(v)
+    return wall, cpu, bare
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seq", default=str(REPO.parent / "shared" / "sequences" / "dev-2cam"), help="sequence folder")
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--fmm-frames", type=int, default=10, help="frames on which the (slow) FMM is timed")
+    ap.add_argument("--repeat", type=int, default=3, help="track the frames this many times; the repeat with the "
+                    "lowest median total is reported (the machine's other load only ever adds time)")
     ap.add_argument("--distance", choices=METHODS, default=TrackConfig.distance, help="the tracker's distance method")
     ap.add_argument("--json", help="write the numbers here")
     ap.add_argument("overrides", nargs="*", help="FitConfig overrides, e.g. refresh=3")
@@ -106,21 +129,10 @@ def main(argv=None) -> int:
             images, _ = rig.frames.read(f)
         decoded.append(images)
         decode_ms.append(c.wall)
-    tracker = Tracker(load_asset("default"), rig, config)
-    wall = {s: [] for s in STAGES}
-    cpu = {s: [] for s in STAGES}
-    bare = {}
-    with threadpool_limits(limits=1):
-        for images in decoded:
-            fr = tracker.process(images)
-            if fr.status != "tracked":  # initialisation and lost frames are not steady-state tracking
-                continue
-            for s in STAGES:
-                wall[s].append(fr.timings[s])
-                cpu[s].append(fr.timings[s + "_cpu"])
-            sils = [s for s in fr.silhouettes if s is not None and not s.empty]
-            for k, v in bare_transforms(sils, config.margin_px, len(cpu["total"]) <= args.fmm_frames).items():
-                bare.setdefault(k, []).append(v)
+    asset = load_asset("default")
+    runs = [run_once(Tracker(asset, rig, config), decoded, config.margin_px, args.fmm_frames) for _ in range(args.repeat)]
+    totals = [float(np.median(r[1]["total"])) for r in runs]
+    wall, cpu, bare = runs[int(np.argmin(totals))]  # the least disturbed repeat
     med_wall = {s: float(np.median(v)) for s, v in wall.items()}
     med_cpu = {s: float(np.median(v)) for s, v in cpu.items()}
     med_bare = {k: float(np.median(v)) for k, v in bare.items()}
@@ -130,12 +142,16 @@ def main(argv=None) -> int:
         "decode_ms_median": float(np.median(decode_ms)),
         "stage_ms_median_wall": med_wall,
         "stage_ms_median_cpu": med_cpu,
+        "total_ms_cpu_mean": float(np.mean(cpu["total"])),
+        "total_ms_cpu_p95": float(np.percentile(cpu["total"], 95)),
+        "total_ms_cpu_max": float(np.max(cpu["total"])),
         "fps_median_cpu": 1000.0 / med_cpu["total"],
         "fps_median_wall": 1000.0 / med_wall["total"],
         "bare_cpu_ms_median": med_bare,
         "ratio_total_to_bare_edt_full_frame_cpu": med_cpu["total"] / med_bare["edt_full"],
         "ratio_total_to_raw_distance_transform_full_frame_cpu": med_cpu["total"] / med_bare["raw_dt_full"],
         "ratio_total_to_bare_edt_crop_cpu": med_cpu["total"] / med_bare["edt_crop"],
+        "repeat_total_ms_median_cpu": totals,
         "load_average": os.getloadavg(),
     }
     print(f"{seq.name}: {out['frames_timed']} tracked frames timed, {len(rig.cameras)} cameras at "
@@ -145,6 +161,9 @@ def main(argv=None) -> int:
     for s in STAGES:
         print(f"  {s:24s} {med_cpu[s]:8.2f}  {med_wall[s]:8.2f}")
     print(f"  -> {out['fps_median_cpu']:.1f} fps by CPU time, {out['fps_median_wall']:.1f} fps by wall time")
+    print(f"  median total CPU ms of each repeat: {', '.join(f'{t:.2f}' for t in totals)} (the lowest reported)")
+    print(f"  total CPU ms per frame: mean {out['total_ms_cpu_mean']:.2f}, 95th percentile {out['total_ms_cpu_p95']:.2f}, "
+          f"max {out['total_ms_cpu_max']:.2f} (frames with an arm re-search cost more)")
     print("  bare distance transforms of the same silhouettes (CPU ms per frame, all cameras):")
     print(f"    signed exact EDT, full frames  {med_bare['edt_full']:7.2f}   total / this = {out['ratio_total_to_bare_edt_full_frame_cpu']:.2f}")
     print(f"    raw cv2.distanceTransform, full frames (unsigned) {med_bare['raw_dt_full']:7.2f}   total / this = "

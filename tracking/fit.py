@@ -39,7 +39,7 @@ from .body import BodyModel, Kinematics, PosedBody, VertexSet
 from .cameras import Camera, CameraStack, RowCameras
 from .contour import EdgeTopology, decimated_subset, edge_topology, face_normals, on_outline, rasterise, vertex_normals
 from .distance import DistanceField, FieldStack
-from .kernels import generator_flags, nearest_points
+from .kernels import contour_residuals, generator_flags, nearest_points
 
 
 SOLVERS = ("lm", "seed")
@@ -105,6 +105,11 @@ class FitConfig:
             raise ValueError(f"unknown visibility {self.visibility!r}; expected one of {', '.join(VISIBILITY)}")
         if self.iterations < 0 or self.refresh < 0:
             raise ValueError("iterations and refresh must be >= 0")
+
+
+def evenly(n: int, k: int) -> np.ndarray:
+    """k indices (k,) spread evenly over range(n), first and last included (k <= n, k >= 2)."""
+    return np.arange(k) * (n - 1) // (k - 1)
 
 
 @dataclass
@@ -316,12 +321,12 @@ class Fitter:
             lo, hi = bounds[i], bounds[i + 1]
             sel = lo + np.flatnonzero(keep[lo:hi])
             if cfg.max_points and sel.size > cfg.max_points:
-                sel = sel[np.linspace(0, sel.size - 1, cfg.max_points).astype(np.intp)]
+                sel = sel[evenly(sel.size, cfg.max_points)]
             field.append(sel)
             q = views[c].contour
             if cfg.image_points and q is not None and len(q) and hi > lo:
                 if len(q) > cfg.image_points:
-                    q = q[np.linspace(0, len(q) - 1, cfg.image_points).astype(np.intp)]
+                    q = q[evenly(len(q), cfg.image_points)]
                 j, d2 = nearest_points(np.ascontiguousarray(q, dtype=np.float64), uv[lo:hi])
                 ok = d2 <= cfg.match_px ** 2
                 image.append(lo + j[ok])
@@ -354,15 +359,9 @@ class Fitter:
     def residuals(self, kin: Kinematics, corr: Correspondences, fields: FieldStack, priors: Priors) -> Evaluation:
         """Residuals of the rows ``corr`` for the skeleton ``kin``."""
         body = self.model.skin(kin, corr.vertices)
-        uv, jp, _ = corr.cameras.project(body.vertices)
-        n0 = corr.n_field
-        r = np.empty(corr.size)
-        g = np.empty((corr.size, 2))
-        r[:n0], g[:n0] = fields.sample(uv[:n0], corr.cam[:n0])
-        n = corr.normal[n0:]
-        r[n0:] = np.einsum("ij,ij->i", uv[n0:] - corr.target[n0:], n)
-        g[n0:] = n
-        force = np.einsum("nij,ni->nj", jp, g)
+        st, rc = fields, corr.cameras.stack
+        uv, r, force = contour_residuals(body.vertices, corr.cameras.cam, *rc.lens, rc.R, rc.T, st.flat, st.start, st.w, st.h,
+                                         st.x0, st.y0, corr.n_field, corr.target, corr.normal)
         w = self.weights(r) * corr.row_weight
         cost = float(self.rho(r) @ corr.row_weight) + priors.cost(kin.params)
         return Evaluation(kin.params, body, corr, r, force, w, cost, uv)
@@ -374,8 +373,9 @@ class Fitter:
         Jr = np.empty((ev.r.size, P + 1))
         Jr[:, :P] = self.model.jacobian(ev.body, ev.force, with_shape=shape, seed_shape=self.config.solver == "seed")
         Jr[:, P] = ev.r
-        M = dsyrk(1.0, (Jr * np.sqrt(ev.weight)[:, None]).T)  # upper triangle of [J r]^T W [J r]
-        M = np.triu(M) + np.triu(M, 1).T
+        M = dsyrk(1.0, (Jr * np.sqrt(ev.weight)[:, None]).T)  # upper triangle of [J r]^T W [J r], zeros below
+        M += M.T
+        M.flat[:: P + 2] *= 0.5
         return NormalEquations(Jr[:, :P], ev.weight, M[:P, :P], M[:P, P])
 
     # ------------------------------------------------------------- gating
@@ -458,7 +458,7 @@ class Fitter:
                 err[c] = to_image
                 continue
             if len(q) > 200:
-                q = q[np.linspace(0, len(q) - 1, 200).astype(int)]
+                q = q[evenly(len(q), 200)]
             u = ev.uv[sel]
             j, d2 = nearest_points(np.ascontiguousarray(q, dtype=np.float64), u)
             along = np.abs(((q - u[j]) * ev.corr.normal[sel][j]).sum(axis=1))

@@ -473,3 +473,27 @@ def nearest_points(q, u):
         idx[i] = bj
         d2[i] = best
     return idx, d2
+
+
+@njit(**_JIT)
+def contour_residuals(X, cam, focal, centre, radial, tangential, R, T, flat, start, w, h, x0, y0, n_field, target, normal):
+    """Residuals (N,) in pixels of the posed row vertices X (N, 3), row i seen by camera cam[i]
+    (``project_rows``' camera stacks): rows [0, n_field) read the signed distance field of their camera
+    (``bilinear``' field stack), the others the offset of the projection from target (N, 2) along the unit
+    image normal (N, 2). Also the pixels (N, 2) and each row's 3D force (N, 3): the row's image direction
+    (field gradient or normal) through the projection Jacobian, ``J_proj^T g``."""
+    uv, J, _ = project_rows(X, cam, focal, centre, radial, tangential, R, T, True)
+    N = X.shape[0]
+    r = np.empty(N)
+    force = np.empty((N, 3))
+    d, grad = bilinear(flat, start, w, h, x0, y0, cam[:n_field], uv[:n_field])
+    for i in range(N):
+        if i < n_field:
+            r[i] = d[i]
+            g0, g1 = grad[i, 0], grad[i, 1]
+        else:
+            g0, g1 = normal[i, 0], normal[i, 1]
+            r[i] = (uv[i, 0] - target[i, 0]) * g0 + (uv[i, 1] - target[i, 1]) * g1
+        for k in range(3):
+            force[i, k] = J[i, 0, k] * g0 + J[i, 1, k] * g1
+    return uv, r, force

@@ -54,7 +54,8 @@ class TrackConfig:
     ``background_frames`` sampled frames); freeze_shape_after: stop updating the shape after this many
     frames; init_iterations / init_headings: first-frame search; recheck_every: every this many frames
     the fit's silhouette overlap is checked and, when it is worse than ``recheck_rise`` times the best
-    of the last 8 checks, the arms are re-searched (``recheck_arms``; 0 = never); lost_px: a frame whose mean contour
+    of the last 8 checks, one arm (in turn) is re-searched (``recheck_arms``, each variant fitted
+    with ``recheck_iterations`` steps; 0 = never); lost_px: a frame whose mean contour
     error exceeds this is flagged (and ``reinit_after`` such frames in a row re-initialise);
     velocity: constant-velocity prediction factor (0 = previous frame); shape_memory: per-frame decay of
     the accumulated shape information; margin_px: distance-field margin around the person;
@@ -79,6 +80,7 @@ class TrackConfig:
     reinit_after: int = 3
     recheck_every: int = 4
     recheck_rise: float = 1.1
+    recheck_iterations: int = 5
     velocity: float = 0.8
     shape_memory: float = 0.9
     margin_px: int = 32
@@ -388,16 +390,19 @@ def initialise(fitter: Fitter, model: BodyModel, views, sils, cams, up, shape, c
 
 
 def recheck_arms(fitter: Fitter, model: BodyModel, views, sils, cams, res, memory, shape_on: bool,
-                 history: collections.deque, rise: float):
+                 history: collections.deque, rise: float, iterations: int, arms: list[int]):
     """``res``, or a refit from one arm placed another way (``search_arms``) when that explains the
     silhouettes clearly better: brings back an arm the fit has left hidden in front of or behind the body,
     where the contour terms no longer see it. The search runs only when the ``silhouette_mismatch`` of
     ``res`` exceeds ``rise`` times the lowest of the recent checks in ``history`` (which gets this
-    check's outcome), so a frame that is explained as well as the recent ones costs one rasterisation."""
+    check's outcome), so a frame that is explained as well as the recent ones costs one rasterisation;
+    only the arms ``arms`` (indices into ``skeleton_roles(asset).arms``) are searched, each variant
+    fitted with ``iterations`` steps (pose only)."""
     masks = half_masks(cams, sils)
     score = silhouette_mismatch(fitter, res.params, cams, masks)
     if history and score > rise * min(history):
-        best, best_score = search_arms(fitter, model, views, cams, masks, res, None, gain=0.85, score=score)
+        best, best_score = search_arms(fitter, model, views, cams, masks, res, iterations, gain=0.85, score=score,
+                                       arms=arms)
         if best is not res:
             res, score = fitter.fit(views, best.params, memory, shape=shape_on), best_score
     history.append(score)
@@ -405,15 +410,21 @@ def recheck_arms(fitter: Fitter, model: BodyModel, views, sils, cams, res, memor
 
 
 def search_arms(fitter: Fitter, model: BodyModel, views, cams, masks, res, iterations: int | None, gain: float = 1.0,
-                score: float | None = None):
-    """Each arm in turn: fit (pose only, ``iterations``) from each of its ``arm_variants`` and keep the
+                score: float | None = None, arms: list[int] | None = None):
+    """Both arms swung the other way (``mirrored_swing``; only when all arms are searched), then each arm
+    (of ``arms``, default all) in turn: fit (pose only, ``iterations``) from each of its ``arm_variants`` and keep the
     first result whose ``silhouette_mismatch`` is below ``gain`` times the best so far (``score``: that
     of ``res``, when known). Returns the best FitResult and its mismatch. An arm swung the wrong way
     (forward for backward) or hidden in front of the torso is a local minimum of the contour terms, not
     of the overlap."""
     best = res
     best_score = silhouette_mismatch(fitter, res.params, cams, masks) if score is None else score
-    for arm in range(len(skeleton_roles(model.asset).arms)):
+    if arms is None:
+        r = fitter.fit(views, mirrored_swing(model, res.params), None, shape=False, iterations=iterations)
+        sc = silhouette_mismatch(fitter, r.params, cams, masks)
+        if sc < gain * best_score:
+            best, best_score = r, sc
+    for arm in range(len(skeleton_roles(model.asset).arms)) if arms is None else arms:
         for trial in arm_variants(model, best.params, arm):
             r = fitter.fit(views, trial, None, shape=False, iterations=iterations)
             sc = silhouette_mismatch(fitter, r.params, cams, masks)
@@ -446,6 +457,20 @@ def silhouette_mismatch(fitter: Fitter, params: np.ndarray, cams: list[Camera], 
         wrong += int(np.count_nonzero(drawn != mask))
         seen += int(np.count_nonzero(mask))
     return wrong / seen if seen else math.inf
+
+
+def mirrored_swing(model: BodyModel, params: np.ndarray) -> np.ndarray:
+    """``params`` with both upper arms swung the other way about the standing pose (shoulder local x):
+    the forward/backward ambiguity of a walk's arm swing seen by cameras in front or behind, where
+    mending one arm at a time does not pay while the other is wrong too."""
+    asset = model.asset
+    shape = params[6 + model.n_dof:]
+    pose = model.asset_pose(params[3:6], params[6:6 + model.n_dof])
+    rest = standing_pose(asset, np.pad(shape, (0, asset.n_components - shape.size)))
+    for chain in skeleton_roles(asset).arms:
+        pose[chain[0], 0] = 2.0 * rest[chain[0], 0] - pose[chain[0], 0]
+    lo, hi = model.lower_upper()
+    return np.clip(model.params_from_pose(params[:3], pose, shape), lo, hi)
 
 
 def arm_variants(model: BodyModel, params: np.ndarray, arm: int) -> list[np.ndarray]:
@@ -527,6 +552,7 @@ class Tracker:
         self.frame = 0
         self.rois: dict[str, tuple[int, int, int, int]] = {}  # camera -> where to look for the person next
         self.mismatch: collections.deque = collections.deque(maxlen=8)  # silhouette mismatch of recent rechecks
+        self.n_arms = len(skeleton_roles(asset).arms)
 
     def process(self, images: dict, flags: list | None = None) -> FrameResult:
         """Track one frame from its images (camera name -> (H, W, 3) uint8 or None)."""
@@ -567,7 +593,8 @@ class Tracker:
             pred = np.clip(pred, fitter.lower, fitter.upper)
             res = fitter.fit(views, pred, memory, shape=shape_on)
             if config.recheck_every and f % config.recheck_every == 0:
-                res = recheck_arms(fitter, model, views, sils, self.cams, res, memory, shape_on, self.mismatch, config.recheck_rise)
+                res = recheck_arms(fitter, model, views, sils, self.cams, res, memory, shape_on, self.mismatch, config.recheck_rise,
+                                   config.recheck_iterations, list(range(self.n_arms)))
             self.prev = self.x
         t3 = _clocks()
         _record(timings, "fit", t3 - t2)
