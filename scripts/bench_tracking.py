@@ -15,7 +15,8 @@ the CPU times and the ratios, which come from the same run, are the figures to c
 Usage:
     python scripts/bench_tracking.py [--seq SEQ_DIR] [--frames 60] [--fmm-frames 10] [--repeat 3] [--distance chamfer]
                                      [--json FILE] [key=value ...]
-Default: ../shared/sequences/dev-2cam (2 cameras, 640x480). Extra ``key=value`` pairs override FitConfig.
+Default: ../shared/sequences/dev-2cam (2 cameras, 640x480). Extra ``KEY=VALUE`` pairs override TrackConfig
+fields, ``fit.KEY=VALUE`` FitConfig fields (as in ``scripts/eval_tracking.py --set``).
 """
 
 from __future__ import annotations
@@ -39,6 +40,9 @@ from formats import load_asset  # noqa: E402
 from tracking.distance import METHODS, crop_box, signed_edt, signed_fmm  # noqa: E402
 from tracking.fit import FitConfig  # noqa: E402
 from tracking.sequence import TrackConfig, Tracker, open_rig  # noqa: E402
+
+sys.path.insert(0, str(REPO / "scripts"))
+from eval_tracking import parse_overrides  # noqa: E402
 
 STAGES = ("silhouette", "distance", "fit", "total")
 
@@ -112,14 +116,11 @@ def main(argv=None) -> int:
                     "lowest median total is reported (the machine's other load only ever adds time)")
     ap.add_argument("--distance", choices=METHODS, default=TrackConfig.distance, help="the tracker's distance method")
     ap.add_argument("--json", help="write the numbers here")
-    ap.add_argument("overrides", nargs="*", help="FitConfig overrides, e.g. refresh=3")
+    ap.add_argument("overrides", nargs="*", help="TrackConfig overrides (recheck_every=2) or, prefixed fit., FitConfig ones (fit.refresh=3)")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
-    over = {}
-    for kv in args.overrides:
-        k, v = kv.split("=", 1)
-        over[k] = json.loads(v) if v[:1] in "0123456789-[{tfn" else v
-    config = TrackConfig(distance=args.distance, fit=dataclasses.replace(FitConfig(), **over))
+    track_over, fit_over = parse_overrides(args.overrides)
+    config = dataclasses.replace(TrackConfig(distance=args.distance, fit=dataclasses.replace(FitConfig(), **fit_over)), **track_over)
     seq = Path(args.seq)
     rig = open_rig(seq, config)
     n = min(rig.frames.count, args.frames)
