@@ -30,10 +30,12 @@ def _track(asset, seq, out, **kw):
 def test_recovers_known_pose_and_shape(asset, tmp_path, cams, frames, seed, max_vertex_mm):
     """Joint angles within a few degrees and the size-carrying shape components within 0.3 sigma.
 
-    Measured over seven walks (2 cameras: seeds 7, 13, 31, 44; 4 cameras: 5, 9, 22) with the shipped
-    asset (``python scripts/eval_tracking_walks.py``): mean bone direction error 1.1-2.1 deg, the worst bone
-    1.9-7.1 deg, the worst elbow/knee flexion 1.9-7.4 deg. The worst bone is an arm that passes in front of or behind the torso in one view, where
-    the silhouettes say little about it until ``recheck_arms`` or the contour terms bring it back.
+    Measured with ``python scripts/eval_tracking_walks.py`` (the shipped asset, the default TrackConfig):
+    on the seven walks of the docs (2 cameras: seeds 7, 13, 31, 44; 4 cameras: 5, 9, 22) the mean bone
+    direction error is 1.1-5.2 deg, the worst bone 2.4-18.6 deg (seed 44: an arm over the torso in both
+    views for ten frames), the worst elbow/knee flexion 1.5-20.4 deg; these four seeds: worst bone 2.5-5.7,
+    flexion 2.5-6.5. Over 14 random 2-camera walks 6 have an arm off by more than 8 deg (docs/tracking.md,
+    known limits): this test checks recovery where the silhouettes show the limbs, not that limit.
     """
     seq = synth_sequence(asset, tmp_path / "seq", SynthConfig(cams=cams, frames=frames, seed=seed, motion="walk"))
     summary, tr = _track(asset, seq, tmp_path / "out")
