@@ -178,9 +178,10 @@ def decimate_closed(vertices: np.ndarray, faces: np.ndarray, n_vertices: int, so
     ms.meshing_repair_non_manifold_vertices()
     ms.meshing_close_holes(maxholesize=len(faces), selfintersection=False, newfaceselected=False)
     if len(ms.current_mesh().face_matrix()) > 2 * n_vertices:
-        ms.meshing_decimation_quadric_edge_collapse(
-            targetfacenum=max(2 * n_vertices - 4, 8), qualitythr=0.5, preservenormal=True, optimalplacement=True,
-            planarquadric=True, preservetopology=True, autoclean=True,
+        ms.meshing_decimation_quadric_edge_collapse(  # every parameter given: pymeshlab reuses left-out ones
+            targetfacenum=max(2 * n_vertices - 4, 8), targetperc=0.0, qualitythr=0.5, preserveboundary=False,
+            boundaryweight=1.0, preservenormal=True, preservetopology=True, optimalplacement=True,
+            planarquadric=True, planarweight=0.001, qualityweight=False, autoclean=True, selected=False,
         )
     ms.meshing_remove_unreferenced_vertices()
     m = ms.current_mesh()

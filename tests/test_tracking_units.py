@@ -208,6 +208,20 @@ def test_silhouette_of_a_rendered_person_and_an_empty_scene():
 
 
 # ------------------------------------------------------------------ contours
+def test_proxy_mesh_does_not_depend_on_earlier_pymeshlab_calls(asset):
+    """pymeshlab reuses left-out filter parameters from an earlier call in the process (the template's
+    decimation sets planarquadric); the tracker's proxy must be the same whatever ran before it."""
+    import pymeshlab
+
+    v = asset.mean_vertices.astype(np.float64)
+    ids0, faces0 = decimated_subset(v, asset.faces, 2000)
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(v, asset.faces.astype(np.int64)))
+    ms.meshing_decimation_quadric_edge_collapse(targetfacenum=3000, planarquadric=True, optimalplacement=True, qualitythr=0.5)
+    ids1, faces1 = decimated_subset(v, asset.faces, 2000)
+    assert np.array_equal(ids0, ids1) and np.array_equal(faces0, faces1)
+
+
 def test_contour_generators_lie_on_the_rim(asset):
     v = asset.mean_vertices.astype(np.float64)
     ids, faces = decimated_subset(v, asset.faces, 2000)

@@ -73,8 +73,12 @@ def decimated_subset(vertices: np.ndarray, faces: np.ndarray, target_faces: int)
         return np.arange(vertices.shape[0]), faces
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(np.asarray(vertices, dtype=np.float64), faces))
-    ms.meshing_decimation_quadric_edge_collapse(targetfacenum=int(target_faces), optimalplacement=False,
-                                                preservetopology=True, preservenormal=True, qualitythr=0.3)
+    # every parameter spelled out: pymeshlab keeps the values of an earlier call of the same filter in
+    # this process (e.g. the template's planarquadric=True) for the ones left out
+    ms.meshing_decimation_quadric_edge_collapse(targetfacenum=int(target_faces), targetperc=0.0, qualitythr=0.3,
+                                                preserveboundary=False, boundaryweight=1.0, preservenormal=True,
+                                                preservetopology=True, optimalplacement=False, planarquadric=False,
+                                                planarweight=0.001, qualityweight=False, autoclean=True, selected=False)
     m = ms.current_mesh()
     dist, ids = cKDTree(vertices).query(m.vertex_matrix())
     if dist.max() > 1e-9 or np.unique(ids).size != ids.size:  # vertices moved: fall back to the full mesh
