@@ -217,7 +217,8 @@ def add_track(sub) -> None:
     p.add_argument("--no-shape", action="store_true", help="keep the shape at its initial estimate (pose only)")
     p.add_argument("--freeze-shape-after", type=int, metavar="N", help="stop updating the shape after N frames")
     p.add_argument("--recheck-every", type=int, default=4, metavar="N",
-                   help="every N frames re-search the arms by silhouette overlap (0 = never; default: %(default)s)")
+                   help="every N frames check the silhouette overlap and, when it got worse, re-search the arms "
+                   "(0 = never; 2 recovers 2-camera arms more often at a higher cost per frame, docs/tracking.md; default: %(default)s)")
     p.add_argument("--solver", choices=["lm", "seed"], default="lm",
                    help="lm: Levenberg-Marquardt over pose and shape; seed: LM on pose + the seed's delta b = sum F_j e_j (default: %(default)s)")
     p.add_argument("--distance", choices=["edt", "chamfer", "fmm"], default="chamfer", help="distance transform: exact EDT (OpenCV), its 5x5 chamfer approximation (~2.5x faster, within 0.1 px near the contour) or fast marching (scikit-fmm) (default: %(default)s)")
