@@ -32,9 +32,9 @@ def test_recovers_known_pose_and_shape(asset, tmp_path, cams, frames, seed, max_
 
     Measured with ``python scripts/eval_tracking_walks.py`` (the shipped asset, the default TrackConfig):
     on the seven walks of the docs (2 cameras: seeds 7, 13, 31, 44; 4 cameras: 5, 9, 22) the mean bone
-    direction error is 1.1-5.2 deg, the worst bone 2.4-18.6 deg (seed 44: an arm over the torso in both
-    views for ten frames), the worst elbow/knee flexion 1.5-20.4 deg; these four seeds: worst bone 2.5-5.7,
-    flexion 2.5-6.5. Over 14 random 2-camera walks 6 have an arm off by more than 8 deg (docs/tracking.md,
+    direction error is 1.1-3.7 deg, the worst bone 2.4-12.8 deg (seed 44: an arm over the torso in both
+    views for ten frames), the worst elbow/knee flexion 1.5-6.5 deg; these four seeds: worst bone 2.5-5.7,
+    flexion 2.5-6.5. Over 14 random 2-camera walks 5 have an arm off by more than 8 deg (docs/tracking.md,
     known limits): this test checks recovery where the silhouettes show the limbs, not that limit.
     """
     seq = synth_sequence(asset, tmp_path / "seq", SynthConfig(cams=cams, frames=frames, seed=seed, motion="walk"))

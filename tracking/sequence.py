@@ -54,8 +54,9 @@ class TrackConfig:
     ``background_frames`` sampled frames); freeze_shape_after: stop updating the shape after this many
     frames; init_iterations / init_headings: first-frame search; recheck_every: every this many frames
     the fit's silhouette overlap is checked and, when it is worse than ``recheck_rise`` times the best
-    of the last 8 checks, one arm (in turn) is re-searched (``recheck_arms``, each variant fitted
-    with ``recheck_iterations`` steps; 0 = never); lost_px: a frame whose mean contour
+    of the last 8 checks, the arms are re-searched (``recheck_arms``: each variant fitted for
+    ``recheck_screen`` steps, the best per arm for the rest of ``recheck_iterations``; 0 = never);
+    lost_px: a frame whose mean contour
     error exceeds this is flagged (and ``reinit_after`` such frames in a row re-initialise);
     velocity: constant-velocity prediction factor (0 = previous frame); shape_memory: per-frame decay of
     the accumulated shape information; margin_px: distance-field margin around the person;
@@ -81,6 +82,7 @@ class TrackConfig:
     recheck_every: int = 4
     recheck_rise: float = 1.1
     recheck_iterations: int = 5
+    recheck_screen: int = 2
     velocity: float = 0.8
     shape_memory: float = 0.9
     margin_px: int = 32
@@ -390,7 +392,7 @@ def initialise(fitter: Fitter, model: BodyModel, views, sils, cams, up, shape, c
 
 
 def recheck_arms(fitter: Fitter, model: BodyModel, views, sils, cams, res, memory, shape_on: bool,
-                 history: collections.deque, rise: float, iterations: int, arms: list[int]):
+                 history: collections.deque, rise: float, iterations: int, arms: list[int], screen: int = 0):
     """``res``, or a refit from one arm placed another way (``search_arms``) when that explains the
     silhouettes clearly better: brings back an arm the fit has left hidden in front of or behind the body,
     where the contour terms no longer see it. The search runs only when the ``silhouette_mismatch`` of
@@ -402,7 +404,7 @@ def recheck_arms(fitter: Fitter, model: BodyModel, views, sils, cams, res, memor
     score = silhouette_mismatch(fitter, res.params, cams, masks)
     if history and score > rise * min(history):
         best, best_score = search_arms(fitter, model, views, cams, masks, res, iterations, gain=0.85, score=score,
-                                       arms=arms)
+                                       arms=arms, screen=screen)
         if best is not res:
             res, score = fitter.fit(views, best.params, memory, shape=shape_on), best_score
     history.append(score)
@@ -410,11 +412,12 @@ def recheck_arms(fitter: Fitter, model: BodyModel, views, sils, cams, res, memor
 
 
 def search_arms(fitter: Fitter, model: BodyModel, views, cams, masks, res, iterations: int | None, gain: float = 1.0,
-                score: float | None = None, arms: list[int] | None = None):
+                score: float | None = None, arms: list[int] | None = None, screen: int = 0):
     """Both arms swung the other way (``mirrored_swing``; only when all arms are searched), then each arm
     (of ``arms``, default all) in turn: fit (pose only, ``iterations``) from each of its ``arm_variants`` and keep the
     first result whose ``silhouette_mismatch`` is below ``gain`` times the best so far (``score``: that
-    of ``res``, when known). Returns the best FitResult and its mismatch. An arm swung the wrong way
+    of ``res``, when known). With ``screen`` > 0 every variant is fitted for ``screen`` steps and only the
+    best-overlapping one for the rest. Returns the best FitResult and its mismatch. An arm swung the wrong way
     (forward for backward) or hidden in front of the torso is a local minimum of the contour terms, not
     of the overlap."""
     best = res
@@ -425,8 +428,14 @@ def search_arms(fitter: Fitter, model: BodyModel, views, cams, masks, res, itera
         if sc < gain * best_score:
             best, best_score = r, sc
     for arm in range(len(skeleton_roles(model.asset).arms)) if arms is None else arms:
-        for trial in arm_variants(model, best.params, arm):
-            r = fitter.fit(views, trial, None, shape=False, iterations=iterations)
+        trials = arm_variants(model, best.params, arm)
+        if screen:  # a few steps from every variant, the rest only from the one that overlaps best
+            fits = [fitter.fit(views, t, None, shape=False, iterations=screen) for t in trials]
+            scores = [silhouette_mismatch(fitter, r.params, cams, masks) for r in fits]
+            trials = [fits[int(np.argmin(scores))].params]
+        for trial in trials:
+            n_it = None if iterations is None else max(iterations - screen, 1)
+            r = fitter.fit(views, trial, None, shape=False, iterations=n_it if screen else iterations)
             sc = silhouette_mismatch(fitter, r.params, cams, masks)
             if sc < gain * best_score:
                 best, best_score = r, sc
@@ -594,7 +603,7 @@ class Tracker:
             res = fitter.fit(views, pred, memory, shape=shape_on)
             if config.recheck_every and f % config.recheck_every == 0:
                 res = recheck_arms(fitter, model, views, sils, self.cams, res, memory, shape_on, self.mismatch, config.recheck_rise,
-                                   config.recheck_iterations, list(range(self.n_arms)))
+                                   config.recheck_iterations, list(range(self.n_arms)), config.recheck_screen)
             self.prev = self.x
         t3 = _clocks()
         _record(timings, "fit", t3 - t2)
