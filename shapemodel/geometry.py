@@ -289,3 +289,18 @@ class SurfaceQuery:
         pts = np.where(hit[:, None], origins + np.where(hit, t, 0.0)[:, None] * directions, np.nan)
         return SurfaceHits(points=pts, distance=np.where(hit, t, np.inf), face_ids=face_ids, barycentrics=bary,
                            normals=r["primitive_normals"].numpy().astype(np.float64))
+
+
+def similarity(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None) -> tuple[float, np.ndarray, np.ndarray]:
+    """Scale s, rotation R (3, 3) and translation t (3,) minimising ``sum w |s R src + t - dst|^2`` (Umeyama)."""
+    w = np.ones(len(src)) if weights is None else np.asarray(weights, dtype=np.float64)
+    w = w / w.sum()
+    ms, md = w @ src, w @ dst
+    a, b = src - ms, dst - md
+    cov = (b * w[:, None]).T @ a
+    u, sig, vt = np.linalg.svd(cov)
+    d = np.sign(np.linalg.det(u @ vt))
+    dm = np.array([1.0, 1.0, d])
+    rot = (u * dm) @ vt
+    scale = float((sig * dm).sum() / (w @ (a * a).sum(axis=1)))
+    return scale, rot, md - scale * rot @ ms

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import geometry
+from .geometry import similarity
 from .pca import fit_pca
 
 
@@ -41,21 +42,6 @@ class ShapePrior:
     def instance(self, b: np.ndarray) -> np.ndarray:
         """(k, 3) shape for coefficients ``b`` (t,) in standard deviations."""
         return self.mean + np.tensordot(b, self.basis, axes=1) if self.n_components else self.mean.copy()
-
-
-def similarity(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None) -> tuple[float, np.ndarray, np.ndarray]:
-    """Scale s, rotation R (3, 3) and translation t (3,) minimising ``sum w |s R src + t - dst|^2`` (Umeyama)."""
-    w = np.ones(len(src)) if weights is None else np.asarray(weights, dtype=np.float64)
-    w = w / w.sum()
-    ms, md = w @ src, w @ dst
-    a, b = src - ms, dst - md
-    cov = (b * w[:, None]).T @ a
-    u, sig, vt = np.linalg.svd(cov)
-    d = np.sign(np.linalg.det(u @ vt))
-    dm = np.array([1.0, 1.0, d])
-    rot = (u * dm) @ vt
-    scale = float((sig * dm).sum() / (w @ (a * a).sum(axis=1)))
-    return scale, rot, md - scale * rot @ ms
 
 
 def _apply(s: float, r: np.ndarray, t: np.ndarray, p: np.ndarray) -> np.ndarray:

@@ -112,10 +112,8 @@ def _normalise(config: np.ndarray) -> np.ndarray:
 
 
 def _rotate_onto(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``a`` (centred, unit size) rotated to best fit ``b`` (Kabsch, proper rotation)."""
-    u, _, vt = np.linalg.svd(a.T @ b)
-    d = np.sign(np.linalg.det(u @ vt))
-    return a @ (u @ np.diag([1.0, 1.0, d]) @ vt)
+    """``a`` (centred, unit size) rotated to best fit ``b`` (the rotation of ``geometry.similarity``)."""
+    return a @ geometry.similarity(a, b)[1].T
 
 
 def procrustes_mean(configs: np.ndarray, iterations: int = 20) -> tuple[np.ndarray, np.ndarray]:

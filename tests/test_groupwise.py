@@ -7,7 +7,8 @@ import numpy as np
 import trimesh
 
 from shapemodel import geometry
-from shapemodel.groupwise import align_group, build_prior, fit_prior, similarity
+from shapemodel.geometry import similarity
+from shapemodel.groupwise import align_group, build_prior, fit_prior
 
 
 def _rotation(deg: float) -> np.ndarray:
