@@ -136,13 +136,19 @@ def standing_pose(asset: BodyAsset, shape: np.ndarray | None = None, arm_deg: fl
         s, e = chain[0], chain[1]
         d = j0[e] - j0[s]
         ang = np.arccos(np.clip(-d[2] / np.linalg.norm(d), -1.0, 1.0)) - np.radians(arm_deg)
-        trial = np.zeros_like(pose)
-        trial[s, 2] = 0.1
-        _, j1 = asset.evaluate(shape, trial)
-        sign = 1.0 if j1[e, 2] < j0[e, 2] else -1.0  # the direction that lowers the arm
+        sign = lowering_sign(asset, shape, np.zeros_like(pose), s, e, j0)
         lo, hi = asset.joint_dof_limits[s, 2]
         pose[s, 2] = np.clip(sign * ang, lo, hi)
     return pose
+
+
+def lowering_sign(asset: BodyAsset, shape: np.ndarray | None, pose: np.ndarray, shoulder: int, elbow: int,
+                  joints: np.ndarray) -> float:
+    """+1 or -1: the sense of a turn of ``shoulder`` about its local z that lowers ``elbow`` from the asset
+    pose ``pose`` (J, 3) of shape ``shape``, whose posed joints are ``joints`` (J, 3)."""
+    trial = pose.copy()
+    trial[shoulder, 2] += 0.1
+    return 1.0 if asset.evaluate(shape, trial)[1][elbow, 2] < joints[elbow, 2] else -1.0
 
 
 # ------------------------------------------------------------------ the model

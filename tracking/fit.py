@@ -11,8 +11,9 @@ Two kinds of residual rows, both in pixels, both with analytic Jacobians
 
 Correspondences (which vertices, which matches, which are on the outline) are chosen on the decimated
 proxy mesh and kept for ``refresh`` iterations; in between only the few hundred vertices of the residual
-rows are skinned (their skinning data gathered once per selection, ``VertexSet``), with per-row camera
-parameters gathered once too, and one matrix product gives the normal equations.
+rows are skinned (their skinning data gathered once per selection, ``VertexSet``), one compiled kernel
+gives their residuals and forces (``kernels.contour_residuals``), and one symmetric product (BLAS ``syrk``)
+the normal equations.
 
 Solvers (``FitConfig.solver``):
 - ``lm``: Levenberg-Marquardt over translation, global rotation, joint angles and shape together, with a

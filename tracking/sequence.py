@@ -28,7 +28,7 @@ from threadpoolctl import threadpool_limits
 from formats import BodyAsset, load_asset, rodrigues
 from formats.atomic import atomic_path, check_writable, write_bytes, write_json
 
-from .body import BodyModel, skeleton_roles, standing_pose, stature
+from .body import BodyModel, lowering_sign, skeleton_roles, standing_pose, stature
 from .cameras import Camera, CalibrationError, estimate_up, load_calibration
 from .contour import rasterise
 from .distance import METHODS as DISTANCE_METHODS
@@ -392,19 +392,18 @@ def initialise(fitter: Fitter, model: BodyModel, views, sils, cams, up, shape, c
 
 
 def recheck_arms(fitter: Fitter, model: BodyModel, views, sils, cams, res, memory, shape_on: bool,
-                 history: collections.deque, rise: float, iterations: int, arms: list[int], screen: int = 0):
+                 history: collections.deque, rise: float, iterations: int, screen: int):
     """``res``, or a refit from one arm placed another way (``search_arms``) when that explains the
     silhouettes clearly better: brings back an arm the fit has left hidden in front of or behind the body,
     where the contour terms no longer see it. The search runs only when the ``silhouette_mismatch`` of
     ``res`` exceeds ``rise`` times the lowest of the recent checks in ``history`` (which gets this
     check's outcome), so a frame that is explained as well as the recent ones costs one rasterisation;
-    only the arms ``arms`` (indices into ``skeleton_roles(asset).arms``) are searched, each variant
-    fitted with ``iterations`` steps (pose only)."""
+    each variant is fitted for ``screen`` steps, the best per arm for the rest of ``iterations``."""
     masks = half_masks(cams, sils)
     score = silhouette_mismatch(fitter, res.params, cams, masks)
     if history and score > rise * min(history):
         best, best_score = search_arms(fitter, model, views, cams, masks, res, iterations, gain=0.85, score=score,
-                                       arms=arms, screen=screen)
+                                       mirror=False, screen=screen)
         if best is not res:
             res, score = fitter.fit(views, best.params, memory, shape=shape_on), best_score
     history.append(score)
@@ -412,30 +411,30 @@ def recheck_arms(fitter: Fitter, model: BodyModel, views, sils, cams, res, memor
 
 
 def search_arms(fitter: Fitter, model: BodyModel, views, cams, masks, res, iterations: int | None, gain: float = 1.0,
-                score: float | None = None, arms: list[int] | None = None, screen: int = 0):
-    """Both arms swung the other way (``mirrored_swing``; only when all arms are searched), then each arm
-    (of ``arms``, default all) in turn: fit (pose only, ``iterations``) from each of its ``arm_variants`` and keep the
-    first result whose ``silhouette_mismatch`` is below ``gain`` times the best so far (``score``: that
-    of ``res``, when known). With ``screen`` > 0 every variant is fitted for ``screen`` steps and only the
-    best-overlapping one for the rest. Returns the best FitResult and its mismatch. An arm swung the wrong way
-    (forward for backward) or hidden in front of the torso is a local minimum of the contour terms, not
-    of the overlap."""
+                score: float | None = None, mirror: bool = True, screen: int = 0):
+    """With ``mirror``, both arms swung the other way (``mirrored_swing``), then each arm in turn: fit
+    (pose only, ``iterations``; None = the fitter's) from each of its ``arm_variants`` and keep the first
+    result whose ``silhouette_mismatch`` is below ``gain`` times the best so far (``score``: that of
+    ``res``, when known). With ``screen`` > 0 every variant is fitted for ``screen`` steps and only the
+    best-overlapping one for the rest. Returns the best FitResult and its mismatch. An arm swung the wrong
+    way (forward for backward) or hidden in front of the torso is a local minimum of the contour terms,
+    not of the overlap."""
     best = res
     best_score = silhouette_mismatch(fitter, res.params, cams, masks) if score is None else score
-    if arms is None:
+    if mirror:
         r = fitter.fit(views, mirrored_swing(model, res.params), None, shape=False, iterations=iterations)
         sc = silhouette_mismatch(fitter, r.params, cams, masks)
         if sc < gain * best_score:
             best, best_score = r, sc
-    for arm in range(len(skeleton_roles(model.asset).arms)) if arms is None else arms:
+    rest = max((iterations or fitter.config.iterations) - screen, 1) if screen else iterations
+    for arm in range(len(skeleton_roles(model.asset).arms)):
         trials = arm_variants(model, best.params, arm)
         if screen:  # a few steps from every variant, the rest only from the one that overlaps best
             fits = [fitter.fit(views, t, None, shape=False, iterations=screen) for t in trials]
             scores = [silhouette_mismatch(fitter, r.params, cams, masks) for r in fits]
             trials = [fits[int(np.argmin(scores))].params]
         for trial in trials:
-            n_it = None if iterations is None else max(iterations - screen, 1)
-            r = fitter.fit(views, trial, None, shape=False, iterations=n_it if screen else iterations)
+            r = fitter.fit(views, trial, None, shape=False, iterations=rest)
             sc = silhouette_mismatch(fitter, r.params, cams, masks)
             if sc < gain * best_score:
                 best, best_score = r, sc
@@ -468,18 +467,28 @@ def silhouette_mismatch(fitter: Fitter, params: np.ndarray, cams: list[Camera], 
     return wrong / seen if seen else math.inf
 
 
+def _arm_start(model: BodyModel, params: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The asset pose (J, 3) of ``params``, its shape (t,) and the standing pose (J, 3) of that shape."""
+    asset = model.asset
+    shape = params[6 + model.n_dof:]
+    pose = model.asset_pose(params[3:6], params[6:6 + model.n_dof])
+    return pose, shape, standing_pose(asset, np.pad(shape, (0, asset.n_components - shape.size)))
+
+
+def _clipped_params(model: BodyModel, params: np.ndarray, pose: np.ndarray, shape: np.ndarray) -> np.ndarray:
+    """Parameters with ``params``' translation, the asset pose ``pose`` and ``shape``, within the limits."""
+    lo, hi = model.lower_upper()
+    return np.clip(model.params_from_pose(params[:3], pose, shape), lo, hi)
+
+
 def mirrored_swing(model: BodyModel, params: np.ndarray) -> np.ndarray:
     """``params`` with both upper arms swung the other way about the standing pose (shoulder local x):
     the forward/backward ambiguity of a walk's arm swing seen by cameras in front or behind, where
     mending one arm at a time does not pay while the other is wrong too."""
-    asset = model.asset
-    shape = params[6 + model.n_dof:]
-    pose = model.asset_pose(params[3:6], params[6:6 + model.n_dof])
-    rest = standing_pose(asset, np.pad(shape, (0, asset.n_components - shape.size)))
-    for chain in skeleton_roles(asset).arms:
+    pose, shape, rest = _arm_start(model, params)
+    for chain in skeleton_roles(model.asset).arms:
         pose[chain[0], 0] = 2.0 * rest[chain[0], 0] - pose[chain[0], 0]
-    lo, hi = model.lower_upper()
-    return np.clip(model.params_from_pose(params[:3], pose, shape), lo, hi)
+    return _clipped_params(model, params, pose, shape)
 
 
 def arm_variants(model: BodyModel, params: np.ndarray, arm: int) -> list[np.ndarray]:
@@ -489,21 +498,17 @@ def arm_variants(model: BodyModel, params: np.ndarray, arm: int) -> list[np.ndar
     asset = model.asset
     chain = skeleton_roles(asset).arms[arm]
     s, elbow = chain[:2]
-    shape = params[6 + model.n_dof:]
-    pose = model.asset_pose(params[3:6], params[6:6 + model.n_dof])
-    trial = pose.copy()
-    trial[s, 2] += 0.1
-    lowers = 1.0 if asset.evaluate(None, trial)[1][elbow, 2] < asset.evaluate(None, pose)[1][elbow, 2] else -1.0
+    pose, shape, rest = _arm_start(model, params)
+    lowers = lowering_sign(asset, None, pose, s, elbow, asset.evaluate(None, pose)[1])
     hanging = pose.copy()
-    hanging[list(chain)] = standing_pose(asset, np.pad(shape, (0, asset.n_components - shape.size)))[list(chain)]
+    hanging[list(chain)] = rest[list(chain)]
     out = [hanging]
     for fwd, side in ((0.8, 0.0), (-0.7, 0.0), (0.0, -0.9), (0.8, -0.6)):
         p = pose.copy()
         p[s, 0] += fwd
         p[s, 2] += lowers * side  # negative: raise the arm sideways
         out.append(p)
-    lo, hi = model.lower_upper()
-    return [np.clip(model.params_from_pose(params[:3], p, shape), lo, hi) for p in out]
+    return [_clipped_params(model, params, p, shape) for p in out]
 
 
 # ------------------------------------------------------------------ the loop
@@ -561,7 +566,6 @@ class Tracker:
         self.frame = 0
         self.rois: dict[str, tuple[int, int, int, int]] = {}  # camera -> where to look for the person next
         self.mismatch: collections.deque = collections.deque(maxlen=8)  # silhouette mismatch of recent rechecks
-        self.n_arms = len(skeleton_roles(asset).arms)
 
     def process(self, images: dict, flags: list | None = None) -> FrameResult:
         """Track one frame from its images (camera name -> (H, W, 3) uint8 or None)."""
@@ -603,7 +607,7 @@ class Tracker:
             res = fitter.fit(views, pred, memory, shape=shape_on)
             if config.recheck_every and f % config.recheck_every == 0:
                 res = recheck_arms(fitter, model, views, sils, self.cams, res, memory, shape_on, self.mismatch, config.recheck_rise,
-                                   config.recheck_iterations, list(range(self.n_arms)), config.recheck_screen)
+                                   config.recheck_iterations, config.recheck_screen)
             self.prev = self.x
         t3 = _clocks()
         _record(timings, "fit", t3 - t2)
