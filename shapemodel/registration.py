@@ -195,16 +195,23 @@ def _add_controls(points: np.ndarray, controls: np.ndarray, dist: np.ndarray, mi
     return np.concatenate([controls, np.asarray(added, dtype=np.int64)])
 
 
+def template_landmarks(template: Template, config: RegistrationConfig, n: int, vertices: np.ndarray | None = None
+                       ) -> np.ndarray:
+    """The first ``n`` of the template's landmarks plus its derived ones (crotch, when used) (n, 3), on
+    ``vertices`` (k, 3) of its topology (default: the template's own)."""
+    v = template.vertices if vertices is None else vertices
+    derived = template.derived_positions(v)
+    extra = [derived[name][None] for name in ("crotch",) if config.crotch_landmark and name in derived]
+    return np.vstack([template.landmarks_of(v), *extra])[:n]
+
+
 def landmark_pairs(template: Template, scan: Scan, config: RegistrationConfig, scan_landmarks: np.ndarray | None = None
                    ) -> tuple[np.ndarray, np.ndarray, dict]:
     """Template and scan landmark positions (L', 3) each: the scheme's, plus the derived ones (crotch)
     found on both; and what happened to each derived landmark. ``scan_landmarks``: the scan side found
     before (L', 3), so only the template side is computed (for another template of the same topology)."""
     if scan_landmarks is not None:
-        derived = template.derived_positions()
-        extra = [derived[n][None] for n in ("crotch",) if config.crotch_landmark and n in derived]
-        t_lm = np.vstack([template.landmark_positions, *extra])[: len(scan_landmarks)]
-        return t_lm, scan_landmarks, {}
+        return template_landmarks(template, config, len(scan_landmarks)), scan_landmarks, {}
     t_lm, s_lm, notes = [template.landmark_positions], [scan.landmarks], {}
     if config.crotch_landmark:
         from .features import find_crotch
@@ -280,12 +287,8 @@ def start_from_prior(template: Template, prior: ShapePrior, scan: Scan, scan_lan
                      config: RegistrationConfig) -> tuple[Template, dict]:
     """The template with its vertices replaced by ``prior``'s instance fitted to ``scan`` (its landmarks
     (L', 3) as from :func:`landmark_pairs`, and its surface); same faces and landmark barycentrics."""
-    n_lm = len(scan_landmarks)
-
     def model_landmarks(v: np.ndarray) -> np.ndarray:
-        derived = template.derived_positions(v)
-        extra = [derived[n][None] for n in ("crotch",) if config.crotch_landmark and n in derived]
-        return np.vstack([template.landmarks_of(v), *extra])[:n_lm]
+        return template_landmarks(template, config, len(scan_landmarks), v)
 
     samples = geometry.farthest_point_order(prior.mean, min(config.prior_samples, template.n_vertices))
     fit = fit_prior(prior, template.faces, model_landmarks, scan_landmarks, scan.query, samples,
