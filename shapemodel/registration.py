@@ -273,7 +273,7 @@ def fit_warp(template: Template, scan: Scan, config: RegistrationConfig,
         warped, normals = accepted
         dist = scan.query.closest(warped).distance
         history.append(float(dist.mean()))
-        if config.add_control_points:  # seed step 6: new controls where the warp is still far from the scan
+        if config.add_control_points:  # Tarumi et al. step 6: new controls where the warp is still far from the scan
             t_ctrl = _add_controls(tv, t_ctrl, dist, config.add_distance_mm * MM, spacing, config.add_control_points)
         dmax = max(dmax * config.distance_shrink, config.min_distance_mm * MM)
         if dmax <= config.min_distance_mm * MM and history[-2] - history[-1] < config.tolerance_mm * MM:

@@ -102,7 +102,7 @@ def _plot_png(fig) -> bytes:
 
 # ----------------------------------------------------------------------------- figures
 def figure_variance(metrics: dict, t: int) -> bytes:
-    """Cumulative explained variance against the number of components (seed Fig. 7)."""
+    """Cumulative explained variance against the number of components (Tarumi et al., Fig. 7)."""
     from matplotlib.figure import Figure
 
     c = metrics["compactness"]

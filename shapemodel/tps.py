@@ -1,7 +1,7 @@
 """3D thin-plate spline warps between point sets (scipy ``RBFInterpolator``, kernel r^2 log r).
 
 ``f(x) = sum_i w_i phi(|x - c_i|) + A x + b`` maps control points ``c_i`` (n, 3) onto targets (n, 3),
-the seed paper's eq. 1-9. ``smoothing`` (scalar or one value per control point, in the units of the
+Tarumi et al.'s eq. 1-9. ``smoothing`` (scalar or one value per control point, in the units of the
 coordinates squared over the kernel scale) trades exact interpolation for a smoother warp: noisy control
 points then do not fold the mesh. Zero smoothing interpolates exactly.
 """

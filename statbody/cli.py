@@ -219,8 +219,8 @@ def add_track(sub) -> None:
     p.add_argument("--recheck-every", type=int, default=4, metavar="N",
                    help="every N frames check the silhouette overlap and, when it got worse, re-search the arms "
                    "(0 = never; 2 recovers 2-camera arms more often at a higher cost per frame, docs/tracking.md; default: %(default)s)")
-    p.add_argument("--solver", choices=["lm", "seed"], default="lm",
-                   help="lm: Levenberg-Marquardt over pose and shape; seed: LM on pose + the seed's delta b = sum F_j e_j (default: %(default)s)")
+    p.add_argument("--solver", choices=["lm", "paper"], default="lm",
+                   help="lm: Levenberg-Marquardt over pose and shape; paper: LM on pose + Tarumi et al.'s delta b = sum F_j e_j (default: %(default)s)")
     p.add_argument("--distance", choices=["edt", "chamfer", "fmm"], default="chamfer", help="distance transform: exact EDT (OpenCV), its 5x5 chamfer approximation (~2.5x faster, within 0.1 px near the contour) or fast marching (scikit-fmm) (default: %(default)s)")
     p.add_argument("--contour", choices=["silhouette", "levelset"], default="silhouette", help="silhouette outline, or refined by a level set (default: %(default)s)")
     p.add_argument("--background", choices=["auto", "median", "mog2"], default="auto",

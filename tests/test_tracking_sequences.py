@@ -72,7 +72,7 @@ def _copy(small_seq, tmp_path):
     return dst
 
 
-def test_shape_estimation_beats_no_shape_and_seed_solver_runs(asset, small_seq, tmp_path):
+def test_shape_estimation_beats_no_shape_and_paper_solver_runs(asset, small_seq, tmp_path):
     with_shape, tr = _track(asset, small_seq, tmp_path / "a")
     no_shape, tr0 = _track(asset, small_seq, tmp_path / "b", shape=False)
     assert np.allclose(tr0["shape"], 0.0)
@@ -81,8 +81,8 @@ def test_shape_estimation_beats_no_shape_and_seed_solver_runs(asset, small_seq, 
     assert err(tr) < err(tr0)
     from tracking.fit import FitConfig
 
-    seed, _ = _track(asset, small_seq, tmp_path / "c", fit=FitConfig(solver="seed"))
-    assert seed["contour_error_px"]["mean"] < 3.0
+    paper, _ = _track(asset, small_seq, tmp_path / "c", fit=FitConfig(solver="paper"))
+    assert paper["contour_error_px"]["mean"] < 3.0
 
 
 def test_camera_without_calibration_and_calibration_without_images(asset, small_seq, tmp_path):

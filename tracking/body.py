@@ -341,17 +341,17 @@ class BodyModel:
         return body.kin.pos
 
     # ------------------------------------------------------------- Jacobian
-    def jacobian(self, body: PosedBody, force: np.ndarray, with_shape: bool = True, seed_shape: bool = False) -> np.ndarray:
+    def jacobian(self, body: PosedBody, force: np.ndarray, with_shape: bool = True, paper_shape: bool = False) -> np.ndarray:
         """Rows ``force_i . d v_i / d params`` (n, P), one per vertex of ``body``, for 3-vectors ``force`` (n, 3).
 
         With ``force = J_proj^T grad(distance)`` these are the Jacobian rows of the distance residuals.
-        Shape columns are zero when ``with_shape`` is False; ``seed_shape`` gives the seed's shape rows
+        Shape columns are zero when ``with_shape`` is False; ``paper_shape`` gives Tarumi et al.'s shape rows
         ``(R_i^T force_i) . e_i`` (PCA directions at the vertex, rotated, joints' shape motion ignored).
         """
         kin, vs = body.kin, body.vset
         shape_rows = with_shape and self.n_shape > 0
-        joint_shape = self.joint_shape_term(kin) if shape_rows and not seed_shape else np.zeros((1, 3, max(self.n_shape, 1)))
+        joint_shape = self.joint_shape_term(kin) if shape_rows and not paper_shape else np.zeros((1, 3, max(self.n_shape, 1)))
         return kernels.jacobian_rows(np.ascontiguousarray(force, dtype=np.float64), body.vertices, body.rest_vertices,
                                      body.blended_rot, kin.transforms, kin.pos, self.root, kin.rot_axes, kin.dof_axes,
                                      self.dof_joints, vs.influences, vs.influence_weights, vs.dof_weights,
-                                     vs.dof_weight_sums, vs.basis, joint_shape, self.n_params, shape_rows, seed_shape)
+                                     vs.dof_weight_sums, vs.basis, joint_shape, self.n_params, shape_rows, paper_shape)

@@ -8,7 +8,7 @@ between the last person pixel and the first background pixel. Three methods:
 - ``chamfer``: the same with OpenCV's 5x5 chamfer approximation of the Euclidean distance
   (``DIST_MASK_5``), ~3x faster; it departs from the exact distance by under 0.1 px within 5 px of the
   contour, where the fit's points end up, and by ~2 % of the distance farther out;
-- ``fmm``: the Fast Marching Method (scikit-fmm), the seed's choice, with sub-pixel interpolation of the
+- ``fmm``: the Fast Marching Method (scikit-fmm), Tarumi et al.'s choice, with sub-pixel interpolation of the
   zero level; optionally limited to a narrow band.
 
 The field is computed inside the person's box plus ``margin`` pixels (a crop); beyond the crop a sample

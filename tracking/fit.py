@@ -1,9 +1,9 @@
-"""Per-frame fit of pose and shape to the silhouettes (seed steps 4-7).
+"""Per-frame fit of pose and shape to the silhouettes (Tarumi et al., steps 4-7).
 
 Two kinds of residual rows, both in pixels, both with analytic Jacobians
 ``n^T J_proj(v) dv/dparams`` (``BodyModel.jacobian``):
 
-- model -> image (the seed's term): at every contour-generator vertex on the model's outer outline,
+- model -> image (Tarumi et al.'s term): at every contour-generator vertex on the model's outer outline,
   the signed distance field of the observed silhouette (``n = grad D``);
 - image -> model: every sampled point of the observed contour pulls the nearest projected contour
   generator of the model along that vertex's outward image normal (point-to-line). This term brings back
@@ -20,11 +20,11 @@ Solvers (``FitConfig.solver``):
   robust loss (IRLS weights), joint limits (projected steps), a Gaussian prior on the shape (sigma units),
   a weak temporal prior on the pose (towards the frame's prediction) and the shape information gathered
   in earlier frames (``ShapeMemory``).
-- ``seed``: Levenberg-Marquardt on the pose only, and the shape moved by the seed's
+- ``paper``: Levenberg-Marquardt on the pose only, and the shape moved by Tarumi et al.'s
   ``delta b = sum_j F_j . e_j`` (eq. 18): the contour "forces" ``F_j`` (residual x direction, lifted to
   3D, rotated into the rest frame) projected on the PCA directions ``e_j`` at each vertex, scaled per
   component by the inverse of its diagonal curvature (a Jacobi step).
-Hierarchical shape gating (seed section 3.1.2): no shape update while the global step exceeds
+Hierarchical shape gating (Tarumi et al., section 3.1.2): no shape update while the global step exceeds
 ``gate_translation_m`` / ``gate_rotation_deg``; otherwise rows of body parts whose joint (or an ancestor)
 moves by more than ``gate_joint_deg`` in this step do not inform the shape.
 """
@@ -43,7 +43,7 @@ from .distance import DistanceField, FieldStack
 from .kernels import contour_residuals, generator_flags, nearest_points
 
 
-SOLVERS = ("lm", "seed")
+SOLVERS = ("lm", "paper")
 LOSSES = ("huber", "cauchy", "l2")
 VISIBILITY = ("grid", "raster", "none")
 
@@ -52,15 +52,15 @@ VISIBILITY = ("grid", "raster", "none")
 class FitConfig:
     """Settings of the per-frame optimisation.
 
-    iterations: solver steps per frame (seed: 5); refresh: re-select correspondences every this many
-        iterations (0 = once per frame); solver: ``lm`` or ``seed``; shape: estimate the shape.
+    iterations: solver steps per frame (Tarumi et al.: 5); refresh: re-select correspondences every this many
+        iterations (0 = once per frame); solver: ``lm`` or ``paper``; shape: estimate the shape.
     loss / loss_scale_px: robust loss on the residuals and its scale (pixels).
     damping: initial Levenberg-Marquardt damping (relative to the diagonal).
     shape_prior: weight of ``|b|^2`` (b in sigma) against the mean squared residual (px^2).
     pose_prior: weight of the squared pose change from the frame's prediction (rad^2, m^2 x 100).
     twist_prior: weight of the squared twist of each joint (rotation about its bone, local y), which
         silhouettes of a nearly straight limb barely show, pulling it towards the rest posture's 0.
-    seed_step: step factor of the seed solver's shape update (the Jacobi step times this).
+    paper_step: step factor of the paper solver's shape update (the Jacobi step times this).
     end_prior: the same for the DOFs of end joints (no child: wrists, ankles, head), whose small body
         parts give few contour points.
     max_points: model outline points per camera (evenly subsampled; 0 = all).
@@ -85,7 +85,7 @@ class FitConfig:
     pose_prior: float = 0.5
     twist_prior: float = 2.0
     end_prior: float = 1.0
-    seed_step: float = 0.3
+    paper_step: float = 0.3
     max_points: int = 100
     image_points: int = 60
     image_weight: float = 1.0
@@ -372,7 +372,7 @@ class Fitter:
         ``W^1/2 [J r]`` with itself."""
         P = self.model.n_params
         Jr = np.empty((ev.r.size, P + 1))
-        Jr[:, :P] = self.model.jacobian(ev.body, ev.force, with_shape=shape, seed_shape=self.config.solver == "seed")
+        Jr[:, :P] = self.model.jacobian(ev.body, ev.force, with_shape=shape, paper_shape=self.config.solver == "paper")
         Jr[:, P] = ev.r
         M = dsyrk(1.0, (Jr * np.sqrt(ev.weight)[:, None]).T)  # upper triangle of [J r]^T W [J r], zeros below
         M += M.T
@@ -509,5 +509,5 @@ class Fitter:
         step = pose_step
         b = x[n_pose:]
         curv = np.diag(info) + cfg.shape_prior
-        step[n_pose:] = -cfg.seed_step * (g[n_pose:] + cfg.shape_prior * b) / curv  # sum_j F_j . e_j, F_j = -w_j r_j n_j (Jacobi step)
+        step[n_pose:] = -cfg.paper_step * (g[n_pose:] + cfg.shape_prior * b) / curv  # sum_j F_j . e_j, F_j = -w_j r_j n_j (Jacobi step)
         return step, info

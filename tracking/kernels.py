@@ -280,13 +280,13 @@ def skin(A, influences, influence_weights, mean, basis, b):
 # ------------------------------------------------------------------ Jacobian rows
 @njit(**_JIT)
 def jacobian_rows(force, vertices, rest, blended, A, pos, root, rot_axes, dof_axes, dof_joints, influences,
-                  influence_weights, dof_weights, dof_weight_sums, basis, joint_shape, n_params, with_shape, seed_shape):
+                  influence_weights, dof_weights, dof_weight_sums, basis, joint_shape, n_params, with_shape, paper_shape):
     """Rows ``force_i . d v_i / d params`` (N, P) of posed vertices (N, 3) for 3-vectors force (N, 3).
 
     Translation: f; rotation: ((v - P_root) x f) . axes; DOF d: u_d . sum_s w_sd (y_s x f) -
     W_d f . (u_d x P_d) with y_s = A_s v_rest (dof_weights (N, s, D): the weight of influence s where it
     moves with DOF d; dof_weight_sums (N, D)); shape (``with_shape``): (Rb^T f) . B_i plus, unless
-    ``seed_shape``, f . sum_s w_s joint_shape[s] (joint_shape (J, 3, t): how the shape moves each posed
+    ``paper_shape``, f . sum_s w_s joint_shape[s] (joint_shape (J, 3, t): how the shape moves each posed
     joint beyond its rotation).
     """
     N = force.shape[0]
@@ -331,7 +331,7 @@ def jacobian_rows(force, vertices, rest, blended, A, pos, root, rot_axes, dof_ax
             b2 = blended[i, 0, 2] * f0 + blended[i, 1, 2] * f1 + blended[i, 2, 2] * f2
             for t in range(nb):
                 out[i, 6 + D + t] = b0 * basis[i, 0, t] + b1 * basis[i, 1, t] + b2 * basis[i, 2, t]
-            if not seed_shape:
+            if not paper_shape:
                 for q in range(s_n):
                     wq = influence_weights[i, q]
                     if wq == 0.0:

@@ -846,7 +846,7 @@ def _pyplot():
 
 
 def plot_stature(path: Path, summary: dict, overwrite: bool) -> None:
-    """Estimated stature over frames (seed Fig. 15)."""
+    """Estimated stature over frames (Tarumi et al., Fig. 15)."""
     plt = _pyplot()
     s = [np.nan if v is None else v for v in summary["stature_m_per_frame"]]
     fig, ax = plt.subplots(figsize=(6, 3))
@@ -861,7 +861,7 @@ def plot_stature(path: Path, summary: dict, overwrite: bool) -> None:
 
 
 def plot_comparison(path: Path, with_shape: dict, no_shape: dict, overwrite: bool) -> None:
-    """Mean contour error per frame with and without shape estimation (seed Fig. 14)."""
+    """Mean contour error per frame with and without shape estimation (Tarumi et al., Fig. 14)."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 3.2))
     for s, label in ((with_shape, "with shape estimation"), (no_shape, "without (--no-shape)")):
