@@ -1,4 +1,4 @@
-"""Write a body motion as Biovision BVH (the skeleton's joint motion; no mesh, no shape).
+"""Biovision BVH: write a body motion (the skeleton's joint motion; no mesh, no shape) and read one.
 
 Conventions of the written file (see ``docs/asset-format.md``):
 
@@ -19,6 +19,7 @@ With these, BVH forward kinematics gives exactly the joints of ``BodyAsset.evalu
 from __future__ import annotations
 
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -134,3 +135,139 @@ def write_bvh(asset: BodyAsset, path: str | Path, poses, translations, shape, fp
     with atomic_path(path, overwrite) as tmp:
         tmp.write_text(text)
     return Path(path)
+
+# ------------------------------------------------------------------ reading
+MAX_BVH_BYTES = 200 * 1024 * 1024
+
+
+@dataclass(frozen=True)
+class BvhMotion:
+    """A BVH file's content: joint ``names`` and ``parents`` (J,) (-1 = root; End Sites skipped), ``offsets``
+    (J, 3) and ``channels`` (per joint the lower-case channel names in file order), the ``motion`` table
+    (F, C) and ``frame_time`` (s). Numbers in the file's own axes and units."""
+
+    names: list[str]
+    parents: np.ndarray
+    offsets: np.ndarray
+    channels: list[list[str]]
+    motion: np.ndarray
+    frame_time: float
+
+
+def read_bvh(path: str | Path) -> BvhMotion:
+    """The skeleton and motion table of the BVH file ``path`` (untrusted: sizes and numbers are checked, a
+    malformed file is a ValueError naming the line)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"BVH file {path} not found")
+    if path.stat().st_size > MAX_BVH_BYTES:
+        raise ValueError(f"{path}: larger than {MAX_BVH_BYTES >> 20} MiB; not read")
+    tokens = path.read_text(errors="replace").split("\n")
+    names, parents, offsets, channels = [], [], [], []
+    stack: list[int] = []
+    i = 0
+    in_end = False
+
+    def bad(msg):
+        return ValueError(f"{path}:{i + 1}: {msg}")
+
+    while i < len(tokens):
+        line = tokens[i].strip()
+        words = line.split()
+        if not words:
+            i += 1
+            continue
+        key = words[0].upper()
+        if key == "HIERARCHY":
+            pass
+        elif key in ("ROOT", "JOINT"):
+            if len(words) < 2:
+                raise bad("joint without a name")
+            names.append(" ".join(words[1:]))
+            parents.append(stack[-1] if stack else -1)
+            offsets.append(np.zeros(3))
+            channels.append([])
+        elif key == "END":
+            in_end = True
+        elif key == "{":
+            if in_end:
+                stack.append(-2)
+            else:
+                if not names:
+                    raise bad("'{' before any joint")
+                stack.append(len(names) - 1)
+        elif key == "}":
+            if not stack:
+                raise bad("unbalanced '}'")
+            if stack.pop() == -2:
+                in_end = False
+        elif key == "OFFSET":
+            try:
+                vals = np.array([float(v) for v in words[1:4]])
+            except ValueError:
+                raise bad("OFFSET needs three numbers") from None
+            if vals.size != 3 or not np.isfinite(vals).all():
+                raise bad("OFFSET needs three finite numbers")
+            if not in_end:
+                offsets[-1] = vals
+        elif key == "CHANNELS":
+            try:
+                n = int(words[1])
+            except (IndexError, ValueError):
+                raise bad("CHANNELS needs a count") from None
+            if n != len(words) - 2 or n > 6:
+                raise bad(f"CHANNELS says {n} but lists {len(words) - 2}")
+            channels[-1] = [w.lower() for w in words[2:]]
+        elif key == "MOTION":
+            break
+        else:
+            raise bad(f"unexpected {words[0]!r} in HIERARCHY")
+        i += 1
+    if not names or stack:
+        raise ValueError(f"{path}: no complete HIERARCHY")
+    try:
+        n_frames = int(tokens[i + 1].split(":")[1])
+        frame_time = float(tokens[i + 2].split(":")[1])
+    except (IndexError, ValueError):
+        raise ValueError(f"{path}:{i + 2}: expected 'Frames: N' and 'Frame Time: T' after MOTION") from None
+    if n_frames < 1 or not (np.isfinite(frame_time) and frame_time > 0):
+        raise ValueError(f"{path}: needs at least one frame and a positive frame time")
+    n_ch = sum(len(c) for c in channels)
+    rows = [r for r in tokens[i + 3:i + 3 + n_frames] if r.strip()]
+    try:
+        motion = np.array([[float(v) for v in r.split()] for r in rows])
+    except ValueError:
+        raise ValueError(f"{path}: the MOTION table holds something that is not a number") from None
+    if motion.shape != (n_frames, n_ch) or not np.isfinite(motion).all():
+        raise ValueError(f"{path}: MOTION must be {n_frames} rows of {n_ch} finite numbers, got {motion.shape}")
+    return BvhMotion(names, np.array(parents), np.array(offsets), channels, motion, frame_time)
+
+
+def bvh_positions(bvh: BvhMotion) -> np.ndarray:
+    """World joint positions (F, J, 3) in the file's axes and units (forward kinematics)."""
+    F = bvh.motion.shape[0]
+    J = len(bvh.names)
+    rot = np.zeros((F, J, 3, 3))
+    pos = np.zeros((F, J, 3))
+    col = 0
+    for j in range(J):
+        ch = bvh.channels[j]
+        vals = bvh.motion[:, col:col + len(ch)]
+        col += len(ch)
+        local_t = np.tile(bvh.offsets[j], (F, 1))
+        order, angles = "", []
+        for k, c in enumerate(ch):
+            if c.endswith("position"):
+                local_t[:, "xyz".index(c[0])] = vals[:, k] + bvh.offsets[j]["xyz".index(c[0])]
+            elif c.endswith("rotation"):
+                order += c[0].upper()
+                angles.append(vals[:, k])
+        local_r = Rotation.from_euler(order, np.stack(angles, axis=1), degrees=True).as_matrix() if order else np.tile(np.eye(3), (F, 1, 1))
+        p = bvh.parents[j]
+        if p < 0:
+            rot[:, j] = local_r
+            pos[:, j] = local_t
+        else:
+            rot[:, j] = rot[:, p] @ local_r
+            pos[:, j] = pos[:, p] + (rot[:, p] @ local_t[:, :, None])[:, :, 0]
+    return pos

@@ -11,7 +11,7 @@ API::
     run.errors, run.excluded     # {scan id: reason} for scans that could not be registered / were left out
     run.metrics                  # the content of OUT_DIR/metrics.json
 
-``mapper(fn, items)`` yields ``(index, result_or_exception)`` as jobs finish (``statbody.jobs``); this
+``mapper(fn, items)`` yields ``(index, result_or_exception)`` as jobs finish (``formats.jobs``); this
 module never imports ``statbody``. The job function :func:`register_job` is a picklable top-level function.
 
 Output folder::
@@ -31,13 +31,14 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from formats.atomic import OutputError, atomic_path, write_json
+from formats.jobs import Mapper, serial_map
 
 from .groupwise import ShapePrior, build_prior
 from .io import MESH_SUFFIXES, ScanError, ScanFrame, write_ply
@@ -45,17 +46,7 @@ from .landmarks import LandmarkError, find_landmark_file, landmark_array, read_l
 from .registration import RegistrationConfig, ScanResult, register_scan
 from .template import Template, choose_reference, prepare_template, template_from_mesh, write_template
 
-Mapper = Callable[[Callable, Sequence], Iterator[tuple[int, object]]]
 CACHE_VERSION = 2
-
-
-def serial_mapper(fn: Callable, items: Sequence) -> Iterator[tuple[int, object]]:
-    """The default mapper: jobs one after the other in this process, exceptions returned per job."""
-    for i, item in enumerate(items):
-        try:
-            yield i, fn(item)
-        except Exception as exc:
-            yield i, exc
 
 
 # ------------------------------------------------------------------ scans
@@ -254,7 +245,7 @@ def _landmark_sets(scans: dict[str, Path], config: RegistrationConfig, errors: d
 
 
 def register_dir(scans_dir: str | Path, out_dir: str | Path, config: RegistrationConfig = RegistrationConfig(),
-                 mapper: Mapper = serial_mapper, reference: str | None = None,
+                 mapper: Mapper = serial_map, reference: str | None = None,
                  template_mesh: str | Path | None = None, template_landmarks: str | Path | None = None,
                  exclude: Sequence[str] = (), qa_strict: bool = False, overwrite: bool = False,
                  progress: bool = True, log: Callable[[str], None] | None = None) -> RegistrationRun:

@@ -41,9 +41,10 @@ import numpy as np
 
 from formats.asset import BodyAsset
 from formats.atomic import OutputError, write_json
+from formats.jobs import Mapper, serial_map
 
 from . import evaluation, joints as jr, posture as ps, skeleton as sk
-from .batch import Mapper, file_digest, find_scans, register_dir, serial_mapper
+from .batch import file_digest, find_scans, register_dir
 from .pca import METHODS, fit_pca
 from .registration import RegistrationConfig
 from .skinning import heat_weights
@@ -209,7 +210,7 @@ def _required_landmarks(names) -> None:
 
 
 def build_model(scans_dir: str | Path, out_dir: str | Path, config: BuildConfig = BuildConfig(),
-                mapper: Mapper = serial_mapper, overwrite: bool = False, progress: bool = True,
+                mapper: Mapper = serial_map, overwrite: bool = False, progress: bool = True,
                 log: Callable[[str], None] | None = None) -> BuildResult:
     """Build the body asset from the scans in ``scans_dir`` into ``out_dir`` (see the module docstring).
 
@@ -293,7 +294,7 @@ def _build(scans_dir: Path, out_dir: Path, stage: Path, config: BuildConfig, map
         shapes.append(v - np.array([0.0, 0.0, v[:, 2].min()]))
     shapes = np.stack(shapes)
     pset = ps.normalise_set(shapes, marks, config.posture, config.regressor_posture,
-                            mapper if len(ids) >= POSTURE_PARALLEL_MIN else None)
+                            mapper if len(ids) >= POSTURE_PARALLEL_MIN else serial_map)
     for i, reason in pset.failed.items():
         excluded[ids[i]] = reason
         say(f"left out {ids[i]}: {reason}")

@@ -35,6 +35,7 @@ import scipy.sparse
 from scipy.spatial.transform import Rotation
 
 from formats.asset import rodrigues
+from formats.jobs import Mapper, serial_map
 
 from . import skeleton as sk
 from .joints import LEAF_ENDS, MeshSections, rule_joints
@@ -406,14 +407,6 @@ def _posture_job(args):
     return normalise_posture(vertices, joint_fn, rest, config, coupling=coupling)
 
 
-def _serial_map(fn, items):
-    for i, item in enumerate(items):
-        try:
-            yield i, fn(item)
-        except Exception as exc:  # reported per item, like statbody.jobs mappers do
-            yield i, exc
-
-
 @dataclass
 class PostureSet:
     """A training set brought into the common rest posture (``normalise_set``).
@@ -437,7 +430,7 @@ class PostureSet:
 
 def normalise_set(shapes: np.ndarray, landmarks: SurfacePoints, config: PostureConfig = PostureConfig(),
                   regressor_config: PostureConfig = PostureConfig(max_iterations=6, tolerance_deg=0.02),
-                  mapper=None) -> PostureSet:
+                  mapper: Mapper = serial_map) -> PostureSet:
     """Bring N registrations (N, k, 3) (canonical frame, heading-aligned) into one rest posture.
 
     1. rule joints of every shape (a shape whose rules fail, e.g. a plane missing a limb, is reported in
@@ -468,7 +461,7 @@ def normalise_set(shapes: np.ndarray, landmarks: SurfacePoints, config: PostureC
     rest = rest_posture(reference, landmarks.faces, ref_joints, ref_tips, directions, config)
     fits: list = [None] * len(shapes)
     jobs = [(v, rule_fn, rest, config, None) for v in shapes]
-    for i, out in (mapper or _serial_map)(_posture_job, jobs):
+    for i, out in mapper(_posture_job, jobs):
         if isinstance(out, BaseException):
             raise RuntimeError(f"posture normalisation of shape {kept[i]} failed: {out}") from out
         fits[i] = out

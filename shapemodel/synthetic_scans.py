@@ -42,13 +42,14 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from formats.asset import BodyAsset, rodrigues
+from formats.jobs import Mapper, serial_map
 
 from . import geometry
 from .io import UNITS_PER_METRE, ScanFrame, mesh_bytes
@@ -494,21 +495,13 @@ def _run_job(job: _ScanJob) -> dict:
     return job()
 
 
-def _serial(fn: Callable, items: Sequence) -> Iterator[tuple[int, object]]:
-    for i, item in enumerate(items):
-        try:
-            yield i, fn(item)
-        except Exception as exc:
-            yield i, exc
-
-
 def simulate_scans(asset: BodyAsset | str | Path, out_dir: str | Path, config: ScanSimConfig = ScanSimConfig(),
-                   mapper: Callable | None = None, overwrite: bool = False,
+                   mapper: Mapper = serial_map, overwrite: bool = False,
                    progress: bool = True) -> Path:
     """Simulate ``config.n`` scans into ``out_dir`` (dev-set layout) and write ``manifest.json`` last.
 
     ``asset``: a BodyAsset, or a path / 'default' (then each worker loads it). ``mapper``: a job mapper
-    as in ``statbody.jobs`` (``mapper(fn, items)`` yields ``(index, result or exception)``); default: in
+    (``formats.jobs``: ``mapper(fn, items)`` yields ``(index, result or exception)``); default: in
     this process. Refuses an ``out_dir`` holding a manifest or scans unless ``overwrite``. Returns the
     manifest path. A failed scan raises after the others are written (no manifest then).
     """
@@ -531,7 +524,6 @@ def simulate_scans(asset: BodyAsset | str | Path, out_dir: str | Path, config: S
         loaded = load_asset(asset)
         asset_obj, asset_path = None, str(asset)
     jobs = [_ScanJob(asset_path, asset_obj, config, i, str(out), overwrite) for i in range(config.n)]
-    mapper = mapper or _serial
     entries: list[dict | None] = [None] * config.n
     failures = []
     bar = None

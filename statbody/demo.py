@@ -112,7 +112,7 @@ def run_demo(out_dir: str | Path, config: DemoConfig = DemoConfig(), overwrite: 
     from tracking.sequence import TrackConfig, track_sequence
     from tracking.synthetic import SynthConfig, synth_sequence
 
-    from .jobs import make_mapper
+    from .jobs import make_mapper, serial_map
     from .viewer import write_viewer
 
     say = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
@@ -134,7 +134,7 @@ def run_demo(out_dir: str | Path, config: DemoConfig = DemoConfig(), overwrite: 
                 f"from the shipped body {shipped.metadata.get('name')} {shipped.asset_version}")
     scans_dir = out / "scans"
     simulate_scans(shipped, scans_dir, ScanSimConfig(n=config.scans, seed=config.seed, vertices=config.scan_vertices),
-                   mapper=mapper if config.scans > 1 else None, overwrite=overwrite, progress=progress)
+                   mapper=mapper if config.scans > 1 else serial_map, overwrite=overwrite, progress=progress)
     manifest = json.loads((scans_dir / "manifest.json").read_text())
     timings["scans"] = time.perf_counter() - t
 

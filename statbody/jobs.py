@@ -18,7 +18,7 @@ from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 
-Mapper = Callable[[Callable, Sequence], Iterator[tuple[int, object]]]
+from formats.jobs import Mapper, serial_map
 
 
 class WorkerDied(RuntimeError):
@@ -33,15 +33,6 @@ def _single_threaded_worker() -> None:
     # Each worker gets one core's worth of threads; N workers then use N cores, not N x cores.
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = "1"
-
-
-def serial_map(fn: Callable, items: Sequence) -> Iterator[tuple[int, object]]:
-    """Run the jobs one after the other in this process."""
-    for i, item in enumerate(items):
-        try:
-            yield i, fn(item)
-        except Exception as exc:  # reported per job, like the parallel mappers do
-            yield i, exc
 
 
 def process_map(workers: int, retries: int = 2) -> Mapper:

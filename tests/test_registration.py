@@ -16,8 +16,9 @@ import trimesh
 
 from conftest import shared_path
 from formats.atomic import OutputError
+from formats.jobs import serial_map
 from shapemodel import geometry
-from shapemodel.batch import find_scans, register_dir, serial_mapper
+from shapemodel.batch import find_scans, register_dir
 from shapemodel.io import ScanError, load_mesh
 from shapemodel.landmarks import DEFAULT_SCHEME, read_landmarks
 from shapemodel.registration import RegistrationConfig, qa_problems, register_scan
@@ -55,7 +56,7 @@ def subset(dev, tmp_path_factory):
 @pytest.fixture(scope="module")
 def run(subset, tmp_path_factory):
     out = tmp_path_factory.mktemp("reg") / "out"
-    return register_dir(subset, out, CONFIG, serial_mapper, reference="dev000", progress=False)
+    return register_dir(subset, out, CONFIG, serial_map, reference="dev000", progress=False)
 
 
 @pytest.fixture(scope="module")
@@ -299,7 +300,7 @@ def test_interrupted_run_leaves_no_partial_files_and_resumes(run, subset, tmp_pa
 def test_qa_strict_leaves_failing_scans_out(run, subset, tmp_path):
     strict = replace(CONFIG, qa_max_p95_mm=0.5)
     out = tmp_path / "strict"
-    res = register_dir(subset, out, strict, serial_mapper, exclude=["dev000", "dev002"], qa_strict=True, progress=False,
+    res = register_dir(subset, out, strict, serial_map, exclude=["dev000", "dev002"], qa_strict=True, progress=False,
                        template_mesh=run.out_dir / "template.ply", template_landmarks=run.out_dir / "template_landmarks.json")
     assert res.used_ids() == [] and "failed QA (--qa-strict): 95th percentile" in res.excluded["dev001"]
     assert not list((out / "registrations").glob("*.ply"))
@@ -333,7 +334,7 @@ def test_mixed_units_in_one_set_are_reported(run):
 def test_second_pass_starts_from_the_shape_prior(run, subset, truth_map, tmp_path):
     template = dict(template_mesh=run.out_dir / "template.ply", template_landmarks=run.out_dir / "template_landmarks.json")
     said = []
-    two = register_dir(subset, tmp_path / "two", replace(CONFIG, passes=2), serial_mapper, progress=False,
+    two = register_dir(subset, tmp_path / "two", replace(CONFIG, passes=2), serial_map, progress=False,
                        log=said.append, **template)
     assert two.metrics["summary"]["shape_prior"] == {"pass": 2, "scans": 3, "components": 2}
     assert any("pass 2: shape prior from 3 registrations" in s for s in said)
@@ -347,7 +348,7 @@ def test_second_pass_starts_from_the_shape_prior(run, subset, truth_map, tmp_pat
         assert err < err1 + 1.0, (sid, err, err1)
     # a single usable scan cannot make a prior: the second pass is skipped and said so
     said.clear()
-    one = register_dir(subset, tmp_path / "one", replace(CONFIG, passes=2), serial_mapper, progress=False,
+    one = register_dir(subset, tmp_path / "one", replace(CONFIG, passes=2), serial_map, progress=False,
                        exclude=["dev000", "dev002"], log=said.append, **template)
     assert one.metrics["summary"]["shape_prior"] is None and one.results["dev001"].qa["pass"] == 1
     assert any("pass 2 skipped: a shape prior needs at least 2" in s for s in said)

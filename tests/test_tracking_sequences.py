@@ -186,7 +186,8 @@ def test_synthetic_sequences_are_deterministic(asset, tmp_path):
 def test_bvh_motion_is_retargeted_onto_the_asset(asset, tmp_path):
     """A BVH (here written from a procedural walk, in cm) drives the synthetic body: bone directions match."""
     from formats.bvh import write_bvh
-    from tracking.retarget import read_bvh, retarget_bvh
+    from formats.bvh import read_bvh
+    from tracking.retarget import retarget_bvh
     from tracking.synthetic import procedural_motion
 
     b = np.zeros(asset.n_components)

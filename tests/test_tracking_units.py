@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 
 from formats import load_asset
+from formats.mesh import vertex_normals
 from tracking.body import BodyModel, dof_set, skeleton_roles, standing_pose, stature
 from tracking.cameras import (Camera, CameraStack, CalibrationError, estimate_up, load_easymocap, load_rig, look_at,
                               rig_dict, write_easymocap)
-from tracking.contour import contour_generators, decimated_subset, edge_topology, face_normals, on_outline, vertex_normals
+from tracking.contour import contour_generators, decimated_subset, edge_topology, on_outline
 from tracking.distance import DistanceField, FieldStack, distance_field, signed_edt, signed_fmm
 from tracking.silhouette import SilhouetteConfig, median_background, segment
 
@@ -229,10 +230,9 @@ def test_contour_generators_lie_on_the_rim(asset):
     topo = edge_topology(faces, ids.size)
     assert topo.edges.shape[0] == 3 * faces.shape[0] // 2 and not topo.boundary.any()  # closed surface
     vp = v[ids]
-    n = face_normals(vp, faces)
     centre = np.array([0.0, -4.0, 0.9])
     gen = contour_generators(vp, topo, centre)
-    vn = vertex_normals(topo, n, gen)
+    vn = vertex_normals(vp, faces)[gen]
     view = vp[gen] - centre
     view /= np.linalg.norm(view, axis=1, keepdims=True)
     cosines = np.abs((vn * view).sum(axis=1))

@@ -229,8 +229,7 @@ class BodyModel:
         self.n_shape = asset.n_components if n_shape is None else int(min(n_shape, asset.n_components))
         self.n_joints = J = asset.n_joints
         self.n_vertices = k = asset.n_vertices
-        u, _, vt = np.linalg.svd(asset.joint_orientations.astype(np.float64))
-        self.frames = u @ vt  # (J, 3, 3) orthonormal rest frames
+        self.frames = asset.rest_frames  # (J, 3, 3) orthonormal rest frames
         self.parents = asset.joint_parents.astype(np.intp)
         self.root = int(np.flatnonzero(self.parents < 0)[0])
         self.order = np.concatenate(asset.joint_depth_levels).astype(np.intp)  # parents before children

@@ -22,15 +22,13 @@ class EdgeTopology:
     """Edges of a triangle mesh with their adjacent faces.
 
     faces: (m, 3) int64; edges: (E, 2) vertex indices (i < j); edge_faces: (E, 2) the two faces of each
-    edge (second = first for a boundary edge); boundary: (E,) bool; vertex_faces: (k, v) faces around
-    each vertex, padded with ``m`` (an extra zero-normal face) for vertex normals by one gather.
+    edge (second = first for a boundary edge); boundary: (E,) bool.
     """
 
     faces: np.ndarray
     edges: np.ndarray
     edge_faces: np.ndarray
     boundary: np.ndarray
-    vertex_faces: np.ndarray
     n_vertices: int
 
 
@@ -49,14 +47,7 @@ def edge_topology(faces: np.ndarray, n_vertices: int) -> EdgeTopology:
     first = face_of[order[start]]
     second = np.where(count >= 2, face_of[order[np.minimum(start + 1, code_s.size - 1)]], first)
     edges = key[order[start]]
-    corner_v = faces.reshape(-1)
-    corner_f = np.repeat(np.arange(m), 3)
-    order = np.argsort(corner_v, kind="stable")
-    valence = np.bincount(corner_v, minlength=n_vertices)
-    slot = np.arange(corner_v.size) - np.repeat(np.cumsum(valence) - valence, valence)
-    vf = np.full((n_vertices, max(int(valence.max(initial=0)), 1)), m, dtype=np.int64)
-    vf[corner_v[order], slot] = corner_f[order]
-    return EdgeTopology(faces, edges, np.stack([first, second], axis=1), count < 2, vf, n_vertices)
+    return EdgeTopology(faces, edges, np.stack([first, second], axis=1), count < 2, n_vertices)
 
 
 def decimated_subset(vertices: np.ndarray, faces: np.ndarray, target_faces: int) -> tuple[np.ndarray, np.ndarray]:
@@ -89,15 +80,6 @@ def decimated_subset(vertices: np.ndarray, faces: np.ndarray, target_faces: int)
     return ids[order].astype(np.int64), remap[m.face_matrix().astype(np.int64)]
 
 
-def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Unnormalised face normals (m, 3) (area-weighted, counter-clockwise = outward)."""
-    x, y, z = vertices[:, 0], vertices[:, 1], vertices[:, 2]
-    f0, f1, f2 = faces[:, 0], faces[:, 1], faces[:, 2]
-    ax, ay, az = x[f1] - x[f0], y[f1] - y[f0], z[f1] - z[f0]
-    bx, by, bz = x[f2] - x[f0], y[f2] - y[f0], z[f2] - z[f0]
-    return np.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=1)
-
-
 def contour_generators(vertices: np.ndarray, topo: EdgeTopology, centre: np.ndarray) -> np.ndarray:
     """Indices (n,) of the vertices of ``vertices`` (k, 3) on contour-generator edges seen from camera
     ``centre`` (3,): edges between a front- and a back-facing triangle, and boundary edges of open meshes
@@ -106,13 +88,6 @@ def contour_generators(vertices: np.ndarray, topo: EdgeTopology, centre: np.ndar
     flags = generator_flags(v, topo.faces, topo.edge_faces, topo.edges, topo.boundary,
                             np.asarray(centre, dtype=np.float64).reshape(1, 3))
     return np.flatnonzero(flags[0])
-
-
-def vertex_normals(topo: EdgeTopology, normals: np.ndarray, vids: np.ndarray) -> np.ndarray:
-    """Unit vertex normals (n, 3) of vertices ``vids`` from face normals (m, 3) (area-weighted mean)."""
-    padded = np.concatenate([normals, np.zeros((1, 3))])
-    n = padded[topo.vertex_faces[vids]].sum(axis=1)
-    return n / np.maximum(np.sqrt((n * n).sum(axis=1, keepdims=True)), 1e-12)
 
 
 def rasterise(uv: np.ndarray, faces: np.ndarray, shape: tuple[int, int], origin=(0, 0), scale: float = 1.0) -> np.ndarray:

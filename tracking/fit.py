@@ -36,9 +36,11 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg.blas import dsyrk
 
+from formats.mesh import vertex_normals
+
 from .body import BodyModel, Kinematics, PosedBody, VertexSet
 from .cameras import Camera, CameraStack, RowCameras
-from .contour import EdgeTopology, decimated_subset, edge_topology, face_normals, on_outline, rasterise, vertex_normals
+from .contour import EdgeTopology, decimated_subset, edge_topology, on_outline, rasterise
 from .distance import DistanceField, FieldStack
 from .kernels import contour_residuals, generator_flags, nearest_points
 
@@ -256,8 +258,7 @@ class Fitter:
         self.proxy_vids, proxy_faces = decimated_subset(model.mean, model.faces, config.proxy_faces)
         self.proxy = model.vertex_set(self.proxy_vids)
         self.topo: EdgeTopology = edge_topology(proxy_faces, self.proxy_vids.size)
-        rest = model.mean[self.proxy_vids]
-        self.proxy_rest_normals = vertex_normals(self.topo, face_normals(rest, self.topo.faces), np.arange(rest.shape[0]))
+        self.proxy_rest_normals = vertex_normals(model.mean[self.proxy_vids], self.topo.faces)
         self.lower, self.upper = model.lower_upper()
         D = model.n_dof
         self.n_pose = 6 + D

@@ -1,8 +1,5 @@
-"""Read a BVH motion and retarget it onto a statbody asset's skeleton (for ``statbody synth sequence``).
-
-Reading: the HIERARCHY (joint names, offsets, channel lists; End Sites skipped) and the MOTION table;
-rotation channels are intrinsic Euler angles in the listed order, as the BVH format defines. The file is
-untrusted: sizes and numbers are checked and a malformed file is a ValueError naming the line.
+"""Retarget a BVH motion onto a statbody asset's skeleton (for ``statbody synth sequence``); the file is
+read by ``formats.bvh.read_bvh``, whose rotation channels are intrinsic Euler angles in the listed order.
 
 Axes and units: BVH is +Y up with the subject facing +Z (asset (x, y, z) = BVH (x, -z, y)); the skeleton
 is scaled so that its leg length matches the asset's.
@@ -23,130 +20,10 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from formats import BodyAsset
+from formats.axes import Y_UP_FROM_ASSET
+from formats.bvh import bvh_positions, read_bvh
 
 from .body import skeleton_roles
-
-MAX_BVH_BYTES = 200 * 1024 * 1024
-BVH_TO_ASSET = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
-
-
-def read_bvh(path: str | Path) -> dict:
-    """{'names', 'parents' (J,), 'offsets' (J, 3), 'channels' [list per joint], 'motion' (F, C), 'frame_time'}."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"BVH file {path} not found")
-    if path.stat().st_size > MAX_BVH_BYTES:
-        raise ValueError(f"{path}: larger than {MAX_BVH_BYTES >> 20} MiB; not read")
-    tokens = path.read_text(errors="replace").split("\n")
-    names, parents, offsets, channels = [], [], [], []
-    stack: list[int] = []
-    i = 0
-    in_end = False
-
-    def bad(msg):
-        return ValueError(f"{path}:{i + 1}: {msg}")
-
-    while i < len(tokens):
-        line = tokens[i].strip()
-        words = line.split()
-        if not words:
-            i += 1
-            continue
-        key = words[0].upper()
-        if key == "HIERARCHY":
-            pass
-        elif key in ("ROOT", "JOINT"):
-            if len(words) < 2:
-                raise bad("joint without a name")
-            names.append(" ".join(words[1:]))
-            parents.append(stack[-1] if stack else -1)
-            offsets.append(np.zeros(3))
-            channels.append([])
-        elif key == "END":
-            in_end = True
-        elif key == "{":
-            if in_end:
-                stack.append(-2)
-            else:
-                if not names:
-                    raise bad("'{' before any joint")
-                stack.append(len(names) - 1)
-        elif key == "}":
-            if not stack:
-                raise bad("unbalanced '}'")
-            if stack.pop() == -2:
-                in_end = False
-        elif key == "OFFSET":
-            try:
-                vals = np.array([float(v) for v in words[1:4]])
-            except ValueError:
-                raise bad("OFFSET needs three numbers") from None
-            if vals.size != 3 or not np.isfinite(vals).all():
-                raise bad("OFFSET needs three finite numbers")
-            if not in_end:
-                offsets[-1] = vals
-        elif key == "CHANNELS":
-            try:
-                n = int(words[1])
-            except (IndexError, ValueError):
-                raise bad("CHANNELS needs a count") from None
-            if n != len(words) - 2 or n > 6:
-                raise bad(f"CHANNELS says {n} but lists {len(words) - 2}")
-            channels[-1] = [w.lower() for w in words[2:]]
-        elif key == "MOTION":
-            break
-        else:
-            raise bad(f"unexpected {words[0]!r} in HIERARCHY")
-        i += 1
-    if not names or stack:
-        raise ValueError(f"{path}: no complete HIERARCHY")
-    try:
-        n_frames = int(tokens[i + 1].split(":")[1])
-        frame_time = float(tokens[i + 2].split(":")[1])
-    except (IndexError, ValueError):
-        raise ValueError(f"{path}:{i + 2}: expected 'Frames: N' and 'Frame Time: T' after MOTION") from None
-    if n_frames < 1 or not (np.isfinite(frame_time) and frame_time > 0):
-        raise ValueError(f"{path}: needs at least one frame and a positive frame time")
-    n_ch = sum(len(c) for c in channels)
-    rows = [r for r in tokens[i + 3:i + 3 + n_frames] if r.strip()]
-    try:
-        motion = np.array([[float(v) for v in r.split()] for r in rows])
-    except ValueError:
-        raise ValueError(f"{path}: the MOTION table holds something that is not a number") from None
-    if motion.shape != (n_frames, n_ch) or not np.isfinite(motion).all():
-        raise ValueError(f"{path}: MOTION must be {n_frames} rows of {n_ch} finite numbers, got {motion.shape}")
-    return {"names": names, "parents": np.array(parents), "offsets": np.array(offsets), "channels": channels,
-            "motion": motion, "frame_time": frame_time}
-
-
-def bvh_positions(bvh: dict) -> np.ndarray:
-    """World joint positions (F, J, 3) in the file's axes and units (forward kinematics)."""
-    F = bvh["motion"].shape[0]
-    J = len(bvh["names"])
-    rot = np.zeros((F, J, 3, 3))
-    pos = np.zeros((F, J, 3))
-    col = 0
-    for j in range(J):
-        ch = bvh["channels"][j]
-        vals = bvh["motion"][:, col:col + len(ch)]
-        col += len(ch)
-        local_t = np.tile(bvh["offsets"][j], (F, 1))
-        order, angles = "", []
-        for k, c in enumerate(ch):
-            if c.endswith("position"):
-                local_t[:, "xyz".index(c[0])] = vals[:, k] + bvh["offsets"][j]["xyz".index(c[0])]
-            elif c.endswith("rotation"):
-                order += c[0].upper()
-                angles.append(vals[:, k])
-        local_r = Rotation.from_euler(order, np.stack(angles, axis=1), degrees=True).as_matrix() if order else np.tile(np.eye(3), (F, 1, 1))
-        p = bvh["parents"][j]
-        if p < 0:
-            rot[:, j] = local_r
-            pos[:, j] = local_t
-        else:
-            rot[:, j] = rot[:, p] @ local_r
-            pos[:, j] = pos[:, p] + (rot[:, p] @ local_t[:, :, None])[:, :, 0]
-    return pos
 
 
 ROLE_PATTERNS = {
@@ -206,22 +83,21 @@ def retarget_bvh(asset: BodyAsset, path: str | Path, frames: int, fps: float, sh
     """Poses (F, J, 3) and translations (F, 3) of the asset following the BVH motion in ``path``,
     resampled to ``fps`` and cut to ``frames`` (fewer when the file is shorter); feet on the floor."""
     bvh = read_bvh(path)
-    found = match_joints(bvh["names"])
+    found = match_joints(bvh.names)
     needed = [f"{r}_{s}" for r in ("hip", "knee", "shoulder", "elbow") for s in "lr"] + ["spine_top"]
     missing = [k for k in needed if k not in found]
     if missing:
         raise ValueError(f"{path}: cannot match BVH joints for {', '.join(missing)} (joints: {', '.join(bvh['names'])})")
-    src = bvh_positions(bvh) @ BVH_TO_ASSET.T
+    src = bvh_positions(bvh) @ Y_UP_FROM_ASSET  # BVH (x, y, z) -> asset (x, -z, y), the inverse rotation
     n_src = src.shape[0]
-    idx = np.minimum(np.round(np.arange(frames) / fps / bvh["frame_time"]).astype(int), n_src - 1)
+    idx = np.minimum(np.round(np.arange(frames) / fps / bvh.frame_time).astype(int), n_src - 1)
     idx = idx[: int(np.searchsorted(idx, n_src - 1, side="right"))] if idx[-1] >= n_src - 1 else idx
     src = src[idx]
     F = src.shape[0]
     roles = skeleton_roles(asset)
     v_rest = asset.shaped_vertices(shape)
     rest = asset.joints_of(v_rest)
-    frames_o = np.linalg.svd(asset.joint_orientations.astype(np.float64))
-    frames_o = frames_o[0] @ frames_o[2]
+    frames_o = asset.rest_frames
     names = {"l": 0, "r": 1}
     # which asset chain is left: the one with larger x (the subject's left is +X)
     arms = sorted(roles.arms, key=lambda c: -rest[c[0], 0])
@@ -235,7 +111,7 @@ def retarget_bvh(asset: BodyAsset, path: str | Path, frames: int, fps: float, sh
     limits = asset.joint_dof_limits.astype(np.float64)
     poses = np.zeros((F, asset.n_joints, 3))
     trans = np.zeros((F, 3))
-    top = roles.spine[-2] if "neck" in bvh["names"][found["spine_top"]].lower() and len(roles.spine) > 2 else roles.spine[-1]
+    top = roles.spine[-2] if "neck" in bvh.names[found["spine_top"]].lower() and len(roles.spine) > 2 else roles.spine[-1]
     up_rest = rest[top] - rest[root]
     lat_rest = rest[legs[0][0]] - rest[legs[1][0]]
     # bones to swing, parent first: (asset joint, asset child, BVH from, BVH to)

@@ -27,6 +27,7 @@ from threadpoolctl import threadpool_limits
 
 from formats import BodyAsset, load_asset, rodrigues
 from formats.atomic import atomic_path, check_writable, write_bytes, write_json
+from formats.jobs import Mapper, serial_map
 
 from .body import BodyModel, lowering_sign, skeleton_roles, standing_pose, stature
 from .cameras import Camera, CalibrationError, estimate_up, load_calibration
@@ -883,21 +884,13 @@ def is_sequence_dir(path: Path) -> bool:
     return any((path / n).exists() for n in ("intri.yml", "rig.json", "rig.toml"))
 
 
-def _serial(fn, items):
-    for i, item in enumerate(items):
-        try:
-            yield i, fn(item)
-        except Exception as exc:  # one bad sequence does not stop the others
-            yield i, exc
-
-
 def _track_job(job: dict) -> dict:
     return track_sequence(job["seq"], job["out"], job["asset"], job["config"], job.get("rig"), job["overwrite"], False,
                           job["compare"])
 
 
 def track(seq_dir: str | Path, out_dir: str | Path, asset="default", config: TrackConfig = TrackConfig(),
-          rig_file=None, overwrite: bool = False, compare_no_shape: bool = False, mapper=None, progress: bool = True) -> list[dict]:
+          rig_file=None, overwrite: bool = False, compare_no_shape: bool = False, mapper: Mapper = serial_map, progress: bool = True) -> list[dict]:
     """Track ``seq_dir`` (one sequence, or a folder of sequence folders run as parallel jobs through
     ``mapper`` from ``statbody.jobs.make_mapper``); returns one summary (or error) per sequence."""
     seq_dir, out_dir = Path(seq_dir), Path(out_dir)
@@ -912,7 +905,7 @@ def track(seq_dir: str | Path, out_dir: str | Path, asset="default", config: Tra
     jobs = [{"seq": str(p), "out": str(out_dir / p.name), "asset": asset_obj, "config": config, "rig": None,
              "overwrite": overwrite, "compare": compare_no_shape} for p in subs]
     results: list[dict] = [None] * len(jobs)
-    for i, res in (mapper or _serial)(_track_job, jobs):
+    for i, res in mapper(_track_job, jobs):
         if isinstance(res, Exception):
             results[i] = {"sequence": jobs[i]["seq"], "error": f"{type(res).__name__}: {res}"}
         else:
