@@ -54,35 +54,47 @@ def version_problems(metadata: dict) -> list[str]:
     return []
 
 
-def _finite(name: str, a: np.ndarray) -> list[str]:
-    if a.dtype.kind == "f" and not np.isfinite(a).all():
-        bad = int((~np.isfinite(a)).sum())
-        return [f"{name} has {bad} non-finite value(s) (NaN or inf)"]
-    return []
-
-
 def asset_problems(arrays: dict, metadata: dict, verify_checksum: bool = True) -> list[str]:
     """Every problem with an asset's contents, as messages; empty when the asset is valid.
 
-    ``arrays`` maps the names of ``ARRAY_FIELDS`` (plus ``total_variance``) to numpy arrays.
+    ``arrays`` maps the names of ``ARRAY_FIELDS`` (plus ``total_variance``) to numpy arrays. The checks run
+    in stages (versions; metadata and fields; finite values; shapes; contents; checksum); a stage runs only
+    when the ones before it found nothing, since its checks need what those establish.
     """
     problems = version_problems(metadata)
     if problems:
         return problems
-    for key in ("asset_version", "name", "units", "up_axis"):
-        if key not in metadata:
-            problems.append(f"metadata is missing {key!r}")
+    problems = metadata_problems(metadata)
+    missing = [n for n in list(ARRAY_FIELDS) + ["total_variance"] if n not in arrays]
+    if missing:
+        return problems + [f"missing field(s): {', '.join(missing)}"]
+    a = {n: np.asarray(arrays[n]) for n in list(ARRAY_FIELDS) + ["total_variance"]}
+    for check in (dtype_problems, finite_problems, shape_problems):
+        problems += check(a)
+        if problems:
+            return problems
+    for check in (pca_problems, skeleton_problems, regressor_problems, skinning_problems, landmark_problems):
+        problems += check(a)
+    if problems or not verify_checksum:
+        return problems
+    return checksum_problems(a, metadata)
+
+
+def metadata_problems(metadata: dict) -> list[str]:
+    """Required metadata keys, the asset version (semver), units and up axis."""
+    problems = [f"metadata is missing {key!r}" for key in ("asset_version", "name", "units", "up_axis") if key not in metadata]
     if "asset_version" in metadata and not SEMVER.match(str(metadata["asset_version"])):
         problems.append(f"metadata.asset_version {metadata['asset_version']!r} is not a semantic version X.Y.Z")
     if metadata.get("units", UNITS) != UNITS:
         problems.append(f"metadata.units is {metadata['units']!r}, expected {UNITS!r}")
     if metadata.get("up_axis", UP_AXIS) != UP_AXIS:
         problems.append(f"metadata.up_axis is {metadata['up_axis']!r}, expected {UP_AXIS!r}")
+    return problems
 
-    missing = [n for n in list(ARRAY_FIELDS) + ["total_variance"] if n not in arrays]
-    if missing:
-        return problems + [f"missing field(s): {', '.join(missing)}"]
-    a = {n: np.asarray(arrays[n]) for n in list(ARRAY_FIELDS) + ["total_variance"]}
+
+def dtype_problems(a: dict) -> list[str]:
+    """Each field's dtype kind against ``ARRAY_FIELDS``; ``total_variance`` a float scalar."""
+    problems = []
     for name, dtype in ARRAY_FIELDS.items():
         kind = np.dtype(dtype).kind
         got = a[name].dtype.kind
@@ -91,12 +103,21 @@ def asset_problems(arrays: dict, metadata: dict, verify_checksum: bool = True) -
             problems.append(f"{name} has dtype {a[name].dtype}, expected {np.dtype(dtype).name}")
     if a["total_variance"].dtype.kind != "f" or a["total_variance"].shape != ():
         problems.append(f"total_variance must be a float scalar, got dtype {a['total_variance'].dtype} shape {a['total_variance'].shape}")
-    if problems:
-        return problems
-    for name in a:
-        problems += _finite(name, a[name])
-    if problems:
-        return problems
+    return problems
+
+
+def finite_problems(a: dict) -> list[str]:
+    """Float fields holding NaN or inf."""
+    problems = []
+    for name, x in a.items():
+        if x.dtype.kind == "f" and not np.isfinite(x).all():
+            problems.append(f"{name} has {int((~np.isfinite(x)).sum())} non-finite value(s) (NaN or inf)")
+    return problems
+
+
+def shape_problems(a: dict) -> list[str]:
+    """Every field's shape, consistent in the vertex (k), component (t), joint (J) and landmark counts."""
+    problems = []
 
     def shape_is(name, expected):
         got = a[name].shape
@@ -133,13 +154,15 @@ def asset_problems(arrays: dict, metadata: dict, verify_checksum: bool = True) -
     L = a["landmark_names"].shape[0] if a["landmark_names"].ndim == 1 else None
     shape_is("landmark_faces", (L,))
     shape_is("landmark_barycentrics", (L, 3))
-    if problems:
-        return problems
+    return problems
 
-    faces = a["faces"]
+
+def pca_problems(a: dict) -> list[str]:
+    """Face indices in range; orthonormal components; positive, sorted variances consistent with the total."""
+    problems = []
+    k, faces, t = a["mean_vertices"].shape[0], a["faces"], a["components"].shape[0]
     if faces.size and (faces.min() < 0 or faces.max() >= k):
         problems.append(f"faces index vertices outside 0..{k - 1} (min {faces.min()}, max {faces.max()})")
-    # PCA
     if t:
         c = a["components"].reshape(t, -1).astype(np.float64)
         err = np.abs(c @ c.T - np.eye(t)).max()
@@ -155,55 +178,75 @@ def asset_problems(arrays: dict, metadata: dict, verify_checksum: bool = True) -
         problems.append(f"total_variance {tv:.6g} is smaller than the sum of the variances {var.sum():.6g}")
     elif t and np.abs(a["explained_variance_ratio"] - var / tv).max() > 1e-4:
         problems.append("explained_variance_ratio does not equal variances / total_variance")
-    # skeleton
+    return problems
+
+
+def skeleton_problems(a: dict) -> list[str]:
+    """Joint names (identifiers, unique), one root first, parents before children, rotation-matrix rest
+    frames, rotation limits within +-pi."""
+    problems = []
     names = [str(x) for x in a["joint_names"]]
+    J = len(names)
     bad_names = [x for x in names if not JOINT_NAME.match(x)]
     if bad_names:
         problems.append(f"joint name(s) {bad_names} are not identifiers (letters, digits, underscore)")
     dup = sorted({x for x in names if names.count(x) > 1})
     if dup:
         problems.append(f"duplicate joint name(s) {dup} (joint names must be unique leaf names)")
+    if not J:
+        return problems
     parents = a["joint_parents"].astype(np.int64)
-    if J:
-        if parents[0] != -1:
-            problems.append(f"joint 0 ({names[0]}) must be the root (parent -1), has parent {parents[0]}")
-        out = [j for j in range(J) if not (-1 <= parents[j] < J)]
-        if out:
-            problems.append(f"joint_parents out of range for joint(s) {[names[j] for j in out]}")
-        roots = [names[j] for j in range(1, J) if parents[j] == -1]
-        if roots:
-            problems.append(f"more than one root joint: {[names[0]] + roots}")
-        order = [names[j] for j in range(1, J) if parents[j] >= j]
-        if order:
-            problems.append(
-                f"joint(s) {order} come before their parent (parents must precede children; a cycle is impossible then)"
-            )
-        o = a["joint_orientations"].astype(np.float64)
-        ortho = np.abs(o @ np.swapaxes(o, 1, 2) - np.eye(3)).max(axis=(1, 2))
-        det = np.linalg.det(o)
-        badj = [names[j] for j in range(J) if ortho[j] > 1e-4 or det[j] < 0]
-        if badj:
-            problems.append(f"joint_orientations of {badj} are not rotation matrices")
-        lim = a["joint_dof_limits"]
-        if (lim[..., 0] > lim[..., 1]).any() or (np.abs(lim) > np.pi + 1e-6).any():
-            badl = sorted({names[j] for j in np.argwhere((lim[..., 0] > lim[..., 1]) | (np.abs(lim).max(-1) > np.pi + 1e-6))[:, 0]})
-            problems.append(f"joint_dof_limits of {badl} have min > max or exceed +-pi")
-    # regressor
+    if parents[0] != -1:
+        problems.append(f"joint 0 ({names[0]}) must be the root (parent -1), has parent {parents[0]}")
+    out = [j for j in range(J) if not (-1 <= parents[j] < J)]
+    if out:
+        problems.append(f"joint_parents out of range for joint(s) {[names[j] for j in out]}")
+    roots = [names[j] for j in range(1, J) if parents[j] == -1]
+    if roots:
+        problems.append(f"more than one root joint: {[names[0]] + roots}")
+    order = [names[j] for j in range(1, J) if parents[j] >= j]
+    if order:
+        problems.append(
+            f"joint(s) {order} come before their parent (parents must precede children; a cycle is impossible then)"
+        )
+    o = a["joint_orientations"].astype(np.float64)
+    ortho = np.abs(o @ np.swapaxes(o, 1, 2) - np.eye(3)).max(axis=(1, 2))
+    det = np.linalg.det(o)
+    badj = [names[j] for j in range(J) if ortho[j] > 1e-4 or det[j] < 0]
+    if badj:
+        problems.append(f"joint_orientations of {badj} are not rotation matrices")
+    lim = a["joint_dof_limits"]
+    if (lim[..., 0] > lim[..., 1]).any() or (np.abs(lim) > np.pi + 1e-6).any():
+        badl = sorted({names[j] for j in np.argwhere((lim[..., 0] > lim[..., 1]) | (np.abs(lim).max(-1) > np.pi + 1e-6))[:, 0]})
+        problems.append(f"joint_dof_limits of {badl} have min > max or exceed +-pi")
+    return problems
+
+
+def regressor_problems(a: dict) -> list[str]:
+    """The joint regressor: a valid CSR structure over the vertices, each joint's row summing to 1."""
+    k, names = a["mean_vertices"].shape[0], [str(x) for x in a["joint_names"]]
+    J = len(names)
     ip, ix, w = a["regressor_indptr"].astype(np.int64), a["regressor_indices"].astype(np.int64), a["regressor_weights"]
     if ip[0] != 0 or ip[-1] != ix.size or (np.diff(ip) < 0).any():
-        problems.append(f"regressor_indptr is not a valid CSR index pointer for {ix.size} entries")
-    else:
-        if ix.size and (ix.min() < 0 or ix.max() >= k):
-            problems.append(f"regressor_indices outside 0..{k - 1}")
-        sums = np.add.reduceat(w.astype(np.float64), ip[:-1]) if ix.size else np.zeros(J or 0)
-        sums[np.diff(ip) == 0] = 0.0
-        badr = [names[j] for j in range(J or 0) if abs(sums[j] - 1.0) > WEIGHT_SUM_TOL]
-        if badr:
-            problems.append(f"joint_regressor rows of {badr} do not sum to 1 (sums {[round(float(sums[names.index(x)]), 6) for x in badr]})")
-    # skinning
+        return [f"regressor_indptr is not a valid CSR index pointer for {ix.size} entries"]
+    problems = []
+    if ix.size and (ix.min() < 0 or ix.max() >= k):
+        problems.append(f"regressor_indices outside 0..{k - 1}")
+    sums = np.add.reduceat(w.astype(np.float64), ip[:-1]) if ix.size else np.zeros(J)
+    sums[np.diff(ip) == 0] = 0.0
+    badr = [names[j] for j in range(J) if abs(sums[j] - 1.0) > WEIGHT_SUM_TOL]
+    if badr:
+        problems.append(f"joint_regressor rows of {badr} do not sum to 1 (sums {[round(float(sums[names.index(x)]), 6) for x in badr]})")
+    return problems
+
+
+def skinning_problems(a: dict) -> list[str]:
+    """Skin influences index joints; weights non-negative, summing to 1 per vertex."""
+    problems = []
+    J = a["joint_names"].shape[0]
     si, sw = a["skin_joint_indices"], a["skin_joint_weights"].astype(np.float64)
-    if si.min() < 0 or si.max() >= (J or 0):
-        problems.append(f"skin_joint_indices outside 0..{(J or 0) - 1} (min {si.min()}, max {si.max()})")
+    if si.min() < 0 or si.max() >= J:
+        problems.append(f"skin_joint_indices outside 0..{J - 1} (min {si.min()}, max {si.max()})")
     if (sw < -1e-6).any():
         problems.append(f"skin_joint_weights has {int((sw < -1e-6).sum())} negative weight(s)")
     rs = sw.sum(axis=1)
@@ -212,25 +255,31 @@ def asset_problems(arrays: dict, metadata: dict, verify_checksum: bool = True) -
         problems.append(
             f"skin weights of {bad.size} vertex/vertices do not sum to 1 (first: vertex {bad[0]} sums to {rs[bad[0]]:.6f})"
         )
-    # landmarks
+    return problems
+
+
+def landmark_problems(a: dict) -> list[str]:
+    """Unique landmark names on existing faces with valid barycentric coordinates."""
+    problems = []
     lnames = [str(x) for x in a["landmark_names"]]
     dupl = sorted({x for x in lnames if lnames.count(x) > 1})
     if dupl:
         problems.append(f"duplicate landmark name(s) {dupl}")
-    lf = a["landmark_faces"]
-    if lf.size and (lf.min() < 0 or lf.max() >= faces.shape[0]):
-        problems.append(f"landmark_faces outside 0..{faces.shape[0] - 1}")
+    lf, m = a["landmark_faces"], a["faces"].shape[0]
+    if lf.size and (lf.min() < 0 or lf.max() >= m):
+        problems.append(f"landmark_faces outside 0..{m - 1}")
     lb = a["landmark_barycentrics"].astype(np.float64)
     if lb.size and ((lb < -1e-5).any() or np.abs(lb.sum(axis=1) - 1).max() > 1e-4):
         problems.append("landmark_barycentrics must be non-negative and sum to 1")
-    if problems:
-        return problems
-    if verify_checksum:
-        stored = metadata.get("checksum")
-        if stored is None:
-            problems.append("metadata has no checksum")
-        else:
-            actual = content_checksum(a, metadata)
-            if stored != actual:
-                problems.append(f"content checksum mismatch (stored {stored[:16]}…, contents give {actual[:16]}…): the file was modified or corrupted")
     return problems
+
+
+def checksum_problems(a: dict, metadata: dict) -> list[str]:
+    """The stored content checksum against the one the contents give."""
+    stored = metadata.get("checksum")
+    if stored is None:
+        return ["metadata has no checksum"]
+    actual = content_checksum(a, metadata)
+    if stored != actual:
+        return [f"content checksum mismatch (stored {stored[:16]}…, contents give {actual[:16]}…): the file was modified or corrupted"]
+    return []

@@ -58,9 +58,9 @@ def main() -> int:
                 t0 = time.perf_counter()
                 result = build_model(scans, out, config, make_mapper(w), progress=False)
                 wall = time.perf_counter() - t0
-                stages = result.metrics["summary"]["timings_s"]
+                stages = result.summary.timings_s
                 rows.append({"scans": n, "workers": w, "wall_s": round(wall, 2), "stages_s": stages,
-                             "per_scan_registration_s": result.metrics["registration"]["summary"]["median_time_per_scan_s"]})
+                             "per_scan_registration_s": result.registration.summary.median_time_per_scan_s})
                 print(f"N={n:3d} workers={w}: {wall:7.1f} s  (registration {stages['registration']:.1f} s, "
                       f"posture {stages['posture']:.1f} s, evaluation {stages['evaluation']:.1f} s, "
                       f"report {stages.get('report', 0.0):.1f} s)", flush=True)

@@ -39,7 +39,9 @@ sys.path.insert(0, str(REPO))
 from formats import load_asset  # noqa: E402
 from tracking.distance import METHODS, crop_box, signed_edt, signed_fmm  # noqa: E402
 from tracking.fit import FitConfig  # noqa: E402
-from tracking.sequence import TrackConfig, Tracker, open_rig  # noqa: E402
+from tracking.config import TrackConfig  # noqa: E402
+from tracking.rig import open_rig  # noqa: E402
+from tracking.sequence import Tracker  # noqa: E402
 
 sys.path.insert(0, str(REPO / "scripts"))
 from eval_tracking import parse_overrides  # noqa: E402

@@ -52,9 +52,8 @@ def main() -> int:
     load_asset(tmp.name)  # the copy reads back
     os.chmod(tmp.name, 0o644)
     Path(tmp.name).replace(target)
-    q = result.metrics["quality"]
     print(f"installed {target} ({size / 1e6:.2f} MB): {asset.metadata['name']} {asset.asset_version}, "
-          f"{asset.n_vertices} vertices, {asset.n_components} components ({100 * q['explained_variance']:.2f}% of "
+          f"{asset.n_vertices} vertices, {asset.n_components} components ({100 * result.quality.explained_variance:.2f}% of "
           f"the variance), {asset.n_joints} joints, from {len(asset.metadata['sources'])} scans; "
           f"report: {result.files.get('report')}")
     return 0

@@ -152,12 +152,12 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     if args.register or not (args.out / "metrics.json").is_file():
-        from shapemodel.batch import register_dir
+        from shapemodel.batch import TemplateChoice, register_dir
         from shapemodel.registration import RegistrationConfig
         from statbody.jobs import make_mapper
 
-        register_dir(args.data, args.out, RegistrationConfig(passes=args.passes), make_mapper(args.workers), reference=args.reference,
-                     log=lambda m: print(m, file=sys.stderr))
+        register_dir(args.data, args.out, RegistrationConfig(passes=args.passes), make_mapper(args.workers),
+                     template_choice=TemplateChoice(args.reference), log=lambda m: print(m, file=sys.stderr))
     metrics = json.loads((args.out / "metrics.json").read_text())
     reference = metrics["template"]["chosen"]["id"]
     registered = sorted(s for s, e in metrics["scans"].items() if e.get("registration"))

@@ -34,7 +34,8 @@ from formats import load_asset  # noqa: E402
 from tracking.cameras import load_calibration  # noqa: E402
 from tracking.contour import rasterise  # noqa: E402
 from tracking.fit import FitConfig  # noqa: E402
-from tracking.sequence import TrackConfig, track_sequence  # noqa: E402
+from tracking.config import TrackConfig  # noqa: E402
+from tracking.sequence import track_sequence  # noqa: E402
 
 
 def surface_error_mm(true_vertices: np.ndarray, verts: np.ndarray, faces: np.ndarray) -> float:
@@ -141,7 +142,7 @@ def main(argv=None) -> int:
             if label not in args.modes.split(","):
                 continue
             run = Path(args.out) / seq.name / label
-            fit = dataclasses.replace(FitConfig(solver=args.solver, shape=shape), **fit_over)
+            fit = dataclasses.replace(FitConfig(solver=args.solver), **fit_over)
             config = dataclasses.replace(TrackConfig(dof=args.dof, shape=shape, max_frames=args.frames, fit=fit), **track_over)
             track_sequence(seq, run, asset, config, overwrite=True, progress=False)
             r = evaluate_run(seq, run)

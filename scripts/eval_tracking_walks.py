@@ -29,7 +29,8 @@ sys.path.insert(0, str(REPO))
 
 from formats import load_asset  # noqa: E402
 from tracking.fit import FitConfig  # noqa: E402
-from tracking.sequence import TrackConfig, track_sequence  # noqa: E402
+from tracking.config import TrackConfig  # noqa: E402
+from tracking.sequence import track_sequence  # noqa: E402
 from tracking.synthetic import SynthConfig, recovery_errors, synth_sequence  # noqa: E402
 
 sys.path.insert(0, str(REPO / "scripts"))
@@ -61,7 +62,7 @@ def main(argv=None) -> int:
                  "bone_max_deg": float(max(bones.values())), "flex_max_deg": float(max(flex.values())),
                  "hip_knee_max_deg": float(max(dof_err[n] for n in ("hip_l.x", "hip_r.x", "knee_l.x", "knee_r.x"))),
                  "vertex_mm": float(v_err), "stature_mm": float(st), "shape_err_sigma": [float(v) for v in b_err],
-                 "fps": summary["fps"]}
+                 "fps": summary.fps}
             results.append(r)
             print(f"{cams} cameras, seed {seed:3d}: bone mean {r['bone_mean_deg']:.2f} deg, worst {r['bone_max_deg']:.2f} | "
                   f"flexion worst {r['flex_max_deg']:.2f} | hip/knee worst {r['hip_knee_max_deg']:.2f} | vertices "

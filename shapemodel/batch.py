@@ -9,7 +9,8 @@ API::
     run.used_ids()               # ids to build a model from (registered, QA passed unless kept on purpose)
     run.stack()                  # (N, k, 3) canonical vertices (metres, +Z up) of those scans
     run.errors, run.excluded     # {scan id: reason} for scans that could not be registered / were left out
-    run.metrics                  # the content of OUT_DIR/metrics.json
+    run.summary                  # RegistrationSummary: counts, times, mean QA distances
+    run.to_json()                # the content of OUT_DIR/metrics.json
 
 ``mapper(fn, items)`` yields ``(index, result_or_exception)`` as jobs finish (``formats.jobs``); this
 module never imports ``statbody``. The job function :func:`register_job` is a picklable top-level function.
@@ -28,6 +29,7 @@ unless ``overwrite=True``.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import time
@@ -173,6 +175,55 @@ def _load_template(path: Path, key: str) -> Template | None:
 
 
 # ------------------------------------------------------------------ the run
+@dataclass(frozen=True)
+class TemplateChoice:
+    """Which template the scans are registered onto: built from the scan ``reference`` (an id; None = the
+    scan closest to the Procrustes mean landmark configuration), or a user template ``mesh`` with its
+    ``landmarks`` file (both, and then no reference). Checked here, once, for every caller."""
+
+    reference: str | None = None
+    mesh: str | Path | None = None
+    landmarks: str | Path | None = None
+
+    def __post_init__(self):
+        if self.mesh is not None and self.reference is not None:
+            raise ValueError("give either a reference scan (--reference) or a user template (--template), not both")
+        if (self.mesh is None) != (self.landmarks is None):
+            raise ValueError("a user template needs both the mesh and its landmark file (--template and --template-landmarks)")
+
+
+@dataclass
+class RegistrationSummary:
+    """The counts and aggregates of a registration run (``metrics.json``'s ``summary``).
+
+    scans: scans seen; registered; passed_qa; written (to ``registrations/``); failed_qa / errors / excluded:
+    {id: problems or reason}; median_time_per_scan_s; wall_time_s; mean_registration_to_scan_mm,
+    mean_scan_to_registration_mm and flipped_triangles_total over the registered scans (None without any);
+    shape_prior: the group-wise prior of the last pass (None with one pass).
+    """
+
+    scans: int
+    registered: int
+    passed_qa: int
+    failed_qa: dict[str, list[str]]
+    errors: dict[str, str]
+    excluded: dict[str, str]
+    written: int
+    median_time_per_scan_s: float | None
+    wall_time_s: float
+    mean_registration_to_scan_mm: float | None = None
+    mean_scan_to_registration_mm: float | None = None
+    flipped_triangles_total: int | None = None
+    shape_prior: dict | None = None
+
+    def to_json(self) -> dict:
+        d = dataclasses.asdict(self)
+        for key in ("mean_registration_to_scan_mm", "mean_scan_to_registration_mm", "flipped_triangles_total"):
+            if d[key] is None:  # no scan registered: the aggregates are absent
+                del d[key]
+        return d
+
+
 @dataclass(eq=False)
 class RegistrationRun:
     """The outcome of :func:`register_dir` (see module docstring)."""
@@ -181,8 +232,12 @@ class RegistrationRun:
     results: dict[str, ScanResult]
     errors: dict[str, str]
     excluded: dict[str, str]
-    metrics: dict
     out_dir: Path
+    scans_dir: str
+    config: dict
+    chosen: dict
+    qa_strict: bool
+    summary: RegistrationSummary | None = None
     warnings: list[str] = field(default_factory=list)
 
     @property
@@ -198,6 +253,28 @@ class RegistrationRun:
         """(N, k, 3) canonical vertices (metres, +Z up) of ``ids`` (default :meth:`used_ids`)."""
         ids = self.used_ids() if ids is None else ids
         return np.stack([self.results[i].vertices_canonical for i in ids]) if ids else np.zeros((0, self.template.n_vertices, 3))
+
+    def per_scan(self) -> dict[str, dict]:
+        """{id: status ('ok', 'failed_qa', 'excluded', 'error'), problems or reason, registration file, QA}."""
+        out = {}
+        for sid in sorted(set(self.results) | set(self.errors) | set(self.excluded)):
+            r = self.results.get(sid)
+            if r is None:
+                out[sid] = {"status": "excluded" if sid in self.excluded else "error",
+                            "reason": self.excluded.get(sid) or self.errors.get(sid)}
+                continue
+            status = "excluded" if sid in self.excluded else "ok" if r.passed else "failed_qa"
+            out[sid] = {"status": status, "problems": r.problems,
+                        "registration": f"registrations/{sid}.ply" if sid not in self.excluded else None, "qa": r.qa}
+        return out
+
+    def to_json(self) -> dict:
+        """The content of ``metrics.json``: configuration, template, summary, warnings, per-scan QA."""
+        return {
+            "scans_dir": self.scans_dir, "qa_strict": self.qa_strict, "config": self.config,
+            "template": {**self.template.info(), "chosen": self.chosen}, "summary": self.summary.to_json(),
+            "warnings": self.warnings, "scans": self.per_scan(),
+        }
 
 
 def _check_out_dir(out_dir: Path, run_key: str, overwrite: bool) -> None:
@@ -245,8 +322,7 @@ def _landmark_sets(scans: dict[str, Path], config: RegistrationConfig, errors: d
 
 
 def register_dir(scans_dir: str | Path, out_dir: str | Path, config: RegistrationConfig = RegistrationConfig(),
-                 mapper: Mapper = serial_map, reference: str | None = None,
-                 template_mesh: str | Path | None = None, template_landmarks: str | Path | None = None,
+                 mapper: Mapper = serial_map, *, template_choice: TemplateChoice = TemplateChoice(),
                  exclude: Sequence[str] = (), qa_strict: bool = False, overwrite: bool = False,
                  progress: bool = True, log: Callable[[str], None] | None = None) -> RegistrationRun:
     """Register every scan in ``scans_dir`` onto one template and write the outputs to ``out_dir``.
@@ -254,9 +330,8 @@ def register_dir(scans_dir: str | Path, out_dir: str | Path, config: Registratio
     Args:
         config: registration options (shared by all scans).
         mapper: how jobs run (``statbody.jobs.make_mapper``); default: serially in this process.
-        reference: id of the scan to build the template from (default: closest to the Procrustes mean
-            of all landmark configurations). Ignored with ``template_mesh``.
-        template_mesh, template_landmarks: a user template and its landmark file (used as given).
+        template_choice: the reference scan or the user template (``TemplateChoice``; default: the scan
+            closest to the Procrustes mean of all landmark configurations).
         exclude: scan ids to leave out (named in the report).
         qa_strict: leave out every scan that misses a QA limit (otherwise it is written and flagged).
         overwrite: replace the outputs of a different earlier run in ``out_dir``.
@@ -271,10 +346,9 @@ def register_dir(scans_dir: str | Path, out_dir: str | Path, config: Registratio
     unknown = sorted(set(exclude) - set(scans))
     if unknown:
         raise ValueError(f"--exclude names scan(s) {', '.join(unknown)} not found in {scans_dir}")
-    if reference is not None and template_mesh is None and reference not in scans:
+    reference, template_mesh, template_landmarks = template_choice.reference, template_choice.mesh, template_choice.landmarks
+    if reference is not None and reference not in scans:
         raise ValueError(f"reference scan {reference!r} is not in {scans_dir} (scans: {', '.join(list(scans)[:10])}...)")
-    if (template_mesh is None) != (template_landmarks is None):
-        raise ValueError("a user template needs both the mesh and its landmark file (--template and --template-landmarks)")
 
     errors: dict[str, str] = {}
     excluded: dict[str, str] = {sid: "excluded by the user" for sid in exclude}
@@ -325,6 +399,7 @@ def register_dir(scans_dir: str | Path, out_dir: str | Path, config: Registratio
     write_template(template, out_dir, overwrite=True)
 
     # ---- per-scan jobs, pass by pass (cached ones are reused)
+    inputs = _PassInputs(scans, landmark_files, digests, config, config_dict, cache, mapper, errors, progress, say)
     results: dict[str, ScanResult] = {}
     prior, prior_info, cpu_before = None, None, {}
     for pass_no in range(1, max(config.passes, 1) + 1):
@@ -339,8 +414,7 @@ def register_dir(scans_dir: str | Path, out_dir: str | Path, config: Registratio
             prior_info = {"pass": pass_no, "scans": len(basis_ids), "components": prior.n_components}
             say(f"pass {pass_no}: shape prior from {len(basis_ids)} registrations, {prior.n_components} components")
             cpu_before = {i: r.qa.get("cpu_time_all_passes_s", r.qa["cpu_time_s"]) for i, r in results.items()}
-        results = _register_pass(template, scans, landmark_files, digests, config, config_dict, cache, mapper,
-                                 errors, prior, pass_no, progress, say)
+        results = _register_pass(inputs, template, prior, pass_no)
         for sid, r in results.items():
             r.qa["pass"] = pass_no
             r.qa["cpu_time_all_passes_s"] = round(r.qa["cpu_time_s"] + cpu_before.get(sid, 0.0), 4)
@@ -356,19 +430,34 @@ def register_dir(scans_dir: str | Path, out_dir: str | Path, config: Registratio
     for stale in (out_dir / "registrations").glob("*.ply"):  # from an earlier run replaced with overwrite
         if stale.stem not in written:
             stale.unlink()
-    warnings = _unit_warnings(results)
-    run = RegistrationRun(template, results, errors, excluded, {}, out_dir, warnings)
-    run.metrics = _metrics(run, scans_dir, config_dict, chosen, qa_strict, time.perf_counter() - t_start)
-    run.metrics["summary"]["shape_prior"] = prior_info
-    write_json(out_dir / "metrics.json", run.metrics, overwrite=True)
+    run = RegistrationRun(template, results, errors, excluded, out_dir, str(scans_dir), config_dict, chosen, qa_strict,
+                          warnings=_unit_warnings(results))
+    run.summary = _summary(run, time.perf_counter() - t_start, prior_info)
+    write_json(out_dir / "metrics.json", run.to_json(), overwrite=True)
     return run
 
 
-def _register_pass(template: Template, scans: dict[str, Path], landmark_files: dict[str, Path], digests: dict[str, str],
-                   config: RegistrationConfig, config_dict: dict, cache: Path, mapper: Mapper, errors: dict[str, str],
-                   prior: ShapePrior | None, pass_no: int, progress: bool, say: Callable[[str], None]
-                   ) -> dict[str, ScanResult]:
+@dataclass(frozen=True)
+class _PassInputs:
+    """What every registration pass of one run shares: the scans and their landmark files and digests, the
+    options, the cache folder, the mapper, the error dict the passes fill, the progress bar and log."""
+
+    scans: dict[str, Path]
+    landmark_files: dict[str, Path]
+    digests: dict[str, str]
+    config: RegistrationConfig
+    config_dict: dict
+    cache: Path
+    mapper: Mapper
+    errors: dict[str, str]
+    progress: bool
+    say: Callable[[str], None]
+
+
+def _register_pass(inputs: _PassInputs, template: Template, prior: ShapePrior | None, pass_no: int) -> dict[str, ScanResult]:
     """One registration pass over the scans (from ``prior`` when given); finished scans from the cache."""
+    scans, landmark_files, digests, config = inputs.scans, inputs.landmark_files, inputs.digests, inputs.config
+    cache, errors, say = inputs.cache, inputs.errors, inputs.say
     results: dict[str, ScanResult] = {}
     jobs: list[RegistrationJob] = []
     job_keys: dict[str, str] = {}
@@ -377,7 +466,7 @@ def _register_pass(template: Template, scans: dict[str, Path], landmark_files: d
     for sid, lm_path in landmark_files.items():
         if sid in errors:  # unusable in an earlier pass: unusable now
             continue
-        key = _key(CACHE_VERSION, template.digest, config_dict, digests[sid], file_digest(lm_path), prior_key)
+        key = _key(CACHE_VERSION, template.digest, inputs.config_dict, digests[sid], file_digest(lm_path), prior_key)
         job_keys[sid] = key
         cached = _load_result(cache / f"{sid}{suffix}.npz", key)
         if cached is not None:
@@ -390,8 +479,8 @@ def _register_pass(template: Template, scans: dict[str, Path], landmark_files: d
     from tqdm import tqdm
 
     desc = "registering" if config.passes <= 1 else f"registering, pass {pass_no}/{config.passes}"
-    with tqdm(total=len(jobs), desc=desc, unit="scan", disable=not progress or not jobs) as bar:
-        for i, outcome in mapper(register_job, jobs):
+    with tqdm(total=len(jobs), desc=desc, unit="scan", disable=not inputs.progress or not jobs) as bar:
+        for i, outcome in inputs.mapper(register_job, jobs):
             sid = Path(jobs[i].scan_path).stem
             if isinstance(outcome, BaseException):
                 errors[sid] = f"{outcome.__class__.__name__}: {outcome}" if not isinstance(outcome, ValueError) else str(outcome)
@@ -412,34 +501,19 @@ def _unit_warnings(results: dict[str, ScanResult]) -> list[str]:
     return ["the scans are in mixed units/axes (each was converted and written back in its own): " + "; ".join(parts)]
 
 
-def _metrics(run: RegistrationRun, scans_dir, config_dict: dict, chosen: dict, qa_strict: bool, seconds: float) -> dict:
-    per_scan = {}
-    for sid in sorted(set(run.results) | set(run.errors) | set(run.excluded)):
-        r = run.results.get(sid)
-        if r is None:
-            per_scan[sid] = {"status": "excluded" if sid in run.excluded else "error",
-                             "reason": run.excluded.get(sid) or run.errors.get(sid)}
-            continue
-        status = "ok" if r.passed else "failed_qa"
-        if sid in run.excluded:
-            status = "excluded"
-        per_scan[sid] = {"status": status, "problems": r.problems, "registration": f"registrations/{sid}.ply"
-                         if sid not in run.excluded else None, "qa": r.qa}
-    ok = [r for r in run.results.values() if r.passed]
-    times = [r.qa["time_s"] for r in run.results.values()]
-    summary = {
-        "scans": len(per_scan), "registered": len(run.results), "passed_qa": len(ok),
-        "failed_qa": {i: p for i, p in run.qa_failures.items()}, "errors": dict(run.errors),
-        "excluded": dict(run.excluded), "written": len(run.used_ids()),
-        "median_time_per_scan_s": round(float(np.median(times)), 3) if times else None,
-        "wall_time_s": round(seconds, 2),
-    }
-    if run.results:
-        for key in ("registration_to_scan_mm", "scan_to_registration_mm"):
-            summary[f"mean_{key}"] = round(float(np.mean([r.qa[key]["mean"] for r in run.results.values()])), 4)
-        summary["flipped_triangles_total"] = int(sum(r.qa["flipped_triangles"] for r in run.results.values()))
-    return {
-        "scans_dir": str(scans_dir), "qa_strict": qa_strict, "config": config_dict,
-        "template": {**run.template.info(), "chosen": chosen}, "summary": summary, "warnings": run.warnings,
-        "scans": per_scan,
-    }
+def _summary(run: RegistrationRun, seconds: float, shape_prior: dict | None) -> RegistrationSummary:
+    results = list(run.results.values())
+    times = [r.qa["time_s"] for r in results]
+
+    def mean(key: str) -> float | None:
+        return round(float(np.mean([r.qa[key]["mean"] for r in results])), 4) if results else None
+
+    return RegistrationSummary(
+        scans=len(set(run.results) | set(run.errors) | set(run.excluded)), registered=len(results),
+        passed_qa=sum(r.passed for r in results), failed_qa=dict(run.qa_failures), errors=dict(run.errors),
+        excluded=dict(run.excluded), written=len(run.used_ids()),
+        median_time_per_scan_s=round(float(np.median(times)), 3) if times else None, wall_time_s=round(seconds, 2),
+        mean_registration_to_scan_mm=mean("registration_to_scan_mm"), mean_scan_to_registration_mm=mean("scan_to_registration_mm"),
+        flipped_triangles_total=int(sum(r.qa["flipped_triangles"] for r in results)) if results else None,
+        shape_prior=shape_prior,
+    )

@@ -34,7 +34,7 @@ import shutil
 import time
 import uuid
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -44,7 +44,7 @@ from formats.atomic import OutputError, write_json
 from formats.jobs import Mapper, serial_map
 
 from . import evaluation, joints as jr, posture as ps, skeleton as sk
-from .batch import file_digest, find_scans, register_dir
+from .batch import RegistrationRun, TemplateChoice, file_digest, find_scans, register_dir
 from .pca import METHODS, fit_pca
 from .registration import RegistrationConfig
 from .skinning import heat_weights
@@ -60,7 +60,7 @@ class BuildConfig:
     registration: registration options (template size, units, up axis, landmark scheme, QA limits).
     components / variance: how many PCA components to keep (exactly one, or neither for 11).
     name, asset_version, license, description: asset metadata.
-    reference / template_mesh / template_landmarks: template choice (see ``register_dir``).
+    template: the reference scan or user template (``shapemodel.batch.TemplateChoice``).
     exclude: scan ids to leave out.
     posture: posture-normalisation options; pca_method: ``auto|exact|randomized|incremental``.
     max_influences: skin weights kept per vertex (1..8); skin_smoothing: skin-weight diffusion length in
@@ -78,9 +78,7 @@ class BuildConfig:
     asset_version: str = "1.0.0"
     license: str = "CC-BY-4.0"
     description: str = "statistical body model built with statbody"
-    reference: str | None = None
-    template_mesh: str | None = None
-    template_landmarks: str | None = None
+    template: TemplateChoice = TemplateChoice()
     exclude: tuple[str, ...] = ()
     posture: ps.PostureConfig = ps.PostureConfig()
     regressor_posture: ps.PostureConfig = ps.PostureConfig(max_iterations=6, tolerance_deg=0.02)
@@ -118,26 +116,71 @@ class BuildConfig:
     def to_dict(self) -> dict:
         """JSON-ready options that shape the model (what the asset records as its build parameters; the
         output-only options ``usd`` and ``report`` are left out, so they never change the asset)."""
-        d = dataclasses.asdict(self)
-        del d["usd"], d["report"]
+        t = self.template
+        d = {}
+        for key, value in dataclasses.asdict(self).items():
+            if key == "template":  # recorded as three fields, template files by name only
+                d["reference"] = t.reference
+                d["template_mesh"] = None if t.mesh is None else Path(t.mesh).name
+                d["template_landmarks"] = None if t.landmarks is None else Path(t.landmarks).name
+            elif key not in ("usd", "report"):
+                d[key] = value
         d["registration"] = self.registration.to_dict()
         d["exclude"] = list(self.exclude)
         d["n_components"] = self.n_components
-        for key in ("template_mesh", "template_landmarks"):
-            if d[key] is not None:
-                d[key] = Path(d[key]).name
         return d
 
 
 @dataclass
+class ModelQuality:
+    """The headline numbers of a built model (``metrics.json``'s ``quality``; the asset's metadata too):
+    components kept and their explained variance; components for 95 % of the variance (None: not reached);
+    leave-one-out generalisation (mm) at t = components and t = 11; largest bone-direction drift over
+    b = -3..+3 (deg); regressor vs rule joints (mean/max mm); inverted limb triangles at the test poses."""
+
+    components: int
+    explained_variance: float
+    components_for_95_percent: int | None
+    generalisation_mm: dict[str, float]
+    max_bone_direction_drift_deg: float
+    regressor_vs_rules_mm: dict[str, float]
+    inverted_limb_triangles: int
+
+
+@dataclass
+class BuildSummary:
+    """What went into the model: scans found and used (their ids), the ones left out and why, and the
+    seconds per stage (``metrics.json``'s ``summary``)."""
+
+    scans_found: int
+    scans_used: int
+    used: list[str]
+    left_out: dict[str, str]
+    timings_s: dict[str, float]
+
+
+@dataclass
 class BuildResult:
-    """What a build produced: the output folder, its files, the asset and the metrics."""
+    """What a build produced: the output folder and its files, the asset, the summary and quality records,
+    the registration run, and the evaluation curves and tables (``evaluation``: compactness,
+    generalisation, specificity, posture, joints, skinning, measurements). ``to_json`` is ``metrics.json``."""
 
     out_dir: Path
     files: dict[str, Path]
     asset: BodyAsset
-    metrics: dict
-    excluded: dict[str, str] = field(default_factory=dict)
+    summary: BuildSummary
+    quality: ModelQuality
+    registration: RegistrationRun
+    evaluation: dict
+
+    @property
+    def excluded(self) -> dict[str, str]:
+        """{scan id: reason} of the scans left out."""
+        return self.summary.left_out
+
+    def to_json(self) -> dict:
+        return {"summary": dataclasses.asdict(self.summary), "quality": dataclasses.asdict(self.quality),
+                **self.evaluation, "registration": self.registration.to_json()}
 
 
 class BuildLog:
@@ -269,8 +312,7 @@ def _build(scans_dir: Path, out_dir: Path, stage: Path, config: BuildConfig, map
         clock = now
 
     # ---- 1. registration
-    run = register_dir(scans_dir, stage, config.registration, mapper, reference=config.reference,
-                       template_mesh=config.template_mesh, template_landmarks=config.template_landmarks,
+    run = register_dir(scans_dir, stage, config.registration, mapper, template_choice=config.template,
                        exclude=config.exclude, qa_strict=True, overwrite=True, progress=progress, log=say)
     lap("registration")
     excluded = {**{sid: f"not registered: {msg}" for sid, msg in run.errors.items()}, **dict(run.excluded)}
@@ -300,15 +342,13 @@ def _build(scans_dir: Path, out_dir: Path, stage: Path, config: BuildConfig, map
         say(f"left out {ids[i]}: {reason}")
     ids = [ids[i] for i in pset.kept]
     _check_count(len(ids), config, "usable scans")
-    fits, rest, train = pset.fits, pset.rest, pset.shapes
-    rule_fn, reg_fn = pset.rule_fn, pset.regressor_fn
     indptr, indices, weights = pset.regressor
     lap("posture")
-    say(f"posture: initial bone deviation up to {max(f.initial_deg.max() for f in fits):.1f} deg; after un-posing "
-        f"up to {max(f.residual_deg for f in fits):.3f} deg (by the regressor's joints)")
+    say(f"posture: initial bone deviation up to {max(f.initial_deg.max() for f in pset.fits):.1f} deg; after "
+        f"un-posing up to {max(f.residual_deg for f in pset.fits):.3f} deg (by the regressor's joints)")
 
     # ---- 4. PCA
-    pca = fit_pca(train, n_components=config.n_components, variance=config.variance, method=config.pca_method,
+    pca = fit_pca(pset.shapes, n_components=config.n_components, variance=config.variance, method=config.pca_method,
                   seed=config.seed)
     t = pca.components.shape[0]
     lap("pca")
@@ -316,7 +356,7 @@ def _build(scans_dir: Path, out_dir: Path, stage: Path, config: BuildConfig, map
 
     # ---- 5. rig on the mean
     mean = pca.mean
-    mean_joints, mean_tips = reg_fn(mean)
+    mean_joints, mean_tips = pset.regressor_fn(mean)
     ends = {sk.JOINT_NAMES[j]: mean_tips[j] for j in range(len(sk.JOINT_NAMES)) if sk.BONE_CHILD[j] < 0}
     orientations = sk.rest_orientations(mean_joints, ends)
     skin_idx, skin_w = heat_weights(mean, faces, mean_joints, sk.JOINT_PARENTS,
@@ -340,9 +380,9 @@ def _build(scans_dir: Path, out_dir: Path, stage: Path, config: BuildConfig, map
     )
 
     # ---- 6. evaluation
-    metrics = _evaluate(asset, pca, train, fits, ids, rest, reg_fn, rule_fn, marks, sections, config, say)
+    quality, evaluation = _evaluate(asset, pca, pset, ids, marks, sections, config, say)
     lap("evaluation")
-    asset.metadata.update(_metadata(config, sources, created, metrics, pca))
+    asset.metadata.update(_metadata(config, sources, created, quality, pca))
 
     # ---- 7. outputs
     from formats.io import load_asset, save_asset
@@ -356,22 +396,18 @@ def _build(scans_dir: Path, out_dir: Path, stage: Path, config: BuildConfig, map
         load_asset(path)  # the reader's full validation, on what was written
     written = load_asset(files["npz"])
     lap("asset")
-    summary = {
-        "scans_found": len(find_scans(scans_dir)),
-        "scans_used": len(ids), "used": ids, "left_out": excluded,
-        "timings_s": timings,
-    }
-    metrics = {"summary": summary, **metrics, "registration": run.metrics}
+    summary = BuildSummary(len(find_scans(scans_dir)), len(ids), ids, excluded, timings)
+    result = BuildResult(out_dir, files, written, summary, quality, run, evaluation)
     if config.report:
         from .report import write_report
 
-        files["report"] = write_report(stage / "report", written, pca, train, run, ids, metrics, marks)
+        files["report"] = write_report(stage / "report", result, pca, pset.shapes, marks)
         lap("report")
     timings["total"] = round(sum(v for k, v in timings.items()), 3)
-    files["metrics"] = write_json(stage / "metrics.json", metrics, overwrite=True)
+    files["metrics"] = write_json(stage / "metrics.json", result.to_json(), overwrite=True)
     say(f"wrote {', '.join(sorted(p.name for p in files.values()))}; total {timings['total']:.1f} s")
     files["log"] = stage / "build.log"
-    return BuildResult(out_dir=out_dir, files=files, asset=written, metrics=metrics, excluded=excluded)
+    return result
 
 
 def _sources(run, ids, scans_dir: Path) -> list[dict]:
@@ -394,25 +430,26 @@ def _relative(path: Path, root: Path) -> str:
         return path.name
 
 
-def _metadata(config: BuildConfig, sources: list[dict], created: str, metrics: dict, pca) -> dict:
+def _metadata(config: BuildConfig, sources: list[dict], created: str, quality: ModelQuality, pca) -> dict:
     from importlib import metadata as im
 
     try:
         version = im.version("statbody")
     except im.PackageNotFoundError:
         version = "0+unknown"
-    q = metrics["quality"]
     return {
         "name": config.name, "asset_version": config.asset_version, "license": config.license,
         "description": config.description, "created": created, "creator": f"statbody {version}",
         "sources": sources, "build_parameters": config.to_dict(),
         "training": {"n_scans": len(sources), "pca_method": pca.method},
-        "quality": q,
+        "quality": dataclasses.asdict(quality),
     }
 
 
-def _evaluate(asset: BodyAsset, pca, train, fits, ids, rest, reg_fn, rule_fn, marks, sections, config: BuildConfig,
-              say) -> dict:
+def _evaluate(asset: BodyAsset, pca, pset: ps.PostureSet, ids: list[str], marks: ps.SurfacePoints,
+              sections: jr.MeshSections, config: BuildConfig, say: BuildLog) -> tuple[ModelQuality, dict]:
+    """The model's quality record and its evaluation curves and tables, over the training set ``pset``."""
+    train, fits, rest, reg_fn, rule_fn = pset.shapes, pset.fits, pset.rest, pset.regressor_fn, pset.rule_fn
     N, t = len(train), pca.components.shape[0]
     t_max = min(config.max_eval_components, N - 2)
     comp = pca.cumulative_ratio
@@ -431,14 +468,14 @@ def _evaluate(asset: BodyAsset, pca, train, fits, ids, rest, reg_fn, rule_fn, ma
     limb_total = sum(s["limb"] for p in inversions.values() for s in p.values())
     n95 = int(np.searchsorted(comp, 0.95 - 1e-12) + 1) if comp[-1] >= 0.95 - 1e-12 else None
     gen_at = {str(tt): round(m, 3) for tt, m in zip(gen["t"], gen["mean_mm"])}
-    quality = {
-        "components": t, "explained_variance": round(float(pca.explained_variance_ratio.sum()), 6),
-        "components_for_95_percent": n95,
-        "generalisation_mm": {k: gen_at[k] for k in (str(t), "11") if k in gen_at},
-        "max_bone_direction_drift_deg": round(float(drift.max()), 4),
-        "regressor_vs_rules_mm": {"mean": round(float(dist.mean()), 3), "max": round(float(dist.max()), 3)},
-        "inverted_limb_triangles": int(limb_total),
-    }
+    quality = ModelQuality(
+        components=t, explained_variance=round(float(pca.explained_variance_ratio.sum()), 6),
+        components_for_95_percent=n95,
+        generalisation_mm={k: gen_at[k] for k in (str(t), "11") if k in gen_at},
+        max_bone_direction_drift_deg=round(float(drift.max()), 4),
+        regressor_vs_rules_mm={"mean": round(float(dist.mean()), 3), "max": round(float(dist.max()), 3)},
+        inverted_limb_triangles=int(limb_total),
+    )
     say(f"evaluation: 95% variance in {n95} components; LOO generalisation at t={t}: "
         f"{gen['mean_mm'][min(t, t_max) - 1]:.2f} mm; max bone drift {drift.max():.3f} deg "
         f"({names[worst[1]]}, component {worst[0]}); regressor vs rules mean {dist.mean():.2f} mm, max "
@@ -454,8 +491,7 @@ def _evaluate(asset: BodyAsset, pca, train, fits, ids, rest, reg_fn, rule_fn, ma
             "correction_deg": {n: round(float(a), 2) for n, a in zip(names, local)},
             "shape_parameters": [round(float(x), 4) for x in b],
         }
-    return {
-        "quality": quality,
+    return quality, {
         "compactness": {"t": list(range(1, len(comp) + 1)), "cumulative_variance": [float(c) for c in comp],
                         "eigenvalues_m2": [float(v) for v in pca.spectrum], "total_variance_m2": pca.total_variance},
         "generalisation": gen,

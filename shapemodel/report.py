@@ -101,11 +101,11 @@ def _plot_png(fig) -> bytes:
 
 
 # ----------------------------------------------------------------------------- figures
-def figure_variance(metrics: dict, t: int) -> bytes:
+def figure_variance(evaluation: dict, t: int) -> bytes:
     """Cumulative explained variance against the number of components (Tarumi et al., Fig. 7)."""
     from matplotlib.figure import Figure
 
-    c = metrics["compactness"]
+    c = evaluation["compactness"]
     fig = Figure(figsize=(6.4, 3.6), dpi=110)
     ax = fig.add_subplot()
     x = np.array(c["t"][:40])
@@ -122,13 +122,13 @@ def figure_variance(metrics: dict, t: int) -> bytes:
     return _plot_png(fig)
 
 
-def figure_curves(metrics: dict) -> bytes:
+def figure_curves(evaluation: dict) -> bytes:
     """Generalisation (leave-one-out) and specificity in mm against t."""
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(6.4, 3.6), dpi=110)
     ax = fig.add_subplot()
-    g, s = metrics["generalisation"], metrics["specificity"]
+    g, s = evaluation["generalisation"], evaluation["specificity"]
     ax.errorbar(g["t"], g["mean_mm"], yerr=g["std_mm"], fmt="o-", ms=4, capsize=2, label=f"generalisation ({g['scheme']})")
     ax.errorbar(s["t"], s["mean_mm"], yerr=s["std_mm"], fmt="s-", ms=4, capsize=2, label="specificity")
     ax.set_xlabel("number of components t")
@@ -289,15 +289,16 @@ th{background:#f2f2f2}td:first-child{text-align:left}img{max-width:100%;border:1
 .fail td{background:#fde8e8}.note{color:#555;font-size:.9em}"""
 
 
-def write_report(report_dir: Path, asset, pca, train: np.ndarray, run, ids: list[str], metrics: dict,
-                 marks: ps.SurfacePoints) -> Path:
-    """Render the figures and write ``report_dir/index.html``; returns its path."""
+def write_report(report_dir: Path, build, pca, train: np.ndarray, marks: ps.SurfacePoints) -> Path:
+    """Render the figures of ``build`` (a ``shapemodel.build.BuildResult``; its PCA ``pca``, training shapes
+    ``train`` (N, k, 3) and landmarks ``marks``) and write ``report_dir/index.html``; returns its path."""
     report_dir = Path(report_dir)
     report_dir.mkdir(parents=True, exist_ok=True)
+    asset, run, ids, ev = build.asset, build.registration, build.summary.used, build.evaluation
     t = asset.n_components
     figures = {
-        "variance.png": figure_variance(metrics, t),
-        "curves.png": figure_curves(metrics),
+        "variance.png": figure_variance(ev, t),
+        "curves.png": figure_curves(ev),
         "components.png": figure_components(asset, min(5, t)),
         "registration_error.png": figure_heatmaps(run, ids, marks, np.asarray(asset.faces)),
         "skeleton.png": figure_skeleton(asset),
@@ -306,28 +307,27 @@ def write_report(report_dir: Path, asset, pca, train: np.ndarray, run, ids: list
     for name, data in figures.items():
         write_bytes(report_dir / name, data, overwrite=True)
     index = report_dir / "index.html"
-    write_bytes(index, _html(asset, metrics, run, ids).encode("utf-8"), overwrite=True)
+    write_bytes(index, _html(build).encode("utf-8"), overwrite=True)
     return index
 
 
-def _html(asset, metrics: dict, run, ids: list[str]) -> str:
-    q = metrics["quality"]
-    s = metrics["summary"]
+def _html(build) -> str:
+    asset, q, s, ev, ids = build.asset, build.quality, build.summary, build.evaluation, build.summary.used
     meta = asset.metadata
     t = asset.n_components
-    gen = metrics["generalisation"]
+    gen = ev["generalisation"]
     gen_t = dict(zip(gen["t"], gen["mean_mm"]))
     targets = [
-        ["95% of the variance within", "≤ 15 components", str(q["components_for_95_percent"])],
+        ["95% of the variance within", "≤ 15 components", str(q.components_for_95_percent)],
         ["leave-one-out generalisation at t = 11", "≤ 12 mm", _fmt(gen_t.get(11)) + " mm"],
-        ["largest bone-direction change, b = −3 → +3, any component", "≤ 2°", _fmt(q["max_bone_direction_drift_deg"], 3) + "°"],
-        ["inverted limb triangles at the test poses", "0", str(q["inverted_limb_triangles"])],
+        ["largest bone-direction change, b = −3 → +3, any component", "≤ 2°", _fmt(q.max_bone_direction_drift_deg, 3) + "°"],
+        ["inverted limb triangles at the test poses", "0", str(q.inverted_limb_triangles)],
         ["regressor vs rule joints over the training shapes (mean / max)", "reported",
-         f"{_fmt(q['regressor_vs_rules_mm']['mean'])} / {_fmt(q['regressor_vs_rules_mm']['max'])} mm"],
+         f"{_fmt(q.regressor_vs_rules_mm['mean'])} / {_fmt(q.regressor_vs_rules_mm['max'])} mm"],
     ]
     qa_rows, cls = [], []
-    posture = metrics["posture"]["per_scan"]
-    for sid, entry in sorted(metrics["registration"]["scans"].items()):
+    posture = ev["posture"]["per_scan"]
+    for sid, entry in sorted(build.registration.per_scan().items()):
         qa = entry.get("qa") or {}
         used = sid in ids
         p = posture.get(sid, {})
@@ -338,28 +338,28 @@ def _html(asset, metrics: dict, run, ids: list[str]) -> str:
             _fmt(qa.get("scan_to_registration_mm", {}).get("mean")), _fmt(qa.get("landmark_residual_max_mm"), 1),
             _fmt(100 * qa["filled_fraction"], 1) if "filled_fraction" in qa else "–", qa.get("flipped_triangles", "–"),
             _fmt(qa.get("time_s"), 1), _fmt(p.get("initial_max_deg"), 1), p.get("initial_worst_bone", "–"),
-            *[_fmt(x) for x in b[:3]], "; ".join(entry.get("problems") or []) or (s["left_out"].get(sid) or ""),
+            *[_fmt(x) for x in b[:3]], "; ".join(entry.get("problems") or []) or (s.left_out.get(sid) or ""),
         ])
-    per_joint = metrics["joints"]["regressor_vs_rules_mm"]
+    per_joint = ev["joints"]["regressor_vs_rules_mm"]
     joint_rows = [[n, _fmt(v["mean"]), _fmt(v["max"])] for n, v in per_joint.items()]
     drift_rows = [[f"PC{i + 1}", _fmt(max(row.values()), 3), max(row, key=row.get)]
-                  for i, row in enumerate(metrics["posture"]["drift_deg_per_component"])]
-    m = metrics["measurements"]
+                  for i, row in enumerate(ev["posture"]["drift_deg_per_component"])]
+    m = ev["measurements"]
     meas_rows = []
     for name, unit in m["units"].items():
         tr, sm = m["training"][name], m["model_samples"][name]
         pc1 = m["per_component_minus3_plus3"][name][0]
         meas_rows.append([name, unit, _fmt(tr["min"], 3), _fmt(tr["max"], 3), _fmt(sm["p2.5"], 3), _fmt(sm["p97.5"], 3),
                           f"{pc1[0]:.3f} → {pc1[1]:.3f}"])
-    inv = metrics["skinning"]["pose_inversions"]
+    inv = ev["skinning"]["pose_inversions"]
     inv_rows = [[label, v["side_l"]["limb"], v["side_r"]["limb"], v["side_l"]["all"], v["side_r"]["all"]] for label, v in inv.items()]
-    left_out = "".join(f"<li><b>{html.escape(k)}</b>: {html.escape(v)}</li>" for k, v in sorted(s["left_out"].items()))
-    timing = ", ".join(f"{k} {v:.1f} s" for k, v in s["timings_s"].items())
+    left_out = "".join(f"<li><b>{html.escape(k)}</b>: {html.escape(v)}</li>" for k, v in sorted(s.left_out.items()))
+    timing = ", ".join(f"{k} {v:.1f} s" for k, v in s.timings_s.items())
     return f"""<!doctype html><html><head><meta charset="utf-8"><title>{html.escape(meta.get('name', 'body'))} build report</title>
 <style>{CSS}</style></head><body>
 <h1>{html.escape(meta.get('name', 'body'))} {html.escape(meta.get('asset_version', ''))} — build report</h1>
-<p>{s['scans_used']} scans used ({len(s['left_out'])} left out), {asset.n_vertices} vertices, {t} components
-explaining {100 * q['explained_variance']:.2f}% of the shape variance, {asset.n_joints} joints, up to
+<p>{s.scans_used} scans used ({len(s.left_out)} left out), {asset.n_vertices} vertices, {t} components
+explaining {100 * q.explained_variance:.2f}% of the shape variance, {asset.n_joints} joints, up to
 {asset.skin_joint_indices.shape[1]} skin influences per vertex. Created {html.escape(meta.get('created', ''))} by
 {html.escape(meta.get('creator', ''))}. Stage times: {html.escape(timing)}.</p>
 {'<h2>Left out</h2><ul>' + left_out + '</ul>' if left_out else ''}

@@ -36,12 +36,16 @@ def _registration_config(args):
     from shapemodel.landmarks import load_scheme
     from shapemodel.registration import RegistrationConfig
 
-    if args.template and args.reference:
-        raise ValueError("give either --reference or --template, not both")
     if args.passes < 1:
         raise ValueError(f"--passes must be at least 1, got {args.passes}")
     return RegistrationConfig(scheme=load_scheme(args.landmark_scheme), units=args.units, up=args.up,
                               template_vertices=args.template_vertices, passes=args.passes)
+
+
+def _template_choice(args):
+    from shapemodel.batch import TemplateChoice
+
+    return TemplateChoice(args.reference, args.template, args.template_landmarks)
 
 
 def _jobs_args(p: argparse.ArgumentParser, jobs: str) -> None:
@@ -174,13 +178,12 @@ def run_register(args) -> int:
 
     config = _registration_config(args)
     with _mapper(args) as mapper:
-        run = register_dir(args.scans_dir, args.out, config, mapper, reference=args.reference,
-                           template_mesh=args.template, template_landmarks=args.template_landmarks,
+        run = register_dir(args.scans_dir, args.out, config, mapper, template_choice=_template_choice(args),
                            exclude=args.exclude, qa_strict=args.qa_strict, overwrite=args.overwrite,
                            progress=not args.no_progress, log=lambda msg: print(msg, file=sys.stderr))
-    s = run.metrics["summary"]
-    print(f"registered {s['registered']} of {s['scans']} scans; {s['passed_qa']} passed QA; "
-          f"{s['written']} written to {run.out_dir / 'registrations'}; template {run.template.n_vertices} vertices")
+    s = run.summary
+    print(f"registered {s.registered} of {s.scans} scans; {s.passed_qa} passed QA; "
+          f"{s.written} written to {run.out_dir / 'registrations'}; template {run.template.n_vertices} vertices")
     for sid, problems in run.qa_failures.items():
         print(f"QA FAIL  {sid}: {'; '.join(problems)}" + ("  (left out)" if sid in run.excluded else "  (written, flagged in metrics.json)"))
     for sid, reason in sorted(run.errors.items()):
@@ -241,10 +244,12 @@ def add_track(sub) -> None:
 
 
 def run_track(args) -> int:
+    from tracking.config import TrackConfig
     from tracking.fit import FitConfig
-    from tracking.sequence import TrackConfig, track
+    from tracking.outputs import TrackFailure
+    from tracking.sequence import track
 
-    fit = FitConfig(iterations=args.iterations, solver=args.solver, shape=not args.no_shape, refresh=args.refresh,
+    fit = FitConfig(iterations=args.iterations, solver=args.solver, refresh=args.refresh,
                     gate_translation_m=args.gate_translation_m, gate_rotation_deg=args.gate_rotation_deg,
                     gate_joint_deg=args.gate_joint_deg)
     cams = tuple(c.strip() for c in args.cameras.split(",") if c.strip()) if args.cameras else None
@@ -253,25 +258,25 @@ def run_track(args) -> int:
                          recheck_every=args.recheck_every,
                          max_frames=args.max_frames, fps=args.fps, overlays=args.overlays, fit=fit)
     with _mapper(args) as mapper:
-        results = track(args.seq_dir, args.out, args.asset, config, args.rig, args.overwrite, args.compare_no_shape,
-                        mapper, progress=not args.no_progress)
+        results = track(args.seq_dir, args.out, args.asset, config, rig_file=args.rig, overwrite=args.overwrite,
+                        compare_no_shape=args.compare_no_shape, mapper=mapper, progress=not args.no_progress)
     failed = 0
+    nan = float("nan")
     for r in results:
-        if "error" in r:
+        if isinstance(r, TrackFailure):
             failed += 1
-            print(f"FAILED   {r['sequence']}: {r['error']}")
+            print(f"FAILED   {r.sequence}: {r.error}")
             continue
-        ce = r["contour_error_px"]
-        line = (f"tracked  {r['sequence']}: {r['frames']} frames, {r['fps']:.1f} fps, contour error "
-                f"{ce['mean'] if ce['mean'] is not None else float('nan'):.2f} px, stature "
-                f"{r['stature_m'] if r['stature_m'] is not None else float('nan'):.3f} m")
-        if r["lost_frames"]:
-            line += f", lost frames {len(r['lost_frames'])}"
-        if "no_shape" in r:
-            ns = r["no_shape"]["contour_error_px"]["mean"]
-            line += f"; without shape estimation {ns if ns is not None else float('nan'):.2f} px"
-        print(line + f" -> {r.get('out_dir')}")
-        for w in r["warnings"]:
+        ce = r.contour_error_px.mean
+        line = (f"tracked  {r.sequence}: {r.frames} frames, {r.fps:.1f} fps, contour error "
+                f"{ce if ce is not None else nan:.2f} px, stature {r.stature_m if r.stature_m is not None else nan:.3f} m")
+        if r.lost_frames:
+            line += f", lost frames {len(r.lost_frames)}"
+        if r.no_shape is not None:
+            ns = r.no_shape.contour_error_px.mean
+            line += f"; without shape estimation {ns if ns is not None else nan:.2f} px"
+        print(line + f" -> {r.out_dir}")
+        for w in r.warnings:
             print(f"warning: {w}")
     return 1 if failed else 0
 
@@ -450,16 +455,14 @@ def run_build(args) -> int:
 
     config = BuildConfig(registration=_registration_config(args), components=args.components, variance=args.variance,
                          name=args.name, asset_version=args.asset_version, license=args.license,
-                         reference=args.reference, template_mesh=args.template, template_landmarks=args.template_landmarks,
-                         exclude=tuple(args.exclude), pca_method=args.pca, max_influences=args.max_influences,
+                         template=_template_choice(args), exclude=tuple(args.exclude), pca_method=args.pca, max_influences=args.max_influences,
                          usd=args.usd, report=not args.no_report)
     with _mapper(args) as mapper:
         result = build_model(args.scans_dir, args.out, config, mapper, overwrite=args.overwrite,
                              progress=not args.no_progress, log=lambda msg: print(msg, file=sys.stderr))
-    q = result.metrics["quality"]
-    s = result.metrics["summary"]
-    print(f"built {result.files['npz']}: {s['scans_used']} scans, {q['components']} components "
-          f"({100 * q['explained_variance']:.2f}% of the variance), max posture drift {q['max_bone_direction_drift_deg']:.2f} deg")
+    q = result.quality
+    print(f"built {result.files['npz']}: {result.summary.scans_used} scans, {q.components} components "
+          f"({100 * q.explained_variance:.2f}% of the variance), max posture drift {q.max_bone_direction_drift_deg:.2f} deg")
     for sid, reason in sorted(result.excluded.items()):
         print(f"LEFT OUT {sid}: {reason}")
     for key in ("usd", "report", "metrics"):

@@ -109,7 +109,8 @@ def run_demo(out_dir: str | Path, config: DemoConfig = DemoConfig(), overwrite: 
     from formats.io import export_asset
     from shapemodel.build import BuildConfig, build_model
     from shapemodel.synthetic_scans import ScanSimConfig, simulate_scans
-    from tracking.sequence import TrackConfig, track_sequence
+    from tracking.config import TrackConfig
+    from tracking.sequence import track_sequence
     from tracking.synthetic import SynthConfig, synth_sequence
 
     from .jobs import make_mapper, serial_map
@@ -153,8 +154,8 @@ def run_demo(out_dir: str | Path, config: DemoConfig = DemoConfig(), overwrite: 
     report_dir = out / "report"
     report_dir.mkdir(exist_ok=True)
     viewer = write_viewer(model, report_dir / "viewer.html", overwrite=overwrite)
-    used = list(build.metrics["summary"]["used"])
-    reference = build.metrics["registration"]["template"]["source"].get("id")
+    used = list(build.summary.used)
+    reference = build.registration.template.source.get("id")
     corr = correspondence_error_mm(scans_dir, model_dir, reference, used) if reference else np.zeros(0)
     timings["export_and_scoring"] = time.perf_counter() - t
 
@@ -177,10 +178,10 @@ def run_demo(out_dir: str | Path, config: DemoConfig = DemoConfig(), overwrite: 
     timings["tracking"] = time.perf_counter() - t
 
     step(6, "writing the report")
-    q = build.metrics["quality"]
-    reg = build.metrics["registration"]["summary"]
+    q = build.quality
+    reg = build.registration.summary
     subjects = manifest["subjects"]
-    stature = tracked.get("stature_m")
+    stature = tracked.stature_m
     summary = {
         "out_dir": str(out),
         "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(config).items()},
@@ -190,19 +191,19 @@ def run_demo(out_dir: str | Path, config: DemoConfig = DemoConfig(), overwrite: 
             "scans_used": len(used), "left_out": build.excluded,
             "correspondence_median_mm": _round(np.median(corr)) if corr.size else None,
             "correspondence_p95_mm": _round(np.percentile(corr, 95)) if corr.size else None,
-            "scan_to_registration_mean_mm": reg.get("mean_scan_to_registration_mm"),
+            "scan_to_registration_mean_mm": reg.mean_scan_to_registration_mm,
         },
-        "model": {"components": q["components"], "components_for_95_percent": q["components_for_95_percent"],
-                  "explained_variance": q["explained_variance"],
-                  "max_bone_direction_drift_deg": q["max_bone_direction_drift_deg"],
-                  "generalisation_mm": q.get("generalisation_mm")},
+        "model": {"components": q.components, "components_for_95_percent": q.components_for_95_percent,
+                  "explained_variance": q.explained_variance,
+                  "max_bone_direction_drift_deg": q.max_bone_direction_drift_deg,
+                  "generalisation_mm": q.generalisation_mm},
         "tracking": {
-            "asset": config.track_asset, "frames": tracked["frames"], "fps": tracked["fps"],
-            "contour_error_px": tracked["contour_error_px"]["mean"],
-            "contour_error_px_no_shape": tracked.get("no_shape", {}).get("contour_error_px", {}).get("mean"),
+            "asset": config.track_asset, "frames": tracked.frames, "fps": tracked.fps,
+            "contour_error_px": tracked.contour_error_px.mean,
+            "contour_error_px_no_shape": tracked.no_shape.contour_error_px.mean if tracked.no_shape else None,
             "stature_m": stature, "true_stature_m": true_stature,
             "stature_error_mm": _round(1000 * abs(stature - true_stature)) if stature is not None else None,
-            "lost_frames": len(tracked["lost_frames"]),
+            "lost_frames": len(tracked.lost_frames),
         },
         "files": {"scans": "scans/", "model": "model/body.npz", "usd": _rel(build.files.get("usd"), out),
                   "gltf": _rel(glb, out), "build_report": "model/report/index.html",

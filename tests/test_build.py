@@ -121,11 +121,11 @@ def test_build_writes_a_valid_asset_registrations_metrics_and_report(built, scan
 
 
 def test_model_measures_on_five_scans(built):
-    m = built.metrics
-    q = m["quality"]
-    assert q["max_bone_direction_drift_deg"] <= 2.0
-    assert q["inverted_limb_triangles"] == 0
-    assert q["regressor_vs_rules_mm"]["mean"] < 6.0
+    m = built.evaluation
+    q = built.quality
+    assert q.max_bone_direction_drift_deg <= 2.0
+    assert q.inverted_limb_triangles == 0
+    assert q.regressor_vs_rules_mm["mean"] < 6.0
     gen = m["generalisation"]
     assert gen["scheme"] == "leave-one-out" and len(gen["mean_mm"]) == 3
     assert gen["mean_mm"][0] > gen["mean_mm"][-1] > 0  # more components generalise better

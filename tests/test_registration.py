@@ -18,7 +18,7 @@ from conftest import shared_path
 from formats.atomic import OutputError
 from formats.jobs import serial_map
 from shapemodel import geometry
-from shapemodel.batch import find_scans, register_dir
+from shapemodel.batch import TemplateChoice, find_scans, register_dir
 from shapemodel.io import ScanError, load_mesh
 from shapemodel.landmarks import DEFAULT_SCHEME, read_landmarks
 from shapemodel.registration import RegistrationConfig, qa_problems, register_scan
@@ -56,7 +56,7 @@ def subset(dev, tmp_path_factory):
 @pytest.fixture(scope="module")
 def run(subset, tmp_path_factory):
     out = tmp_path_factory.mktemp("reg") / "out"
-    return register_dir(subset, out, CONFIG, serial_map, reference="dev000", progress=False)
+    return register_dir(subset, out, CONFIG, serial_map, template_choice=TemplateChoice("dev000"), progress=False)
 
 
 @pytest.fixture(scope="module")
@@ -259,19 +259,20 @@ def test_resume_uses_the_cache(run, subset):
         assert list(items) == [], "finished scans must come from the cache"
         return iter(())
 
-    again = register_dir(subset, run.out_dir, CONFIG, no_jobs, reference="dev000", progress=False)
+    again = register_dir(subset, run.out_dir, CONFIG, no_jobs, template_choice=TemplateChoice("dev000"), progress=False)
     for sid, r in run.results.items():
         np.testing.assert_array_equal(again.results[sid].vertices_canonical, r.vertices_canonical)
     with pytest.raises(OutputError, match="other scans, template or options"):
-        register_dir(subset, run.out_dir, replace(CONFIG, template_vertices=2000), no_jobs, reference="dev000")
+        register_dir(subset, run.out_dir, replace(CONFIG, template_vertices=2000), no_jobs,
+                     template_choice=TemplateChoice("dev000"))
 
 
 def test_interrupted_run_leaves_no_partial_files_and_resumes(run, subset, tmp_path):
     from statbody.jobs import make_mapper
 
     out = tmp_path / "out"
-    user_template = dict(template_mesh=run.out_dir / "template.ply",
-                         template_landmarks=run.out_dir / "template_landmarks.json")
+    user_template = dict(template_choice=TemplateChoice(mesh=run.out_dir / "template.ply",
+                                                        landmarks=run.out_dir / "template_landmarks.json"))
     calls = []
 
     def interrupted(fn, items):
@@ -301,7 +302,8 @@ def test_qa_strict_leaves_failing_scans_out(run, subset, tmp_path):
     strict = replace(CONFIG, qa_max_p95_mm=0.5)
     out = tmp_path / "strict"
     res = register_dir(subset, out, strict, serial_map, exclude=["dev000", "dev002"], qa_strict=True, progress=False,
-                       template_mesh=run.out_dir / "template.ply", template_landmarks=run.out_dir / "template_landmarks.json")
+                       template_choice=TemplateChoice(mesh=run.out_dir / "template.ply",
+                                                      landmarks=run.out_dir / "template_landmarks.json"))
     assert res.used_ids() == [] and "failed QA (--qa-strict): 95th percentile" in res.excluded["dev001"]
     assert not list((out / "registrations").glob("*.ply"))
     assert json.loads((out / "metrics.json").read_text())["scans"]["dev001"]["status"] == "excluded"
@@ -332,11 +334,12 @@ def test_mixed_units_in_one_set_are_reported(run):
 
 
 def test_second_pass_starts_from_the_shape_prior(run, subset, truth_map, tmp_path):
-    template = dict(template_mesh=run.out_dir / "template.ply", template_landmarks=run.out_dir / "template_landmarks.json")
+    template = dict(template_choice=TemplateChoice(mesh=run.out_dir / "template.ply",
+                                                   landmarks=run.out_dir / "template_landmarks.json"))
     said = []
     two = register_dir(subset, tmp_path / "two", replace(CONFIG, passes=2), serial_map, progress=False,
                        log=said.append, **template)
-    assert two.metrics["summary"]["shape_prior"] == {"pass": 2, "scans": 3, "components": 2}
+    assert two.summary.shape_prior == {"pass": 2, "scans": 3, "components": 2}
     assert any("pass 2: shape prior from 3 registrations" in s for s in said)
     for sid in ("dev001", "dev002"):
         r, first = two.results[sid], run.results[sid]
@@ -350,5 +353,5 @@ def test_second_pass_starts_from_the_shape_prior(run, subset, truth_map, tmp_pat
     said.clear()
     one = register_dir(subset, tmp_path / "one", replace(CONFIG, passes=2), serial_map, progress=False,
                        exclude=["dev000", "dev002"], log=said.append, **template)
-    assert one.metrics["summary"]["shape_prior"] is None and one.results["dev001"].qa["pass"] == 1
+    assert one.summary.shape_prior is None and one.results["dev001"].qa["pass"] == 1
     assert any("pass 2 skipped: a shape prior needs at least 2" in s for s in said)

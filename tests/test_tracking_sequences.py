@@ -11,8 +11,10 @@ import pytest
 
 from formats import load_asset
 from tracking.cameras import CalibrationError
+from tracking.config import TrackConfig
+from tracking.sequence import track_sequence
 from tracking.synthetic import SynthConfig, angle_deg, recovery_errors, synth_sequence
-from tracking.sequence import TrackConfig, track_sequence
+
 
 @pytest.fixture(scope="module")
 def asset():
@@ -48,9 +50,9 @@ def test_recovers_known_pose_and_shape(asset, tmp_path, cams, frames, seed, max_
     assert (b_err[big] < 0.3).all(), b_err
     assert v_err < max_vertex_mm
     assert stature_err < 15.0
-    assert summary["lost_frames"] == [] and summary["contour_error_px"]["max_after_convergence"] < 5.0
+    assert summary.lost_frames == [] and summary.contour_error_px.max_after_convergence < 5.0
     for key in ("fps", "stature_m"):
-        assert summary[key] > 0
+        assert getattr(summary, key) > 0
     metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
     assert {"fps", "stature_m", "contour_error_px", "timings_ms_median", "per_frame"} <= set(metrics)
     for name in ("motion.bvh", "motion.usda", "stature.png"):
@@ -82,7 +84,7 @@ def test_shape_estimation_beats_no_shape_and_paper_solver_runs(asset, small_seq,
     from tracking.fit import FitConfig
 
     paper, _ = _track(asset, small_seq, tmp_path / "c", fit=FitConfig(solver="paper"))
-    assert paper["contour_error_px"]["mean"] < 3.0
+    assert paper.contour_error_px.mean < 3.0
 
 
 def test_camera_without_calibration_and_calibration_without_images(asset, small_seq, tmp_path):
@@ -90,7 +92,7 @@ def test_camera_without_calibration_and_calibration_without_images(asset, small_
     shutil.copytree(seq / "images" / "cam1", seq / "images" / "cam9")  # images, no calibration
     shutil.rmtree(seq / "images" / "cam1")  # calibration, no images
     summary, tr = _track(asset, seq, tmp_path / "out")
-    text = " ".join(summary["warnings"])
+    text = " ".join(summary.warnings)
     assert "camera cam9 has images but no calibration" in text
     assert "camera cam1 is calibrated but has no images" in text
     assert list(tr["camera_names"]) == ["cam0"]
@@ -116,13 +118,13 @@ def test_person_absent_wrong_size_and_corrupt_frames(asset, small_seq, tmp_path)
     (seq / "images" / "cam0" / "000003.jpg").write_bytes(b"not a jpeg at all")
     cv2.imwrite(str(seq / "images" / "cam1" / "000004.jpg"), np.zeros((100, 120, 3), np.uint8))
     summary, tr = _track(asset, seq, tmp_path / "out")
-    frames = summary["per_frame"]
-    assert summary["lost_frames"] == [6, 7]
-    assert any("000003.jpg is not a decodable image" in f for f in frames[3]["flags"])
-    assert any("image is 120x100" in f for f in frames[4]["flags"])
-    assert frames[3]["status"] != "lost" and frames[4]["status"] != "lost"  # the other camera still tracks
-    assert frames[8]["status"] == "initialised" and frames[-1]["status"] == "tracked"  # resumes when back
-    assert frames[-1]["contour_error_mean_px"] < 2.5
+    frames = summary.per_frame
+    assert summary.lost_frames == [6, 7]
+    assert any("000003.jpg is not a decodable image" in f for f in frames[3].flags)
+    assert any("image is 120x100" in f for f in frames[4].flags)
+    assert frames[3].status != "lost" and frames[4].status != "lost"  # the other camera still tracks
+    assert frames[8].status == "initialised" and frames[-1].status == "tracked"  # resumes when back
+    assert frames[-1].contour_error_mean_px < 2.5
     assert tr["lost"].tolist() == [f in (6, 7) for f in range(14)]
 
 
@@ -154,10 +156,10 @@ def test_partly_out_of_view_and_video_that_ends_early(asset, small_seq, tmp_path
     writer.release()
     shutil.rmtree(seq / "images" / "cam0")
     summary, tr = _track(asset, seq, tmp_path / "out")
-    frames = summary["per_frame"]
-    assert any("cam1: the person is partly out of view" in f for f in frames[0]["flags"]), [f["flags"] for f in frames[:3]]
-    assert any("cam0: the video cam0.mp4 ended before frame 10" in f for f in frames[10]["flags"])
-    assert summary["lost_frames"] == []
+    frames = summary.per_frame
+    assert any("cam1: the person is partly out of view" in f for f in frames[0].flags), [f.flags for f in frames[:3]]
+    assert any("cam0: the video cam0.mp4 ended before frame 10" in f for f in frames[10].flags)
+    assert summary.lost_frames == []
     assert tr["vertices"].shape[0] == 14
     assert np.nanmean(tr["contour_error_px"][:10]) < 2.5
 

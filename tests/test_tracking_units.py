@@ -124,12 +124,12 @@ def test_body_model_matches_asset_and_jacobian_is_exact(asset):
     for preset in ("paper", "full"):
         m = BodyModel(asset, preset)
         x = np.zeros(m.n_params)
-        x[:3] = [0.3, -0.2, 0.1]
-        x[3:6] = [0.2, -0.3, 1.0]
-        x[6:6 + m.n_dof] = np.clip(rng.normal(0, 0.4, m.n_dof), m.dofs.lower, m.dofs.upper)
-        x[6 + m.n_dof:] = rng.normal(0, 1, m.n_shape)
+        t, w, ang, b = m.layout.split(x)
+        t[:] = [0.3, -0.2, 0.1]
+        w[:] = [0.2, -0.3, 1.0]
+        ang[:] = np.clip(rng.normal(0, 0.4, m.n_dof), m.dofs.lower, m.dofs.upper)
+        b[:] = rng.normal(0, 1, m.n_shape)
         body = m.evaluate(x)
-        t, w, ang, b = m.split(x)
         v, j = asset.evaluate(b, m.asset_pose(w, ang), t)
         assert np.abs(v - body.vertices).max() < 1e-6 and np.abs(j - m.joints(body)).max() < 1e-6
         vids = np.sort(rng.choice(asset.n_vertices, 150, replace=False))

@@ -152,6 +152,44 @@ def lowering_sign(asset: BodyAsset, shape: np.ndarray | None, pose: np.ndarray, 
 
 
 # ------------------------------------------------------------------ the model
+@dataclass(frozen=True)
+class ParamLayout:
+    """Where the parts of a tracked body's parameter vector (P,) lie: ``[translation (3), rotation (3),
+    angles (D), shape (t)]``. Index a vector ``x`` (or a stack (..., P)) as ``x[..., layout.shape]``;
+    ``pose`` is everything before the shape."""
+
+    n_dof: int
+    n_shape: int
+
+    translation = slice(0, 3)
+    rotation = slice(3, 6)
+
+    @property
+    def angles(self) -> slice:
+        return slice(6, 6 + self.n_dof)
+
+    @property
+    def pose(self) -> slice:
+        return slice(0, 6 + self.n_dof)
+
+    @property
+    def shape(self) -> slice:
+        return slice(6 + self.n_dof, self.size)
+
+    @property
+    def n_pose(self) -> int:
+        return 6 + self.n_dof
+
+    @property
+    def size(self) -> int:
+        return 6 + self.n_dof + self.n_shape
+
+    def split(self, params: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(translation, rotation, angles, shape) views of ``params`` (..., P)."""
+        return (params[..., self.translation], params[..., self.rotation], params[..., self.angles],
+                params[..., self.shape])
+
+
 @dataclass
 class Kinematics:
     """The skeleton posed for one parameter vector: everything skinning and the Jacobians need.
@@ -218,7 +256,7 @@ class PosedBody:
 class BodyModel:
     """A ``BodyAsset`` prepared for tracking with the DOFs ``dofs`` and the first ``n_shape`` components.
 
-    Parameter vector layout: ``[translation (3), rotation (3), angles (D), shape (n_shape)]``.
+    Parameter vector layout: ``layout`` (``[translation (3), rotation (3), angles (D), shape (n_shape)]``).
     Posing is split in two: ``kinematics`` (the skeleton, once per parameter vector) and ``skin`` (any
     ``VertexSet``, e.g. only the vertices whose residuals are needed); ``evaluate`` does both.
     """
@@ -229,6 +267,7 @@ class BodyModel:
         self.n_shape = asset.n_components if n_shape is None else int(min(n_shape, asset.n_components))
         self.n_joints = J = asset.n_joints
         self.n_vertices = k = asset.n_vertices
+        self.layout = ParamLayout(self.dofs.size, self.n_shape)
         self.frames = asset.rest_frames  # (J, 3, 3) orthonormal rest frames
         self.parents = asset.joint_parents.astype(np.intp)
         self.root = int(np.flatnonzero(self.parents < 0)[0])
@@ -269,12 +308,7 @@ class BodyModel:
 
     @property
     def n_params(self) -> int:
-        return 6 + self.n_dof + self.n_shape
-
-    def split(self, params: np.ndarray):
-        """(translation (3,), rotation (3,), angles (D,), shape (t,)) views of a parameter vector."""
-        D = self.n_dof
-        return params[:3], params[3:6], params[6:6 + D], params[6 + D:]
+        return self.layout.size
 
     def pack(self, translation, rotation, angles, shape) -> np.ndarray:
         return np.concatenate([np.asarray(translation, float).reshape(3), np.asarray(rotation, float).reshape(3),
@@ -284,8 +318,8 @@ class BodyModel:
         """(P,) parameter limits (infinite for translation, rotation and shape)."""
         lo = np.full(self.n_params, -np.inf)
         hi = np.full(self.n_params, np.inf)
-        lo[6:6 + self.n_dof] = self.dofs.lower
-        hi[6:6 + self.n_dof] = self.dofs.upper
+        lo[self.layout.angles] = self.dofs.lower
+        hi[self.layout.angles] = self.dofs.upper
         return lo, hi
 
     def asset_pose(self, rotation: np.ndarray, angles: np.ndarray) -> np.ndarray:
@@ -327,7 +361,7 @@ class BodyModel:
     def skin(self, kin: Kinematics, vset: VertexSet) -> PosedBody:
         """Linear blend skinning of the vertices of ``vset`` by ``kin``."""
         v, rest, rot = kernels.skin(kin.transforms, vset.influences, vset.influence_weights, vset.mean, vset.basis,
-                                    kin.params[6 + self.n_dof:])
+                                    kin.params[self.layout.shape])
         return PosedBody(vset, kin, v, rest, rot)
 
     def evaluate(self, params: np.ndarray, vids: np.ndarray | None = None) -> PosedBody:

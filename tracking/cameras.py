@@ -67,10 +67,6 @@ class Camera:
         """(width, height) in pixels."""
         return self.width, self.height
 
-    def to_camera(self, points: np.ndarray) -> np.ndarray:
-        """(N, 3) world points -> (N, 3) camera coordinates."""
-        return np.asarray(points, dtype=np.float64) @ self.R.T + self.T
-
     def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pixel coordinates (N, 2) of world points (N, 3) and a (N,) bool mask of points in front."""
         uv, _, valid = self._project(points, jacobian=False)

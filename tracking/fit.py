@@ -54,8 +54,12 @@ VISIBILITY = ("grid", "raster", "none")
 class FitConfig:
     """Settings of the per-frame optimisation.
 
+    Whether the shape is estimated is not a setting of the fit: ``TrackConfig.shape`` owns it and the
+    tracker passes it to every ``Fitter.fit`` call (``shape=``), since it changes within a sequence
+    (pose-only starts, a frozen shape).
+
     iterations: solver steps per frame (Tarumi et al.: 5); refresh: re-select correspondences every this many
-        iterations (0 = once per frame); solver: ``lm`` or ``paper``; shape: estimate the shape.
+        iterations (0 = once per frame); solver: ``lm`` or ``paper``.
     loss / loss_scale_px: robust loss on the residuals and its scale (pixels).
     damping: initial Levenberg-Marquardt damping (relative to the diagonal).
     shape_prior: weight of ``|b|^2`` (b in sigma) against the mean squared residual (px^2).
@@ -79,7 +83,6 @@ class FitConfig:
     iterations: int = 5
     refresh: int = 2
     solver: str = "lm"
-    shape: bool = True
     loss: str = "huber"
     loss_scale_px: float = 2.0
     damping: float = 1e-3
@@ -260,16 +263,17 @@ class Fitter:
         self.topo: EdgeTopology = edge_topology(proxy_faces, self.proxy_vids.size)
         self.proxy_rest_normals = vertex_normals(model.mean[self.proxy_vids], self.topo.faces)
         self.lower, self.upper = model.lower_upper()
-        D = model.n_dof
-        self.n_pose = 6 + D
+        L = model.layout
+        self.n_pose = L.n_pose
         has_child = np.zeros(model.n_joints, dtype=bool)
         has_child[model.parents[model.parents >= 0]] = True
-        self.rest_prior = np.zeros(model.n_params)  # per-column weight of the pull towards the rest posture
-        self.rest_prior[6 + np.flatnonzero(model.dofs.axes == 1)] = config.twist_prior
-        self.rest_prior[6 + np.flatnonzero(~has_child[model.dofs.joints])] += config.end_prior
-        self.pose_prior = np.zeros(model.n_params)  # per-column weight of the pull towards the prediction
-        self.pose_prior[3:6 + D] = config.pose_prior
-        self.pose_prior[:3] = config.pose_prior * 100.0  # 10 cm ~ 1 rad
+        self.rest_prior = np.zeros(L.size)  # per-column weight of the pull towards the rest posture
+        angles = self.rest_prior[L.angles]
+        angles[model.dofs.axes == 1] = config.twist_prior
+        angles[~has_child[model.dofs.joints]] += config.end_prior
+        self.pose_prior = np.zeros(L.size)  # per-column weight of the pull towards the prediction
+        self.pose_prior[L.pose] = config.pose_prior
+        self.pose_prior[L.translation] = config.pose_prior * 100.0  # 10 cm ~ 1 rad
 
     # ------------------------------------------------------------- robust loss
     def weights(self, r: np.ndarray) -> np.ndarray:
@@ -386,26 +390,28 @@ class Fitter:
         skinning joint ``joints`` (N,), or None for no shape update."""
         cfg = self.config
         m = self.model
-        if cfg.gate_translation_m is not None and np.linalg.norm(step[:3]) > cfg.gate_translation_m:
+        L = m.layout
+        if cfg.gate_translation_m is not None and np.linalg.norm(step[L.translation]) > cfg.gate_translation_m:
             return None
-        if cfg.gate_rotation_deg is not None and np.degrees(np.linalg.norm(step[3:6])) > cfg.gate_rotation_deg:
+        if cfg.gate_rotation_deg is not None and np.degrees(np.linalg.norm(step[L.rotation])) > cfg.gate_rotation_deg:
             return None
         if cfg.gate_joint_deg is None or m.n_dof == 0:
             return np.ones(joints.size, dtype=bool)
-        big = np.abs(step[6:6 + m.n_dof]) > np.radians(cfg.gate_joint_deg)
+        big = np.abs(step[L.angles]) > np.radians(cfg.gate_joint_deg)
         if not big.any():
             return np.ones(joints.size, dtype=bool)
         disabled = m.descendants[m.dofs.joints[big]].any(axis=0)  # a moved joint disables itself and its children
         return ~disabled[joints]
 
     # ------------------------------------------------------------- the fit
-    def fit(self, views: list[View], params0: np.ndarray, memory: ShapeMemory | None = None,
-            shape: bool | None = None, iterations: int | None = None, prediction: np.ndarray | None = None) -> FitResult:
-        """Fit one frame from ``params0`` (P,). ``shape`` overrides ``config.shape`` (frozen shape);
-        ``prediction`` (P,) is the pose the temporal prior pulls towards (default ``params0``)."""
+    def fit(self, views: list[View], params0: np.ndarray, memory: ShapeMemory | None = None, *, shape: bool,
+            iterations: int | None = None, prediction: np.ndarray | None = None) -> FitResult:
+        """Fit one frame from ``params0`` (P,), the shape too when ``shape``; ``iterations`` (default
+        ``config.iterations``); ``prediction`` (P,) is the pose the temporal prior pulls towards (default
+        ``params0``)."""
         cfg = self.config
         m = self.model
-        do_shape = (cfg.shape if shape is None else shape) and m.n_shape > 0
+        do_shape = shape and m.n_shape > 0
         n_iter = cfg.iterations if iterations is None else iterations
         x = np.clip(np.asarray(params0, float), self.lower, self.upper)
         priors = Priors(x.copy() if prediction is None else np.asarray(prediction, float), self.pose_prior,

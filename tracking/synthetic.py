@@ -384,7 +384,7 @@ def recovery_errors(asset: BodyAsset, seq: Path, tr) -> tuple[dict, dict, dict, 
                                                  - angle_deg(Jt[:, a] - Jt[:, b], Jt[:, c] - Jt[:, b])).mean()
     m = BodyModel(asset, "paper")
     true = np.stack([m.params_from_pose(t, p, gt["shape"]) for t, p in zip(gt["translations"], gt["poses"])])
-    err = np.degrees(np.abs(tr["joint_angles"] - true[:, 6:6 + m.n_dof]))[half].mean(axis=0)
+    err = np.degrees(np.abs(tr["joint_angles"] - true[:, m.layout.angles]))[half].mean(axis=0)
     dof_err = dict(zip([str(n) for n in tr["dof_names"]], err))
     b_err = np.abs(tr["shape"][-1] - gt["shape"])
     v_err = np.linalg.norm(tr["vertices"] - gt["vertices"], axis=2)[half].mean() * 1000.0

@@ -1,0 +1,138 @@
+"""The arm search: an arm swung the wrong way (forward for backward) or hidden in front of the torso is a
+local minimum of the contour terms, not of the silhouette overlap. ``search_arms`` fits each arm from a few
+placements and keeps what overlaps the observed silhouettes clearly better; ``recheck_arms`` runs it during
+tracking when the overlap has become worse than in recent frames."""
+
+from __future__ import annotations
+
+import collections
+import math
+
+import cv2
+import numpy as np
+
+from .body import BodyModel, lowering_sign, skeleton_roles, standing_pose
+from .cameras import Camera
+from .contour import rasterise
+from .fit import Fitter
+
+
+def recheck_arms(fitter: Fitter, model: BodyModel, views, sils, cams, res, memory, shape_on: bool,
+                 history: collections.deque, rise: float, iterations: int, screen: int):
+    """``res``, or a refit from one arm placed another way (``search_arms``) when that explains the
+    silhouettes clearly better: brings back an arm the fit has left hidden in front of or behind the body,
+    where the contour terms no longer see it. The search runs only when the ``silhouette_mismatch`` of
+    ``res`` exceeds ``rise`` times the lowest of the recent checks in ``history`` (which gets this
+    check's outcome), so a frame that is explained as well as the recent ones costs one rasterisation;
+    each variant is fitted for ``screen`` steps, the best per arm for the rest of ``iterations``."""
+    masks = half_masks(cams, sils)
+    score = silhouette_mismatch(fitter, res.params, cams, masks)
+    if history and score > rise * min(history):
+        best, best_score = search_arms(fitter, model, views, cams, masks, res, iterations, gain=0.85, score=score,
+                                       mirror=False, screen=screen)
+        if best is not res:
+            res, score = fitter.fit(views, best.params, memory, shape=shape_on), best_score
+    history.append(score)
+    return res
+
+
+def search_arms(fitter: Fitter, model: BodyModel, views, cams, masks, res, iterations: int | None, gain: float = 1.0,
+                score: float | None = None, mirror: bool = True, screen: int = 0):
+    """With ``mirror``, both arms swung the other way (``mirrored_swing``), then each arm in turn: fit
+    (pose only, ``iterations``; None = the fitter's) from each of its ``arm_variants`` and keep the first
+    result whose ``silhouette_mismatch`` is below ``gain`` times the best so far (``score``: that of
+    ``res``, when known). With ``screen`` > 0 every variant is fitted for ``screen`` steps and only the
+    best-overlapping one for the rest. Returns the best FitResult and its mismatch. An arm swung the wrong
+    way (forward for backward) or hidden in front of the torso is a local minimum of the contour terms,
+    not of the overlap."""
+    best = res
+    best_score = silhouette_mismatch(fitter, res.params, cams, masks) if score is None else score
+    if mirror:
+        r = fitter.fit(views, mirrored_swing(model, res.params), None, shape=False, iterations=iterations)
+        sc = silhouette_mismatch(fitter, r.params, cams, masks)
+        if sc < gain * best_score:
+            best, best_score = r, sc
+    rest = max((iterations or fitter.config.iterations) - screen, 1) if screen else iterations
+    for arm in range(len(skeleton_roles(model.asset).arms)):
+        trials = arm_variants(model, best.params, arm)
+        if screen:  # a few steps from every variant, the rest only from the one that overlaps best
+            fits = [fitter.fit(views, t, None, shape=False, iterations=screen) for t in trials]
+            scores = [silhouette_mismatch(fitter, r.params, cams, masks) for r in fits]
+            trials = [fits[int(np.argmin(scores))].params]
+        for trial in trials:
+            r = fitter.fit(views, trial, None, shape=False, iterations=rest)
+            sc = silhouette_mismatch(fitter, r.params, cams, masks)
+            if sc < gain * best_score:
+                best, best_score = r, sc
+    return best, best_score
+
+
+def half_masks(cams: list[Camera], sils: list) -> list:
+    """Each camera's observed silhouette at half resolution, (h/2, w/2) bool, or None where empty."""
+    return [None if s is None or s.empty else
+            cv2.resize(s.mask, (c.width // 2, c.height // 2), interpolation=cv2.INTER_AREA) > 127
+            for c, s in zip(cams, sils)]
+
+
+def silhouette_mismatch(fitter: Fitter, params: np.ndarray, cams: list[Camera], masks: list, scale: float = 0.5) -> float:
+    """Pixels where the model's silhouette (the fitter's proxy mesh at ``params`` (P,), rasterised) and the
+    observed ``masks`` (per camera (h, w) bool at ``scale`` of the image, None = unused) disagree, over the
+    observed pixels. Unlike the contour error it sees an arm swung the wrong way inside the body's outline."""
+    model = fitter.model
+    v = model.skin(model.kinematics(params), fitter.proxy).vertices
+    wrong = seen = 0
+    for cam, mask in zip(cams, masks):
+        if mask is None:
+            continue
+        uv, front = cam.project(v)
+        if not front.all():
+            return math.inf
+        drawn = rasterise(uv, fitter.topo.faces, mask.shape, scale=scale) > 0
+        wrong += int(np.count_nonzero(drawn != mask))
+        seen += int(np.count_nonzero(mask))
+    return wrong / seen if seen else math.inf
+
+
+def _arm_start(model: BodyModel, params: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The asset pose (J, 3) of ``params``, its shape (t,) and the standing pose (J, 3) of that shape."""
+    asset = model.asset
+    L = model.layout
+    shape = params[L.shape]
+    pose = model.asset_pose(params[L.rotation], params[L.angles])
+    return pose, shape, standing_pose(asset, np.pad(shape, (0, asset.n_components - shape.size)))
+
+
+def _clipped_params(model: BodyModel, params: np.ndarray, pose: np.ndarray, shape: np.ndarray) -> np.ndarray:
+    """Parameters with ``params``' translation, the asset pose ``pose`` and ``shape``, within the limits."""
+    lo, hi = model.lower_upper()
+    return np.clip(model.params_from_pose(params[model.layout.translation], pose, shape), lo, hi)
+
+
+def mirrored_swing(model: BodyModel, params: np.ndarray) -> np.ndarray:
+    """``params`` with both upper arms swung the other way about the standing pose (shoulder local x):
+    the forward/backward ambiguity of a walk's arm swing seen by cameras in front or behind, where
+    mending one arm at a time does not pay while the other is wrong too."""
+    pose, shape, rest = _arm_start(model, params)
+    for chain in skeleton_roles(model.asset).arms:
+        pose[chain[0], 0] = 2.0 * rest[chain[0], 0] - pose[chain[0], 0]
+    return _clipped_params(model, params, pose, shape)
+
+
+def arm_variants(model: BodyModel, params: np.ndarray, arm: int) -> list[np.ndarray]:
+    """Copies of ``params`` with arm ``arm`` (index into ``skeleton_roles(asset).arms``) hanging as in the
+    standing pose, or its upper arm turned forward, backward, sideways and forward-sideways (radians about
+    the shoulder's local x / z)."""
+    asset = model.asset
+    chain = skeleton_roles(asset).arms[arm]
+    s, elbow = chain[:2]
+    pose, shape, rest = _arm_start(model, params)
+    lowers = lowering_sign(asset, None, pose, s, elbow, asset.evaluate(None, pose)[1])
+    hanging = pose.copy()
+    hanging[list(chain)] = rest[list(chain)]
+    out = [hanging]
+    for fwd, side in ((0.8, 0.0), (-0.7, 0.0), (0.0, -0.9), (0.8, -0.6)):
+        p = pose.copy()
+        p[s, 0] += fwd
+        p[s, 2] += lowers * side  # negative: raise the arm sideways
+        out.append(p)
+    return [_clipped_params(model, params, p, shape) for p in out]

@@ -1,0 +1,85 @@
+"""``TrackConfig``: every setting of ``statbody track`` in one record (the per-frame fit's own settings in
+its ``fit`` field, ``FitConfig``; the segmentation's in ``silhouette``, ``SilhouetteConfig``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from .distance import METHODS as DISTANCE_METHODS
+from .fit import FitConfig
+from .silhouette import SilhouetteConfig
+
+CONTOURS = ("silhouette", "levelset")
+BACKGROUNDS = ("auto", "median", "mog2")
+
+
+@dataclass(frozen=True)
+class TrackConfig:
+    """Settings of ``track_sequence``.
+
+    dof: DOF preset (``paper`` | ``full`` | comma list of joints).
+    shape: estimate the shape (the one owner of this switch; the tracker passes it to each fit).
+    distance: ``chamfer`` (OpenCV 5x5 chamfer EDT, the fastest; within 0.1 px of the exact distance near
+        the contour) | ``edt`` (exact, OpenCV) | ``fmm`` (scikit-fmm).
+    contour: ``silhouette`` | ``levelset`` (level-set refined silhouettes).
+    cameras: names to use (None = all calibrated cameras with images).
+    background: ``auto`` (the sequence's ``background/`` images, else a temporal median), ``median`` or
+        ``mog2`` (estimated from ``background_frames`` sampled frames).
+    background_frames: frames sampled to estimate a background.
+    freeze_shape_after: stop updating the shape after this many frames (None = never).
+    init_iterations: fit steps of each first-frame start; init_headings: headings tried at the first frame.
+    lost_px: a frame whose mean contour error exceeds this (px) is flagged "poor".
+    reinit_after: this many poor frames in a row re-initialise.
+    recheck_every: every this many frames the fit's silhouette overlap is checked (0 = never) and, when
+        it is worse than ``recheck_rise`` times the best of the last 8 checks, the arms are re-searched:
+        each variant fitted for ``recheck_screen`` steps, the best per arm for the rest of
+        ``recheck_iterations``.
+    velocity: constant-velocity prediction factor (0 = the previous frame).
+    shape_memory: per-frame decay of the accumulated shape information.
+    margin_px: distance-field margin around the person (px).
+    roi_margin_px: each camera's silhouette is looked for first in the previous frame's box grown by
+        this (the motion to expect between frames; the whole image when the person is not found well
+        inside it; 0 = always the whole image).
+    max_frames: stop after this many frames (None = all).
+    fps: capture frame rate for the BVH/USD exports (default: the videos' rate, else 30).
+    overlays: write overlay images.
+    fit: the per-frame optimisation's settings; silhouette: the segmentation's.
+    """
+
+    dof: str = "paper"
+    shape: bool = True
+    distance: str = "chamfer"
+    contour: str = "silhouette"
+    cameras: tuple[str, ...] | None = None
+    background: str = "auto"
+    background_frames: int = 30
+    freeze_shape_after: int | None = None
+    init_iterations: int = 30
+    init_headings: int = 8
+    lost_px: float = 5.0
+    reinit_after: int = 3
+    recheck_every: int = 4
+    recheck_rise: float = 1.1
+    recheck_iterations: int = 5
+    recheck_screen: int = 2
+    velocity: float = 0.8
+    shape_memory: float = 0.9
+    margin_px: int = 32
+    roi_margin_px: int = 32
+    max_frames: int | None = None
+    fps: float | None = None
+    overlays: bool = False
+    fit: FitConfig = field(default_factory=FitConfig)
+    silhouette: SilhouetteConfig = field(default_factory=SilhouetteConfig)
+
+    def __post_init__(self):
+        if self.contour not in CONTOURS:
+            raise ValueError(f"unknown contour mode {self.contour!r}; expected one of {', '.join(CONTOURS)}")
+        if self.background not in BACKGROUNDS:
+            raise ValueError(f"unknown background mode {self.background!r}; expected one of {', '.join(BACKGROUNDS)}")
+        if self.recheck_rise < 1.0:
+            raise ValueError(f"recheck_rise must be >= 1 (1 = search at every check), not {self.recheck_rise}")
+        if self.recheck_every < 0:
+            raise ValueError(f"recheck_every must be >= 0 (0 = never), not {self.recheck_every}")
+        if self.distance not in DISTANCE_METHODS:
+            raise ValueError(f"unknown distance method {self.distance!r}; expected one of {', '.join(DISTANCE_METHODS)}")

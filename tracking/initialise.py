@@ -1,0 +1,164 @@
+"""Finding the person at the first frame (and after the track was lost): the visual hull of the
+silhouettes places and sizes a standing body, several headings are fitted and the one whose silhouette
+overlaps best is kept, then each arm's placements are searched (``arms.search_arms``)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from formats import rodrigues
+
+from .arms import half_masks, search_arms, silhouette_mismatch
+from .body import BodyModel, standing_pose
+from .cameras import Camera
+from .config import TrackConfig
+from .fit import Fitter
+from .silhouette import Silhouette
+
+
+@dataclass(frozen=True)
+class Hull:
+    """Where the silhouettes put the person: ``centre`` (3,) of the carved visual hull (m, world), ``top``
+    (head top along the up axis, m) and an estimate of the ``height`` (m; the feet are less certain: a
+    two-camera hull reaches below the floor, rays through the lowest pixel pass off-axis feet)."""
+
+    centre: np.ndarray
+    top: float
+    height: float
+
+
+def visual_hull(cams: list[Camera], sils: list[Silhouette | None], up: np.ndarray, cell: float = 0.03) -> Hull | None:
+    """The person's ``Hull`` from the silhouettes seen along ``up`` (3,), or None when they do not meet."""
+    used = [(c, s) for c, s in zip(cams, sils) if s is not None and not s.empty]
+    if not used:
+        return None
+    # centre from the silhouette centroids' rays (closest point), one camera: depth from a 1.7 m person
+    A = np.zeros((3, 3))
+    rhs = np.zeros(3)
+    rays = []
+    for c, s in used:
+        m = cv2.moments(s.mask, binaryImage=True)
+        uv = np.array([[m["m10"] / m["m00"], m["m01"] / m["m00"]]])
+        d = c.pixel_rays(uv)[0]
+        rays.append((c, d, s))
+        P = np.eye(3) - np.outer(d, d)
+        A += P
+        rhs += P @ c.centre
+    if len(used) >= 2 and np.linalg.cond(A) < 1e6:
+        centre = np.linalg.solve(A, rhs)
+    else:
+        c, d, s = rays[0]
+        h_px = max(s.bbox[3] - s.bbox[1], 1)
+        centre = c.centre + d * (c.K[1, 1] * 1.7 / h_px)
+    # carve a voxel grid around it
+    e1 = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(up, e1)
+    r = np.arange(-1.2, 1.2 + 1e-9, cell)
+    zr = np.arange(-1.4, 1.4 + 1e-9, cell)
+    gx, gy, gz = np.meshgrid(r, r, zr, indexing="ij")
+    pts = centre + gx.reshape(-1, 1) * e1 + gy.reshape(-1, 1) * e2 + gz.reshape(-1, 1) * up
+    inside = np.ones(len(pts), dtype=bool)
+    seen = np.zeros(len(pts), dtype=int)
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7))
+    for c, s in used:
+        uv, front = c.project(pts)
+        ix = np.round(uv[:, 0]).astype(np.intp)
+        iy = np.round(uv[:, 1]).astype(np.intp)
+        vis = front & (ix >= 0) & (iy >= 0) & (ix < c.width) & (iy < c.height)
+        m = cv2.dilate(s.mask, k)
+        hit = np.zeros(len(pts), dtype=bool)
+        hit[vis] = m[iy[vis], ix[vis]] > 0
+        inside &= hit | ~vis
+        seen += vis
+    inside &= seen >= min(2, len(used))
+    if inside.sum() < 10:
+        return None
+    occ = pts[inside]
+    h = occ @ up
+    centre = occ.mean(axis=0)
+    # head top and lowest foot point along each camera's ray through the silhouette's top / bottom pixel,
+    # taken where that ray passes the vertical line through the hull centre (the top is accurate to mm)
+    tops, bottoms = [], []
+    for c, s in used:
+        ys, xs = np.nonzero(s.mask)
+        for sel, out in ((ys == ys.min(), tops), (ys == ys.max(), bottoms)):
+            d = c.pixel_rays(np.array([[xs[sel].mean(), ys[sel].mean()]]))[0]
+            w0 = c.centre - centre
+            b_, d_, e_ = d @ up, d @ w0, up @ w0
+            den = 1.0 - b_ * b_
+            if den > 1e-6:
+                out.append(float((c.centre + (b_ * e_ - d_) / den * d) @ up))
+    top = float(np.median(tops)) if tops else float(h.max())
+    bottom = max(float(h.min()), float(np.max(bottoms)) if bottoms else float(h.min()))
+    return Hull(centre, top, top - bottom)
+
+
+def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(3, 3) the smallest rotation taking unit vector ``a`` to ``b``."""
+    v = np.cross(a, b)
+    c = float(a @ b)
+    if np.linalg.norm(v) < 1e-9:
+        if c > 0:
+            return np.eye(3)
+        axis = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+        return rodrigues(np.pi * axis / np.linalg.norm(axis))
+    return rodrigues(v / np.linalg.norm(v) * math.atan2(np.linalg.norm(v), c))
+
+
+def shape_for_height(model: BodyModel, height: float, limit: float = 2.5) -> np.ndarray:
+    """Least-norm shape (t,) (sigma) whose rest height is ``height`` (the visual hull's, m)."""
+    b = np.zeros(model.n_shape)
+    if model.n_shape == 0:
+        return b
+    z = model.mean[:, 2]
+    top, bot = int(np.argmax(z)), int(np.argmin(z))
+    g = model.basis_vt[top, 2] - model.basis_vt[bot, 2]  # d(height)/db
+    s0 = z[top] - z[bot]
+    if g @ g < 1e-12:
+        return b
+    return np.clip(g * (height - s0) / (g @ g), -limit, limit)
+
+
+def initial_guesses(model: BodyModel, hull: Hull, up: np.ndarray, shape: np.ndarray, headings: int) -> list[np.ndarray]:
+    """Standing poses over the hull centre with the head top at the hull's top, one per heading about ``up``."""
+    centre = hull.centre
+    asset = model.asset
+    pose = standing_pose(asset, shape)
+    j_rest = asset.joints_of(asset.shaped_vertices(shape))
+    root = model.root
+    r_up = rotation_between(np.array([0.0, 0.0, 1.0]), up)
+    guesses = []
+    for k in range(max(headings, 1)):
+        R = rodrigues(up * (2 * np.pi * k / max(headings, 1))) @ r_up
+        w = cv2.Rodrigues(R)[0].ravel()
+        full = pose.copy()
+        full[root] = model.frames[root].T @ w
+        v, _ = asset.evaluate(shape, full)
+        # translation putting the root over the hull centre and the highest point at the hull's top
+        horiz = centre - (centre @ up) * up - (j_rest[root] - (j_rest[root] @ up) * up)
+        vertical = hull.top - float((v @ up).max())
+        guesses.append(model.params_from_pose(horiz + vertical * up, full, shape))
+    return guesses
+
+
+def initialise(fitter: Fitter, model: BodyModel, views, sils, cams, up, shape, config: TrackConfig, memory):
+    """Best fitted standing-pose start (params, FitResult) for this frame, or None without silhouettes:
+    the best heading by silhouette overlap, fitted with the shape, then each arm's variants."""
+    hull = visual_hull(cams, sils, up)
+    if hull is None:
+        return None
+    if shape is None:  # sized to the hull's height; without shape estimation the asset's mean body
+        shape = shape_for_height(model, hull.height) if config.shape else np.zeros(model.n_shape)
+    masks = half_masks(cams, sils)
+    n_it = max(config.init_iterations // 2, 1)
+    best = min((fitter.fit(views, x0, None, shape=False, iterations=n_it)
+                for x0 in initial_guesses(model, hull, up, shape, config.init_headings)),
+               key=lambda r: silhouette_mismatch(fitter, r.params, cams, masks))
+    best = fitter.fit(views, best.params, None, shape=config.shape, iterations=config.init_iterations)
+    best, _ = search_arms(fitter, model, views, cams, masks, best, n_it)
+    return fitter.fit(views, best.params, memory, shape=config.shape, iterations=config.init_iterations)
