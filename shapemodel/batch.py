@@ -33,6 +33,8 @@ import dataclasses
 import hashlib
 import json
 import time
+import zipfile
+import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -120,57 +122,71 @@ def _prior_digest(prior: ShapePrior) -> str:
 
 
 # ------------------------------------------------------------------ cache
-def _save_result(path: Path, result: ScanResult, key: str) -> None:
-    meta = {"scan_id": result.scan_id, "scan_path": result.scan_path, "landmark_path": result.landmark_path,
-            "units": result.frame.units, "up": result.frame.up, "detected": result.frame.detected,
-            "qa": result.qa, "passed": result.passed, "problems": result.problems}
+def _write_cache(path: Path, key: str, meta: dict, **arrays: np.ndarray) -> None:
+    """Cache entry ``path``: ``arrays`` with the ``key`` they were made for and JSON ``meta`` (atomic)."""
     with atomic_path(path, overwrite=True) as tmp:
         with open(tmp, "wb") as fh:
-            np.savez(fh, key=np.array(key), meta=np.array(json.dumps(meta)),
-                     vertices_canonical=result.vertices_canonical, landmarks_canonical=result.landmarks_canonical,
-                     vertex_distance_mm=result.vertex_distance_mm, filled=result.filled)
+            np.savez(fh, key=np.array(key), meta=np.array(json.dumps(meta)), **arrays)
 
 
-def _load_result(path: Path, key: str) -> ScanResult | None:
-    """The cached result at ``path`` if it was made with ``key``; None otherwise (missing, stale, corrupt)."""
+def _read_cache(path: Path, key: str) -> tuple[dict, dict[str, np.ndarray]] | None:
+    """(meta, arrays) of the cache entry at ``path`` if it was made with ``key``; None otherwise (missing,
+    stale, corrupt). No pickles are loaded."""
     try:
         with np.load(path, allow_pickle=False) as z:
             if str(z["key"]) != key:
                 return None
-            meta = json.loads(str(z["meta"]))
-            frame = ScanFrame(meta["units"], meta["up"], meta["detected"])
-            v = z["vertices_canonical"].astype(np.float64)
-            return ScanResult(
-                scan_id=meta["scan_id"], scan_path=meta["scan_path"], landmark_path=meta["landmark_path"],
-                vertices=frame.from_canonical(v), vertices_canonical=v, frame=frame,
-                landmarks_canonical=z["landmarks_canonical"].astype(np.float64),
-                vertex_distance_mm=z["vertex_distance_mm"].astype(np.float64), filled=z["filled"].astype(bool),
-                qa=meta["qa"], passed=bool(meta["passed"]), problems=list(meta["problems"]),
-            )
-    except (OSError, KeyError, ValueError, json.JSONDecodeError):
+            return json.loads(str(z["meta"])), {n: z[n] for n in z.files if n not in ("key", "meta")}
+    except (OSError, EOFError, KeyError, ValueError, zipfile.BadZipFile, zlib.error):  # JSONDecodeError is a ValueError
+        return None
+
+
+def _save_result(path: Path, result: ScanResult, key: str) -> None:
+    meta = {"scan_id": result.scan_id, "scan_path": result.scan_path, "landmark_path": result.landmark_path,
+            "units": result.frame.units, "up": result.frame.up, "detected": result.frame.detected,
+            "qa": result.qa, "passed": result.passed, "problems": result.problems}
+    _write_cache(path, key, meta, vertices_canonical=result.vertices_canonical,
+                 landmarks_canonical=result.landmarks_canonical, vertex_distance_mm=result.vertex_distance_mm,
+                 filled=result.filled)
+
+
+def _load_result(path: Path, key: str) -> ScanResult | None:
+    """The cached result at ``path`` if it was made with ``key``; None otherwise."""
+    entry = _read_cache(path, key)
+    if entry is None:
+        return None
+    meta, z = entry
+    try:
+        frame = ScanFrame(meta["units"], meta["up"], meta["detected"])
+        v = z["vertices_canonical"].astype(np.float64)
+        return ScanResult(
+            scan_id=meta["scan_id"], scan_path=meta["scan_path"], landmark_path=meta["landmark_path"],
+            vertices=frame.from_canonical(v), vertices_canonical=v, frame=frame,
+            landmarks_canonical=z["landmarks_canonical"].astype(np.float64),
+            vertex_distance_mm=z["vertex_distance_mm"].astype(np.float64), filled=z["filled"].astype(bool),
+            qa=meta["qa"], passed=bool(meta["passed"]), problems=list(meta["problems"]),
+        )
+    except (KeyError, ValueError, TypeError):
         return None
 
 
 def _save_template(path: Path, t: Template, key: str) -> None:
     meta = {"names": list(t.landmark_names), "units": t.source_frame.units, "up": t.source_frame.up,
             "detected": t.source_frame.detected, "source": t.source, "derived": t.derived_landmarks}
-    with atomic_path(path, overwrite=True) as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, key=np.array(key), meta=np.array(json.dumps(meta)), vertices=t.vertices, faces=t.faces,
-                     landmark_faces=t.landmark_faces, landmark_barycentrics=t.landmark_barycentrics)
+    _write_cache(path, key, meta, vertices=t.vertices, faces=t.faces, landmark_faces=t.landmark_faces,
+                 landmark_barycentrics=t.landmark_barycentrics)
 
 
 def _load_template(path: Path, key: str) -> Template | None:
+    entry = _read_cache(path, key)
+    if entry is None:
+        return None
+    meta, z = entry
     try:
-        with np.load(path, allow_pickle=False) as z:
-            if str(z["key"]) != key:
-                return None
-            meta = json.loads(str(z["meta"]))
-            return Template(z["vertices"].astype(np.float64), z["faces"].astype(np.int64), tuple(meta["names"]),
-                            z["landmark_faces"].astype(np.int64), z["landmark_barycentrics"].astype(np.float64),
-                            ScanFrame(meta["units"], meta["up"], meta["detected"]), meta["source"],
-                            meta["derived"])
-    except (OSError, KeyError, ValueError, json.JSONDecodeError):
+        return Template(z["vertices"].astype(np.float64), z["faces"].astype(np.int64), tuple(meta["names"]),
+                        z["landmark_faces"].astype(np.int64), z["landmark_barycentrics"].astype(np.float64),
+                        ScanFrame(meta["units"], meta["up"], meta["detected"]), meta["source"], meta["derived"])
+    except (KeyError, ValueError, TypeError):
         return None
 
 
