@@ -56,6 +56,24 @@ class TrackLog:
     lost: np.ndarray
     frames: list[FrameRecord] = field(default_factory=list)
 
+    @property
+    def tracked(self) -> np.ndarray:
+        """(F,) bool: frames with parameters."""
+        return np.isfinite(self.params).all(axis=1)
+
+    def filled(self) -> np.ndarray:
+        """(F, P) parameters where a frame without any takes the last tracked one's (before the first
+        tracked frame: the first one's), for the exports."""
+        out = self.params.copy()
+        ok = np.flatnonzero(self.tracked)
+        if ok.size == 0:
+            return out
+        for f in range(out.shape[0]):
+            if not np.isfinite(out[f]).all():
+                prev = ok[ok < f]
+                out[f] = out[prev[-1] if prev.size else ok[0]]
+        return out
+
 
 @dataclass
 class ContourErrors:
@@ -130,27 +148,14 @@ def num(v) -> float | None:
     return round(v, 6) if math.isfinite(v) else None
 
 
-def _fill_missing(params: np.ndarray) -> np.ndarray:
-    """Frames before the first tracked one take its parameters (for the exports)."""
-    out = params.copy()
-    ok = np.flatnonzero(np.isfinite(out).all(axis=1))
-    if ok.size == 0:
-        return out
-    for f in range(out.shape[0]):
-        if not np.isfinite(out[f]).all():
-            prev = ok[ok < f]
-            out[f] = out[prev[-1] if prev.size else ok[0]]
-    return out
-
-
 def write_outputs(out_dir: Path, seq_dir: Path, asset: BodyAsset, model: BodyModel, config: TrackConfig, rig: Rig,
                   log: TrackLog, overwrite: bool) -> TrackSummary:
     """Write the outputs of one tracked sequence into ``out_dir`` and return its summary."""
     L = model.layout
-    tracked = np.isfinite(log.params).all(axis=1)
-    filled = _fill_missing(log.params)
+    tracked = log.tracked
+    filled = log.filled()
     fps = config.fps or _video_fps(rig) or 30.0
-    summary = summarise(seq_dir, asset, model, config, rig, filled, tracked, log)
+    summary = summarise(seq_dir, asset, model, config, rig, log)
     if tracked.any():
         translation = filled[:, L.translation]
         rotation = filled[:, L.rotation]
@@ -192,10 +197,9 @@ def _video_fps(rig: Rig) -> float:
     return fps if math.isfinite(fps) and fps > 0 else 0.0
 
 
-def summarise(seq_dir: Path, asset: BodyAsset, model: BodyModel, config: TrackConfig, rig: Rig, params: np.ndarray,
-              tracked: np.ndarray, log: TrackLog) -> TrackSummary:
-    """The ``TrackSummary`` of a sequence from its log and its gap-filled parameters ``params`` (F, P)
-    (``tracked`` (F,) marks the frames that were tracked)."""
+def summarise(seq_dir: Path, asset: BodyAsset, model: BodyModel, config: TrackConfig, rig: Rig,
+              log: TrackLog) -> TrackSummary:
+    """The ``TrackSummary`` of a sequence from its log (outputs and warnings are added by the writer)."""
     per_frame = log.frames
     contour_err = log.contour_error
     totals = np.array([p.timings_ms.get("total", np.nan) for p in per_frame])
@@ -222,7 +226,7 @@ def summarise(seq_dir: Path, asset: BodyAsset, model: BodyModel, config: TrackCo
         stature_m=final_stature,
         stature_m_per_frame=statures,
         shape_converged_frame=conv,
-        shape=[float(v) for v in params[-1, model.layout.shape]] if tracked.any() else None,
+        shape=[float(v) for v in log.filled()[-1, model.layout.shape]] if log.tracked.any() else None,
         contour_error_px=ContourErrors(
             mean=num(np.nanmean(frame_mean)) if any_mean else None,
             per_camera=per_cam,
