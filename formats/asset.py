@@ -18,7 +18,11 @@ from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
-import scipy.sparse
+
+try:
+    import scipy.sparse as _sparse
+except ImportError:  # Blender bundles numpy but not scipy: dense matrices instead (statbody/blender)
+    _sparse = None
 
 SCHEMA = "statbody-asset"
 FORMAT_VERSION = "1.0"
@@ -121,21 +125,18 @@ class BodyAsset:
 
     # ------------------------------------------------------- derived matrices
     @cached_property
-    def joint_regressor(self) -> scipy.sparse.csr_matrix:
-        """(J, k) sparse joint regressor."""
-        return scipy.sparse.csr_matrix(
-            (self.regressor_weights.astype(np.float64), self.regressor_indices, self.regressor_indptr),
-            shape=(self.n_joints, self.n_vertices),
-        )
+    def joint_regressor(self) -> "scipy.sparse.csr_matrix":
+        """(J, k) sparse joint regressor (a dense float64 array where scipy is not installed)."""
+        data = (self.regressor_weights.astype(np.float64), self.regressor_indices, self.regressor_indptr)
+        return _csr(data, (self.n_joints, self.n_vertices))
 
     @cached_property
-    def skin_weight_matrix(self) -> scipy.sparse.csr_matrix:
-        """(k, J) sparse float64 skin weights (``.toarray()`` for the dense matrix)."""
+    def skin_weight_matrix(self) -> "scipy.sparse.csr_matrix":
+        """(k, J) sparse float64 skin weights (``.toarray()`` for the dense matrix; a dense array where
+        scipy is not installed)."""
         k, n = self.skin_joint_indices.shape
-        return scipy.sparse.csr_matrix(
-            (self.skin_joint_weights.astype(np.float64).ravel(), self.skin_joint_indices.ravel(), np.arange(0, k * n + 1, n)),
-            shape=(k, self.n_joints),
-        )
+        data = (self.skin_joint_weights.astype(np.float64).ravel(), self.skin_joint_indices.ravel(), np.arange(0, k * n + 1, n))
+        return _csr(data, (k, self.n_joints))
 
     @cached_property
     def shape_basis(self) -> np.ndarray:
@@ -247,6 +248,18 @@ class BodyAsset:
         g[..., :3, 3] = pos
         g[..., 3, 3] = 1.0
         return g
+
+
+def _csr(data: tuple[np.ndarray, np.ndarray, np.ndarray], shape: tuple[int, int]):
+    """CSR matrix from (values, column indices, row pointers): scipy's, or the same as a dense array
+    when scipy is absent (duplicate entries are summed in both)."""
+    if _sparse is not None:
+        return _sparse.csr_matrix(data, shape=shape)
+    values, columns, indptr = data
+    dense = np.zeros(shape)
+    rows = np.repeat(np.arange(shape[0]), np.diff(indptr))
+    np.add.at(dense, (rows, columns), values)
+    return dense
 
 
 def rodrigues(axis_angle: np.ndarray) -> np.ndarray:

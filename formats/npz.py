@@ -22,8 +22,12 @@ MAX_MEMBER_BYTES = 2 << 30  # refuse members that would decompress to more than 
 ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)
 
 
-def read_npz_arrays(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
-    """Raw arrays and metadata of an asset npz, with container-level errors turned into AssetError."""
+def read_npz_members(path: str | Path) -> dict[str, np.ndarray]:
+    """Every array of an untrusted npz archive (asset, track, ...), with container-level errors as AssetError.
+
+    Refuses members that are not ``.npy`` arrays, would decompress to more than 2 GiB, fail their CRC or
+    hold pickled objects; never loads pickles.
+    """
     path = Path(path)
     if not path.is_file():
         raise AssetError(path, ["file not found"])
@@ -31,7 +35,7 @@ def read_npz_arrays(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
         with zipfile.ZipFile(path) as zf:
             for info in zf.infolist():
                 if not info.filename.endswith(".npy"):
-                    raise AssetError(path, [f"unexpected member {info.filename!r} (an asset npz holds only .npy arrays)"])
+                    raise AssetError(path, [f"unexpected member {info.filename!r} (a statbody npz holds only .npy arrays)"])
                 if info.file_size > MAX_MEMBER_BYTES:
                     raise AssetError(path, [f"member {info.filename!r} would decompress to {info.file_size} bytes"])
             bad = zf.testzip()
@@ -50,6 +54,13 @@ def read_npz_arrays(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
         raise
     except (zipfile.BadZipFile, zipfile.LargeZipFile, zlib.error, EOFError, OSError, ValueError, KeyError) as exc:
         raise AssetError(path, [f"not a readable npz archive (truncated or corrupt): {exc}"]) from None
+    return arrays
+
+
+def read_npz_arrays(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
+    """Raw arrays and metadata of an asset npz, with container-level errors turned into AssetError."""
+    path = Path(path)
+    arrays = read_npz_members(path)
     if "metadata" not in arrays:
         raise AssetError(path, ["missing 'metadata' (a JSON string)"])
     meta_raw = arrays.pop("metadata")

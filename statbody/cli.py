@@ -504,6 +504,29 @@ def run_demo(args) -> int:
     return 0
 
 
+# ------------------------------------------------------------------ blender-addon
+def add_blender_addon(sub) -> None:
+    p = sub.add_parser(
+        "blender-addon",
+        help="write the Blender add-on (extension zip for Blender 4.2+)",
+        description="Write the statbody Blender add-on as an extension zip: import a body asset (.npz/.usd) as a mesh "
+        "with one shape key per component (-5..+5 sigma) and an armature whose rest joints follow the shape, a "
+        "body-shape panel with live measurements, and tracked motion (track.npz, motion.bvh) as keyframes. Install it "
+        "in Blender with Edit > Preferences > Get Extensions > Install from Disk (docs/blender.md).",
+    )
+    p.add_argument("-o", "--out", default="statbody_blender.zip", help="output zip (default: %(default)s)")
+    p.add_argument("--overwrite", action="store_true", help="replace the output file if it exists")
+    p.set_defaults(func=run_blender_addon)
+
+
+def run_blender_addon(args) -> int:
+    from .blender.package import write_addon_zip
+
+    path = write_addon_zip(args.out, overwrite=args.overwrite)
+    print(f"wrote {path}; install it in Blender 4.2+: Edit > Preferences > Get Extensions > Install from Disk")
+    return 0
+
+
 # ---------------------------------------------------------------------- main
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -513,7 +536,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"statbody {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for add in (add_validate, add_info, add_export, add_register, add_build, add_track, add_synth, add_view, add_demo):
+    for add in (add_validate, add_info, add_export, add_register, add_build, add_track, add_synth, add_view, add_demo, add_blender_addon):
         add(sub)
     return parser
 
