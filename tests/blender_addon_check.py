@@ -10,7 +10,7 @@ REQUEST.json, phase "main"::
     {"phase": "main", "zip": "statbody_blender.zip", "asset": "body.npz", "out": "main.npz",
      "cases": [{"shape": [t], "pose": [[J x 3]], "translation": [3], "shape_first": true}, ...],
      "bad_files": ["broken.npz", ...], "fbx": "body.fbx", "blend": "body.blend",
-     "track": "track.npz", "bvh": "motion.bvh", "bvh_shape": [t]}
+     "track": "track.npz", "bvh": "motion.bvh", "bvh_shape": [t], "usd": "body.usda"}
 
 phase "reopen": ``{"phase": "reopen", "blend": ..., "shape": [t], "out": ...}`` enables the installed
 add-on, opens the saved file and moves the sliders. Positions are in Blender world space (metres).
@@ -38,6 +38,8 @@ sys.meta_path.insert(0, _Block())
 
 import bpy  # noqa: E402
 import numpy as np  # noqa: E402
+
+bpy.utils.expose_bundled_modules()  # Blender's own Python modules (its USD ``pxr``), as inside Blender
 
 ADDON = "bl_ext.user_default.statbody_blender"
 
@@ -82,6 +84,13 @@ def set_pose(arm, names, pose, translation, rest_frame_root) -> None:
         pb.rotation_axis_angle = (angle, *axis)
     arm.pose.bones[names[0]].location = np.asarray(rest_frame_root).T @ np.asarray(translation, np.float64)
     bpy.context.view_layer.update()
+
+
+def rest_error(rig, body, arm, names) -> float:
+    """Largest distance (m) of the rest joints from the regressed joints of the current shape."""
+    asset = rig.asset_of(body)
+    joints = asset.joints_of(asset.shaped_vertices(rig.current_shape(body)))
+    return float(np.abs(rest_heads(arm, names) - joints).max())
 
 
 def shape_values(body, t) -> np.ndarray:
@@ -149,6 +158,29 @@ def main_phase(req: dict, out: dict) -> None:
     out["case_joints"], out["case_rest_joints"] = np.array(posed), np.array(rest)
     out["case_status"] = np.array(rig.status.get(body.name, ""))
 
+    # the joints follow whatever mode the user is in: pose mode stays pose mode (and keeps the pose), a
+    # hidden armature stays hidden, mesh edit mode defers the update until it is left
+    modes = []
+    bpy.context.view_layer.objects.active = arm
+    bpy.ops.object.mode_set(mode="POSE")
+    set_slider_values(body, np.full(t, 1.5))
+    modes.append([arm.mode == "POSE" and bpy.context.object == arm, rest_error(rig, body, arm, names)])
+    bpy.ops.object.mode_set(mode="OBJECT")
+    bpy.context.view_layer.objects.active = body
+    arm.hide_set(True)
+    set_slider_values(body, np.full(t, -1.0))
+    modes.append([arm.hide_get(), rest_error(rig, body, arm, names)])
+    arm.hide_set(False)
+    bpy.ops.object.mode_set(mode="EDIT")
+    set_slider_values(body, np.full(t, 0.5))
+    modes.append([rig.status[body.name].startswith("joints update when"), -rest_error(rig, body, arm, names)])
+    bpy.ops.object.mode_set(mode="OBJECT")
+    bpy.context.view_layer.update()
+    modes.append([bpy.context.mode == "OBJECT", rest_error(rig, body, arm, names)])
+    out["mode_checks"] = np.array(modes, dtype=np.float64)
+    set_slider_values(body, req["cases"][-1]["shape"])
+    out["case_vertices_again"] = world_vertices(body)
+
     # live measurements of the panel, at the last case's shape
     out["measurements"] = np.array(json.dumps(rig.measurements(body)))
 
@@ -161,6 +193,27 @@ def main_phase(req: dict, out: dict) -> None:
     out["reset_rest_joints"] = rest_heads(arm, names)
     set_slider_values(body, req["cases"][-1]["shape"])
     out["final_case_shape"] = shape_values(body, t)
+
+    # cost of a slider change (shape keys + depsgraph update), with and without the joint update
+    if req.get("timing"):
+        import time
+
+        rng = np.random.default_rng(0)
+        shapes = rng.uniform(-3, 3, (int(req["timing"]), t))
+        timings = {}
+        for label in ("with_joint_update", "without_joint_update"):
+            handlers = bpy.app.handlers.depsgraph_update_post
+            if label == "without_joint_update":
+                handlers.remove(rig.on_depsgraph_update)
+            start = time.perf_counter()
+            for b in shapes:
+                set_slider_values(body, b)
+                world_vertices(body)
+            timings[label] = (time.perf_counter() - start) / len(shapes)
+            if label == "without_joint_update":
+                handlers.append(rig.on_depsgraph_update)
+        out["timing_s"] = np.array([timings["with_joint_update"], timings["without_joint_update"]])
+        set_slider_values(body, req["cases"][-1]["shape"])
 
     # save (sliders not animated); the reopen phase moves them in a fresh process
     bpy.ops.wm.save_as_mainfile(filepath=req["blend"], copy=True)
@@ -226,6 +279,14 @@ def main_phase(req: dict, out: dict) -> None:
         scene.frame_set(f)
         bvh_j.append(heads(arm2, names))
     out["bvh_joints"] = np.array(bvh_j)
+
+    # a USD asset imports as the same body
+    res, err = call(bpy.ops.statbody.import_body, filepath=req["usd"])
+    out["usd_result"], out["usd_error"] = res, err
+    body3 = bpy.context.object
+    out["usd_checksum"] = str(body3["statbody_checksum"])
+    out["usd_rest_vertices"] = world_vertices(body3)
+    out["usd_shape_key_names"] = np.array([k.name for k in body3.data.shape_keys.key_blocks])
     out["joint_names"] = np.array(names)
     del addon
 

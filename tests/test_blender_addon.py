@@ -24,6 +24,7 @@ import pytest
 import statbody
 from formats import default_asset_path, load_asset
 from formats.summary import validate_files
+from formats.usd import write_usd
 from statbody.blender.package import FORMATS_DIR, VENDORED, addon_members, write_addon_zip
 
 from conftest import shared_path
@@ -189,6 +190,9 @@ def test_quaternion_conversions_round_trip(addon):
     assert np.abs(r1 - r2).max() < 1e-9
     back = motion.quaternion_to_axis_angle(q)
     assert np.abs(_quat_matrix(motion.axis_angle_to_quaternion(back)) - r1).max() < 1e-9
+    assert motion.frame_rate(0.03333333, "0.03333333") == 30.0 and motion.frame_rate(1 / 29.97, "0.033366700") != 30.0
+    assert motion.frame_rate(0.03336667, "0.03336667") == pytest.approx(30000 / 1001, rel=1e-15)
+    assert motion.frame_rate(0.04, "0.04") == 25.0 and motion.frame_rate(0.0123, "0.012300000") == pytest.approx(1 / 0.0123)
     assert motion.scene_rate(30.0) == (30, 1.0)
     fps, base = motion.scene_rate(29.97)
     assert fps / base == pytest.approx(29.97, rel=1e-12)
@@ -283,7 +287,8 @@ def blender(asset, addon_zip, dev_track, tmp_path_factory):
     bodies, motions = bad_files(d, asset)
     with np.load(dev_track / "track.npz") as z:
         bvh_shape = z["shape"][-1].tolist()
-    main = run_check({"phase": "main", "zip": str(addon_zip), "asset": str(body_file), "out": str(d / "main.npz"),
+    write_usd(asset, d / "body.usda")
+    main = run_check({"phase": "main", "usd": str(d / "body.usda"), "zip": str(addon_zip), "asset": str(body_file), "out": str(d / "main.npz"),
                       "cases": cases, "bad_files": bodies, "bad_motions": motions, "fbx": str(d / "body.fbx"),
                       "blend": str(d / "body.blend"), "track": str(dev_track / "track.npz"),
                       "bvh": str(dev_track / "motion.bvh"), "bvh_shape": bvh_shape}, d / "main.json", user)
@@ -347,6 +352,27 @@ def test_shape_and_pose_in_any_order_give_evaluate(blender, asset):
     assert names and str(m["case_status"]) == "joints follow the shape"
     moved = np.abs(rest - asset.joints_of(asset.mean_vertices)).max()
     assert moved > 0.02  # the shapes really move the joints
+
+
+@needs_bpy
+def test_joints_follow_in_pose_mode_hidden_and_after_edit_mode(blender):
+    (pose_mode, e1), (hidden, e2), (deferred, e3), (back, e4) = blender["main"]["mode_checks"]
+    assert pose_mode and e1 < 1e-5  # still in pose mode, with the armature active
+    assert hidden and e2 < 1e-5  # a hidden armature is updated and stays hidden
+    assert deferred and -e3 > 0.01  # in mesh edit mode the joints wait ...
+    assert back and e4 < 1e-5  # ... and follow once it is left
+    cases = blender["cases"]
+    assert np.abs(blender["main"]["case_vertices_again"] - blender["main"]["case_vertices"][-1]).max() < 1e-5
+    assert cases
+
+
+@needs_bpy
+def test_usd_asset_imports_as_the_same_body(blender, asset):
+    m = blender["main"]
+    assert str(m["usd_result"]) == "FINISHED", str(m["usd_error"])
+    assert str(m["usd_checksum"]) == asset.metadata["checksum"]
+    assert np.abs(m["usd_rest_vertices"] - asset.mean_vertices).max() < 1e-6
+    assert list(m["usd_shape_key_names"]) == list(m["shape_key_names"])
 
 
 @needs_bpy
@@ -432,7 +458,7 @@ def test_motion_bvh_drives_the_rig_like_evaluate(blender, asset):
     assert str(m["bvh_result"]) == "FINISHED", str(m["bvh_error"])
     with np.load(blender["track"] / "track.npz") as z:
         pose, translation, shape, fps = z["pose"], z["translation"], z["shape"], float(z["capture_fps"])
-    assert float(m["bvh_fps"]) == pytest.approx(fps, rel=1e-6)
+    assert float(m["bvh_fps"]) == fps
     _, joints = asset.evaluate(np.broadcast_to(shape[-1], shape.shape), pose, translation)
     err = np.abs(m["bvh_joints"] - joints).max()
     assert err < 1e-4, f"BVH-driven joints up to {err:.2e} m from BodyAsset.evaluate"

@@ -193,6 +193,7 @@ def read_bvh(path: str | Path, asset: BodyAsset, shape: np.ndarray, scale: float
     F, frame_time = int(m.group(1)), float(m.group(2))
     if F < 1 or not np.isfinite(frame_time) or frame_time <= 0:
         raise _problem(path, f"Frames {F} and Frame Time {frame_time} must be positive")
+    fps = frame_rate(frame_time, m.group(2))
     rows = body[m.end():].split("\n")
     rows = [r for r in rows if r.strip()]
     n_channels = sum(len(c) for c in channels)
@@ -236,7 +237,19 @@ def read_bvh(path: str | Path, asset: BodyAsset, shape: np.ndarray, scale: float
     absent = [n for n in ours if n not in names]
     if absent:
         notes.append(f"joint(s) {absent} are not in the BVH and stay at rest")
-    return Motion(translation, pose, None, 1.0 / frame_time, str(path), notes)
+    return Motion(translation, pose, None, fps, str(path), notes)
+
+
+def frame_rate(frame_time: float, text: str) -> float:
+    """Frames per second of a BVH ``Frame Time``: a whole or NTSC (N * 1000 / 1001) rate when the printed
+    frame time is that rate's to the digits given (0.03333333 -> 30), else 1 / frame_time."""
+    digits = len(text.split(".")[1]) if "." in text and "e" not in text.lower() else 12
+    tolerance = 0.5 * 10.0 ** -digits
+    fps = 1.0 / frame_time
+    for rate in (float(round(fps)), round(fps * 1.001) / 1.001):
+        if rate > 0 and abs(1.0 / rate - frame_time) <= tolerance:
+            return rate
+    return fps
 
 
 # ---------------------------------------------------------------------------------------- rotations
