@@ -125,13 +125,13 @@ class BodyAsset:
 
     # ------------------------------------------------------- derived matrices
     @cached_property
-    def joint_regressor(self) -> "scipy.sparse.csr_matrix":
+    def joint_regressor(self) -> _sparse.csr_matrix | np.ndarray:
         """(J, k) sparse joint regressor (a dense float64 array where scipy is not installed)."""
         data = (self.regressor_weights.astype(np.float64), self.regressor_indices, self.regressor_indptr)
         return _csr(data, (self.n_joints, self.n_vertices))
 
     @cached_property
-    def skin_weight_matrix(self) -> "scipy.sparse.csr_matrix":
+    def skin_weight_matrix(self) -> _sparse.csr_matrix | np.ndarray:
         """(k, J) sparse float64 skin weights (``.toarray()`` for the dense matrix; a dense array where
         scipy is not installed)."""
         k, n = self.skin_joint_indices.shape

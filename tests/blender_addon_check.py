@@ -38,21 +38,11 @@ sys.meta_path.insert(0, _Block())
 
 import bpy  # noqa: E402
 import numpy as np  # noqa: E402
+from blender_check import world_vertices  # noqa: E402  (this folder: bpy and numpy only)
 
 bpy.utils.expose_bundled_modules()  # Blender's own Python modules (its USD ``pxr``), as inside Blender
 
 ADDON = "bl_ext.user_default.statbody_blender"
-
-
-def world_vertices(obj) -> np.ndarray:
-    depsgraph = bpy.context.evaluated_depsgraph_get()
-    ev = obj.evaluated_get(depsgraph)
-    mesh = ev.to_mesh()
-    co = np.empty(len(mesh.vertices) * 3)
-    mesh.vertices.foreach_get("co", co)
-    ev.to_mesh_clear()
-    m = np.array(ev.matrix_world)
-    return co.reshape(-1, 3) @ m[:3, :3].T + m[:3, 3]
 
 
 def heads(arm, names) -> np.ndarray:
@@ -112,7 +102,6 @@ def main_phase(req: dict, out: dict) -> None:
     out["addon_enabled"] = ADDON in bpy.context.preferences.addons
     import importlib
 
-    addon = importlib.import_module(ADDON)
     rig = importlib.import_module(ADDON + ".rig")
     out["blocked_ok"] = "scipy" not in sys.modules and "formats" not in sys.modules
 
@@ -288,7 +277,6 @@ def main_phase(req: dict, out: dict) -> None:
     out["usd_rest_vertices"] = world_vertices(body3)
     out["usd_shape_key_names"] = np.array([k.name for k in body3.data.shape_keys.key_blocks])
     out["joint_names"] = np.array(names)
-    del addon
 
 
 def reopen_phase(req: dict, out: dict) -> None:

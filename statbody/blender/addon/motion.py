@@ -93,6 +93,16 @@ def read_track(path: str | Path, asset: BodyAsset) -> Motion:
     full = np.zeros((F, t))
     full[:, : shape.shape[1]] = shape
     notes = []
+    if "vertices" in z:  # the tracker's own evaluation: tells whether the file was made with this asset
+        v = z["vertices"]
+        if v.ndim != 3 or v.shape[1:] != (asset.n_vertices, 3) or v.shape[0] != F:
+            notes.append(f"vertices have shape {v.shape}, not ({F}, {asset.n_vertices}, 3): tracked with another body asset")
+        else:
+            ends = [0, F - 1]
+            mesh, _ = asset.evaluate(full[ends], pose[ends], translation[ends])
+            off = float(np.abs(mesh - v[ends]).max())
+            if not off <= 1e-3:
+                notes.append(f"the rig's body is {1000 * off:.1f} mm from the file's vertices: tracked with another body asset")
     if "tracked" in z and z["tracked"].shape == (F,) and not z["tracked"].astype(bool).all():
         lost = np.flatnonzero(~z["tracked"].astype(bool))
         notes.append(f"{lost.size} frame(s) were not tracked and hold their neighbours' values (first: {int(lost[0])})")

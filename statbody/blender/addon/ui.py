@@ -1,6 +1,7 @@
-"""Operators, panels and menus of the statbody add-on, and their registration."""
+"""Operators, panels and menus of the statbody add-on, and their registration.
 
-from __future__ import annotations
+(No ``from __future__ import annotations`` here: Blender reads the property annotations of the classes.)
+"""
 
 from pathlib import Path
 
@@ -82,11 +83,14 @@ class STATBODY_OT_shape_random(_BodyOperator, bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     seed: IntProperty(name="Seed", min=0, default=0)
+    advance_seed: BoolProperty(default=False, options={"HIDDEN", "SKIP_SAVE"})  # the panel's button: next click, next body
 
     def execute(self, context):
         body = rig.body_of(context.object)
         t = int(body[rig.PROP]["n_components"])
         rig.set_shape(context, body, np.clip(np.random.default_rng(self.seed).standard_normal(t), -3.0, 3.0))
+        if self.advance_seed:
+            context.scene.statbody.seed = self.seed + 1
         self.report({"INFO"}, f"random shape, seed {self.seed}")
         return {"FINISHED"}
 
@@ -157,7 +161,7 @@ class STATBODY_PT_shape(_Panel, bpy.types.Panel):
         row = layout.row(align=True)
         row.operator(STATBODY_OT_shape_reset.bl_idname, text="Reset")
         op = row.operator(STATBODY_OT_shape_random.bl_idname, text="Random")
-        op.seed = context.scene.statbody.seed
+        op.seed, op.advance_seed = context.scene.statbody.seed, True
         row.prop(context.scene.statbody, "seed", text="Seed")
         col = layout.column(align=True)
         for i, key in enumerate(rig.component_keys(body)):
