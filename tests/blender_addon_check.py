@@ -269,6 +269,13 @@ def main_phase(req: dict, out: dict) -> None:
         bvh_j.append(heads(arm2, names))
     out["bvh_joints"] = np.array(bvh_j)
 
+    # baking the shape into the mesh for export (Apply All Shape Keys): the joints stay where they are
+    bpy.context.view_layer.objects.active = body2
+    before_v, before_rest = world_vertices(body2), rest_heads(arm2, names)
+    bpy.ops.object.shape_key_remove(all=True, apply_mix=True)
+    bpy.context.view_layer.update()
+    out["baked_changes"] = np.array([np.abs(world_vertices(body2) - before_v).max(), np.abs(rest_heads(arm2, names) - before_rest).max()])
+
     # a USD asset imports as the same body
     res, err = call(bpy.ops.statbody.import_body, filepath=req["usd"])
     out["usd_result"], out["usd_error"] = res, err

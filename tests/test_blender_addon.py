@@ -428,6 +428,12 @@ def test_fbx_round_trip_keeps_bones_and_shape_keys(blender, asset):
 
 
 @needs_bpy
+def test_baking_the_shape_for_export_keeps_body_and_joints(blender):
+    vertex_change, joint_change = blender["main"]["baked_changes"]
+    assert vertex_change < 1e-5 and joint_change < 1e-7
+
+
+@needs_bpy
 def test_track_npz_plays_every_frame_like_the_tracker(blender, asset):
     m = blender["main"]
     assert str(m["track_result"]) == "FINISHED", str(m["track_error"])

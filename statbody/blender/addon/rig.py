@@ -294,6 +294,8 @@ def follow_shape(context, body) -> str:
         text = "no armature (the statbody Armature modifier has no object)"
     elif shape_is_animated(body):
         text = "shape is animated: joints stay at the motion's bind shape"
+    elif None in component_keys(body):
+        text = "component shape keys removed or renamed: joints stay where they are"
     else:
         b = current_shape(body)
         if np.array_equal(b, bind_shape(body)):
