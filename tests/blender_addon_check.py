@@ -232,6 +232,7 @@ def main_phase(req: dict, out: dict) -> None:
     out["fbx_bone_names"] = np.array([b.name for b in fbx_arm.data.bones])
     out["fbx_shape_key_names"] = np.array([k.name for k in fbx_body.data.shape_keys.key_blocks])
     out["fbx_shape_values"] = np.array([k.value for k in fbx_body.data.shape_keys.key_blocks[1:]])
+    out["fbx_slider_ranges"] = np.array([[k.slider_min, k.slider_max] for k in fbx_body.data.shape_keys.key_blocks[1:]])
     out["fbx_rest_joints"] = rest_heads(fbx_arm, names)
     for k, v in zip(fbx_body.data.shape_keys.key_blocks[1:], out["final_case_shape"]):  # FBX keeps no slider range
         k.slider_min, k.slider_max = -5.0, 5.0
