@@ -76,6 +76,34 @@ def set_pose(arm, names, pose, translation, rest_frame_root) -> None:
     bpy.context.view_layer.update()
 
 
+class Layout:
+    """Stands in for a Blender UI layout: records the labels, properties and operators drawn."""
+
+    def __init__(self, root=None):
+        self.root = root or self
+        if root is None:
+            self.text, self.props = [], []
+
+    @staticmethod
+    def panel(layout):
+        return type("Drawn", (), {"layout": layout})()
+
+    def row(self, **_kw):
+        return Layout(self.root)
+
+    column = row
+
+    def label(self, text="", **_kw):
+        self.root.text.append(text)
+
+    def prop(self, data, name, text="", **_kw):
+        self.root.props.append(f"{text}={getattr(data, name)}")
+
+    def operator(self, idname, text="", **_kw):
+        self.root.text.append(f"[{text or idname}]")
+        return type("OperatorProperties", (), {})()
+
+
 def rest_error(rig, body, arm, names) -> float:
     """Largest distance (m) of the rest joints from the regressed joints of the current shape."""
     asset = rig.asset_of(body)
@@ -172,6 +200,17 @@ def main_phase(req: dict, out: dict) -> None:
 
     # live measurements of the panel, at the last case's shape
     out["measurements"] = np.array(json.dumps(rig.measurements(body)))
+
+    # the panels and menus draw (headless Blender has no UI: a recording layout stands in for it)
+    ui = importlib.import_module(ADDON + ".ui")
+    layout = Layout()
+    for panel in (ui.STATBODY_PT_shape, ui.STATBODY_PT_measurements, ui.STATBODY_PT_motion):
+        assert panel.poll(bpy.context), panel
+        panel.draw(Layout.panel(layout), bpy.context)
+    ui._menu_import(Layout.panel(layout), bpy.context)
+    ui._menu_add(Layout.panel(layout), bpy.context)
+    out["panel_text"] = np.array(layout.text)
+    out["panel_sliders"] = np.array(layout.props)
 
     # Random (seeded) and Reset
     call(bpy.ops.statbody.shape_random, seed=3)

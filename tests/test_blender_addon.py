@@ -390,6 +390,19 @@ def test_live_measurements_are_shapemodels(blender, asset):
 
 
 @needs_bpy
+def test_panels_show_sliders_measurements_and_status(blender, asset):
+    m = blender["main"]
+    text, sliders = [str(x) for x in m["panel_text"]], [str(x) for x in m["panel_sliders"]]
+    shape_sliders = [s for s in sliders if s.startswith("pc")]
+    assert len(shape_sliders) == asset.n_components and "Seed=0" in sliders
+    assert shape_sliders[0].startswith(f"pc00  {100 * asset.explained_variance_ratio[0]:.1f}%")
+    stature = json.loads(str(m["measurements"]))["stature"]
+    assert "Stature" in text and f"{1000 * stature:.0f} mm" in text and "Volume" in text
+    assert "joints follow the shape" in text and "[Reset]" in text and "[Random]" in text
+    assert "[statbody Body (.npz, .usd)]" in text and "[statbody Motion (track.npz, .bvh)]" in text
+
+
+@needs_bpy
 def test_random_and_reset(blender, asset):
     m = blender["main"]
     expected = np.clip(np.random.default_rng(3).standard_normal(asset.n_components), -3, 3)

@@ -150,7 +150,7 @@ def build_body(context, asset: BodyAsset, source: str):
         collection.objects.link(arm)
         me = bpy.data.meshes.new(name)
         me.from_pydata(asset.mean_vertices.astype(np.float64).tolist(), [], asset.faces.tolist())
-        me.validate(verbose=False)
+        me.update()
         if hasattr(me, "shade_smooth"):
             me.shade_smooth()
         body = bpy.data.objects.new(name, me)
