@@ -190,7 +190,7 @@ def main_phase(req: dict, out: dict) -> None:
     arm.hide_set(False)
     bpy.ops.object.mode_set(mode="EDIT")
     set_slider_values(body, np.full(t, 0.5))
-    modes.append([rig.status[body.name].startswith("joints update when"), -rest_error(rig, body, arm, names)])
+    modes.append([rig.status[body.name].startswith("joints update when"), rest_error(rig, body, arm, names)])
     bpy.ops.object.mode_set(mode="OBJECT")
     bpy.context.view_layer.update()
     modes.append([bpy.context.mode == "OBJECT", rest_error(rig, body, arm, names)])

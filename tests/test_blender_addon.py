@@ -345,11 +345,10 @@ def test_shape_and_pose_in_any_order_give_evaluate(blender, asset):
     verts, joints = asset.evaluate(b, pose, np.array([c["translation"] for c in cases]))
     vertex_err = np.abs(m["case_vertices"] - verts).max(axis=(1, 2))
     assert vertex_err.max() <= 1e-4, f"vertices up to {vertex_err.max():.2e} m from BodyAsset.evaluate"
-    names = [str(n) for n in asset.joint_names]
     rest = asset.joints_of(asset.shaped_vertices(b))
     assert np.abs(m["case_rest_joints"] - rest).max() <= 1e-5  # joints_of order: the dump is in asset order
     assert np.abs(m["case_joints"] - joints).max() <= 1e-5
-    assert names and str(m["case_status"]) == "joints follow the shape"
+    assert str(m["case_status"]) == "joints follow the shape"
     moved = np.abs(rest - asset.joints_of(asset.mean_vertices)).max()
     assert moved > 0.02  # the shapes really move the joints
 
@@ -359,11 +358,10 @@ def test_joints_follow_in_pose_mode_hidden_and_after_edit_mode(blender):
     (pose_mode, e1), (hidden, e2), (deferred, e3), (back, e4) = blender["main"]["mode_checks"]
     assert pose_mode and e1 < 1e-5  # still in pose mode, with the armature active
     assert hidden and e2 < 1e-5  # a hidden armature is updated and stays hidden
-    assert deferred and -e3 > 0.01  # in mesh edit mode the joints wait ...
+    assert deferred and e3 > 0.01  # in mesh edit mode the joints wait ...
     assert back and e4 < 1e-5  # ... and follow once it is left
-    cases = blender["cases"]
+    # back at the last case's shape, the body is the last case's again (the pose survived all of it)
     assert np.abs(blender["main"]["case_vertices_again"] - blender["main"]["case_vertices"][-1]).max() < 1e-5
-    assert cases
 
 
 @needs_bpy
