@@ -203,9 +203,9 @@ def _export(stage, path: str | Path, overwrite: bool) -> Path:
         try:
             ok = stage.GetRootLayer().Export(str(tmp))
         except Tf.ErrorException as exc:
-            raise OSError(f"USD could not write {path}: {exc}") from None
+            raise OSError(f"the USD writer failed: {exc}") from None
         if not ok:
-            raise OSError(f"USD could not write {path}")
+            raise OSError("the USD writer reported a failure")
     return Path(path)
 
 

@@ -48,6 +48,21 @@ def _template_choice(args):
     return TemplateChoice(args.reference, args.template, args.template_landmarks)
 
 
+def _at_least(minimum: int):
+    """An argparse type: an integer >= ``minimum`` (anything else is a usage error naming the option)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be at least {minimum}, got {value}")
+        return value
+
+    return parse
+
+
 def _jobs_args(p: argparse.ArgumentParser, jobs: str) -> None:
     """--workers / --scheduler: where the independent ``jobs`` run."""
     p.add_argument("--workers", type=int, default=None, metavar="N", help=f"local worker processes for the {jobs} (default: one per core; 1 = in this process)")
@@ -233,7 +248,7 @@ def add_track(sub) -> None:
     p.add_argument("--gate-translation-m", type=float, default=0.02, help="no shape update while the global step exceeds this (m) (default: %(default)s)")
     p.add_argument("--gate-rotation-deg", type=float, default=4.0, help="... or the global rotation step this (deg) (default: %(default)s)")
     p.add_argument("--gate-joint-deg", type=float, default=4.0, help="body parts whose joint moves more than this (deg) do not inform the shape (default: %(default)s)")
-    p.add_argument("--max-frames", type=int, metavar="N", help="track only the first N frames")
+    p.add_argument("--max-frames", type=_at_least(1), metavar="N", help="track only the first N frames")
     p.add_argument("--fps", type=float, help="capture frame rate for the BVH/USD exports (default: the videos' rate, else 30)")
     p.add_argument("--overlays", action="store_true", help="write OUT_DIR/overlays/<cam>/*.jpg with the model's outline")
     p.add_argument("--compare-no-shape", action="store_true", help="also track without shape estimation (OUT_DIR/no_shape) and plot both contour errors")
@@ -266,6 +281,14 @@ def run_track(args) -> int:
         if isinstance(r, TrackFailure):
             failed += 1
             print(f"FAILED   {r.sequence}: {r.error}")
+            continue
+        if r.shape is None:  # not one frame tracked: the sequence failed, metrics.json says why per frame
+            failed += 1
+            flags = next((p.flags for p in r.per_frame if p.flags), [])
+            print(f"FAILED   {r.sequence}: the person was not found in any of its {r.frames} frames"
+                  + (f" (frame 0: {'; '.join(flags[:3])})" if flags else "") + f"; see {r.out_dir}/metrics.json")
+            for w in r.warnings:
+                print(f"warning: {w}")
             continue
         ce = r.contour_error_px.mean
         line = (f"tracked  {r.sequence}: {r.frames} frames, {r.fps:.1f} fps, contour error "
@@ -527,11 +550,12 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (AssetError, OutputError, FileNotFoundError, ValueError) as exc:
+    except (AssetError, OutputError, OSError, ValueError) as exc:  # OSError: files that cannot be read or written
         print(f"statbody {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"statbody {args.command}: interrupted; finished outputs were kept, nothing was left half-written", file=sys.stderr)
+        print(f"statbody {args.command}: interrupted; finished outputs were kept, nothing was left half-written; "
+              "run the same command again to resume", file=sys.stderr)
         return 130
 
 

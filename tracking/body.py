@@ -105,6 +105,10 @@ def dof_set(asset: BodyAsset, preset: str = "paper") -> DofSet:
         joints = [j for j in range(asset.n_joints) if j != root]
     else:
         names = [n.strip() for n in preset.split(",") if n.strip()]
+        unknown = [n for n in names if n not in set(asset.joint_names)]
+        if unknown:
+            raise ValueError(f"DOF list {preset!r}: no joint(s) {', '.join(map(repr, unknown))} in the asset; expected "
+                             f"paper, full or a comma list of {', '.join(asset.joint_names)}")
         joints = [asset.joint_index(n) for n in names]
         if root in joints:
             raise ValueError(f"joint {asset.joint_names[root]!r} is the root; its rotation is always tracked globally")

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -219,10 +220,15 @@ def _read_names(fs: cv2.FileStorage, path: Path) -> list[str]:
 def _open_storage(path: Path) -> cv2.FileStorage:
     if not path.is_file():
         raise CalibrationError(f"calibration file {path} not found")
+    if path.stat().st_size == 0:
+        raise CalibrationError(f"{path}: the calibration file is empty")
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error as exc:
-        raise CalibrationError(f"{path}: not a readable OpenCV YAML file ({str(exc).strip().splitlines()[-1]})") from None
+    except (cv2.error, SystemError) as exc:  # a parse error surfaces as cv2.error, or as a SystemError wrapping it
+        text = str(exc.__cause__ or exc.__context__ or exc) if isinstance(exc, SystemError) else str(exc)
+        m = re.search(r"error: \(-?\d+:([^)]*)\) (.*?)(?: in function|$)", text)
+        why = f"{m.group(1)}: {m.group(2)}" if m else (text.strip().splitlines() or ["parse error"])[-1]
+        raise CalibrationError(f"{path}: not a readable OpenCV YAML/XML file ({why})") from None
     if not fs.isOpened():
         raise CalibrationError(f"{path}: not a readable OpenCV YAML file")
     return fs

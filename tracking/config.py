@@ -81,5 +81,7 @@ class TrackConfig:
             raise ValueError(f"recheck_rise must be >= 1 (1 = search at every check), not {self.recheck_rise}")
         if self.recheck_every < 0:
             raise ValueError(f"recheck_every must be >= 0 (0 = never), not {self.recheck_every}")
+        if self.max_frames is not None and self.max_frames < 1:
+            raise ValueError(f"max_frames must be at least 1 (None = all frames), not {self.max_frames}")
         if self.distance not in DISTANCE_METHODS:
             raise ValueError(f"unknown distance method {self.distance!r}; expected one of {', '.join(DISTANCE_METHODS)}")

@@ -2,7 +2,8 @@
 
 Frames are matched by index across cameras (the n-th file in name order, or the n-th video frame).
 A camera whose files run out, whose video ends early or whose file cannot be decoded yields ``None``
-with a message for that frame instead of stopping the sequence. Every input is untrusted: decoding
+with a message for that frame instead of stopping the sequence; a video that cannot be opened at all
+leaves its camera with a ``problem`` (``tracking.rig`` then tracks without that camera). Every input is untrusted: decoding
 goes through OpenCV only.
 """
 
@@ -19,19 +20,24 @@ VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v")
 
 
 class CameraFrames:
-    """The frames of one camera: an ordered image list or a video (read sequentially)."""
+    """The frames of one camera: an ordered image list or a video (read sequentially). ``problem``: why the
+    camera has no frames at all (a video that cannot be opened), else None."""
 
     def __init__(self, name: str, files: list[Path] | None = None, video: Path | None = None):
         self.name = name
         self.files = files
         self.video = video
+        self.problem: str | None = None
         self._cap = None
         self._next = 0
         self._ended = False
+        self._count = 0
         if video is not None:
             cap = cv2.VideoCapture(str(video))
             if not cap.isOpened():
-                raise ValueError(f"camera {name}: cannot open video {video}")
+                self.problem = f"cannot open the video {video} (not a readable video file)"
+                self._ended = True
+                return
             n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
             self._count = max(n, 0)
             self._cap = cap

@@ -27,6 +27,8 @@ from .contour import rasterise
 from .rig import Rig
 
 OUTPUT_FILES = ("track.npz", "metrics.json", "motion.bvh", "motion.usda")
+# everything tracking may write into its output folder (what --overwrite replaces; nothing else is touched)
+OWNED_OUTPUTS = OUTPUT_FILES + ("stature.png", "overlays", "contour_error.png", "no_shape")
 
 
 # ------------------------------------------------------------------ records

@@ -25,16 +25,21 @@ class Rig:
 
 
 def open_rig(seq_dir: Path, config: TrackConfig, rig_file: str | Path | None = None) -> Rig:
-    """Calibration + frame sources of ``seq_dir`` matched by camera name (mismatches become warnings;
-    no usable camera is an error)."""
+    """Calibration + frame sources of ``seq_dir`` matched by camera name (mismatches, unreadable videos and
+    unreadable first frames become warnings and leave that camera out; no usable camera is an error)."""
     calib = load_calibration(seq_dir, rig_file)
     sources = list_camera_sources(seq_dir)
     warnings = []
     if not sources:
         raise ValueError(f"{seq_dir}: no camera images (expected images/<cam>/*.jpg|png or <cam>.mp4)")
+    bad = {n: f"camera {n}: {src.problem}" for n, src in sources.items() if src.problem}
+    if bad and len(bad) == len(sources):
+        raise ValueError(f"{seq_dir}: no camera has readable frames: " + "; ".join(bad.values()))
+    warnings += [f"{b}; it is ignored" for b in bad.values()]
+    sources = {n: src for n, src in sources.items() if n not in bad}
     for name in sorted(set(sources) - set(calib)):
         warnings.append(f"camera {name} has images but no calibration; it is ignored")
-    for name in [n for n in calib if n not in sources]:
+    for name in [n for n in calib if n not in sources and n not in bad]:
         warnings.append(f"camera {name} is calibrated but has no images; it is ignored")
     names = [n for n in calib if n in sources]
     if config.cameras:
@@ -48,7 +53,7 @@ def open_rig(seq_dir: Path, config: TrackConfig, rig_file: str | Path | None = N
     if not names:
         raise ValueError(f"{seq_dir}: no camera has both calibration and images (calibrated: {', '.join(calib)}; "
                          f"with images: {', '.join(sources)})")
-    cams = []
+    cams, unsized = [], []
     for n in names:
         cam = calib[n]
         first, msg = sources[n].read(0)
@@ -61,8 +66,12 @@ def open_rig(seq_dir: Path, config: TrackConfig, rig_file: str | Path | None = N
                 warnings.append(f"camera {n}: images are {w}x{h} but the calibration says {cam.width}x{cam.height}; "
                                 "frames of the wrong size are skipped")
         elif cam.width == 0:
-            raise ValueError(f"{seq_dir}: camera {n} has no image size in its calibration and its first frame is unreadable ({msg})")
+            unsized.append(f"camera {n} has no image size in its calibration and its first frame is unreadable ({msg})")
+            continue
         cams.append(cam)
+    if not cams:
+        raise ValueError(f"{seq_dir}: no usable camera: " + "; ".join(unsized))
+    warnings += [f"{u}; it is ignored" for u in unsized]
     frames = SequenceFrames({c.name: sources[c.name] for c in cams})
     backgrounds = {}
     for c in cams:

@@ -6,16 +6,21 @@ signed distance field per camera), a prediction from the previous frames (consta
 after the person was lost) is found by ``initialise.initialise``. The shape converges over the sequence
 (its information accumulates, ``ShapeMemory``) and can be frozen after N frames.
 
-Outputs in ``out_dir`` (``outputs.write_outputs``; written atomically, never over existing files unless
-``overwrite``): ``track.npz``, ``metrics.json``, ``motion.bvh``, ``motion.usda``, optional
-``overlays/<cam>/*.jpg``, ``stature.png`` and, when the run without shape estimation is done too,
-``contour_error.png``.
+Outputs in ``out_dir`` (``outputs.write_outputs``): ``track.npz``, ``metrics.json``, ``motion.bvh``,
+``motion.usda``, optional ``overlays/<cam>/*.jpg``, ``stature.png`` and, when the run without shape
+estimation is done too, ``contour_error.png``. They are written into a hidden staging folder and moved into
+``out_dir`` when complete, ``metrics.json`` last (``formats.outdir``), so a run that fails or is killed
+leaves none of them half-written. ``out_dir`` is claimed by a run marker: outputs of another run are
+replaced only with ``overwrite`` (files statbody did not write are kept), while the same command run again
+after an interruption starts over from frame 0 without ``overwrite`` (the tracker runs at tens of frames
+per second, so there is nothing worth checkpointing).
 """
 
 from __future__ import annotations
 
 import collections
 import dataclasses
+import json
 import math
 import time
 from dataclasses import dataclass
@@ -26,8 +31,9 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from formats import BodyAsset, load_asset
-from formats.atomic import check_writable, write_json
+from formats.atomic import write_json
 from formats.jobs import Mapper, serial_map
+from formats.outdir import claim, publish, remove_leftovers, staging_folder
 
 from .arms import half_masks, recheck_arms, silhouette_mismatch
 from .body import BodyModel, stature
@@ -36,7 +42,7 @@ from .config import TrackConfig
 from .fit import Fitter, FitResult, ShapeMemory
 from .initialise import initialise
 from .observe import clocks, observe, record_time
-from .outputs import (OUTPUT_FILES, FrameRecord, NoShapeComparison, TrackFailure, TrackLog, TrackSummary, num,
+from .outputs import (OWNED_OUTPUTS, FrameRecord, NoShapeComparison, TrackFailure, TrackLog, TrackSummary, num,
                       plot_comparison, write_outputs, write_overlays)
 from .rig import Rig, open_rig
 from .silhouette import Silhouette
@@ -148,27 +154,44 @@ def track_sequence(seq_dir: str | Path, out_dir: str | Path, asset: BodyAsset | 
     ``out_dir/no_shape`` and ``contour_error.png`` compares the two.
     """
     seq_dir, out_dir = Path(seq_dir), Path(out_dir)
+    check_sequence_dir(seq_dir)
+    asset = asset if isinstance(asset, BodyAsset) else load_asset(asset)
+    identity = {"sequence": str(seq_dir.absolute()), "asset": asset.metadata.get("checksum"),
+                "rig": None if rig_file is None else str(Path(rig_file).absolute()),
+                "config": json.loads(json.dumps(dataclasses.asdict(config), default=str)),
+                "compare_no_shape": compare_no_shape}
+    run = claim(out_dir, "track", identity, OWNED_OUTPUTS, overwrite)
+    try:
+        with threadpool_limits(limits=1):  # one core per sequence: BLAS threads only slow these small products down
+            summary = _track(seq_dir, out_dir, asset, config, rig_file, True, progress)
+            if compare_no_shape:
+                other = _track(seq_dir, out_dir / "no_shape", asset,
+                               dataclasses.replace(config, shape=False, overlays=False), rig_file, True, progress)
+                plot_comparison(out_dir / "contour_error.png", summary, other, True)
+                summary.no_shape = NoShapeComparison(other.fps, other.stature_m, other.contour_error_px)
+                write_json(out_dir / "metrics.json", summary.to_json(), overwrite=True)
+    except BaseException:  # failed or interrupted: no staging folder or temporary file stays behind
+        remove_leftovers(out_dir, OWNED_OUTPUTS)
+        raise
+    run.finish()
+    if run.resumed:
+        summary.warnings.append(f"{out_dir} held this same run, interrupted earlier; it was tracked again from frame 0")
+    return summary
+
+
+def check_sequence_dir(seq_dir: Path) -> None:
+    """FileNotFoundError / NotADirectoryError naming a sequence folder that is missing or a file."""
+    if seq_dir.is_file():
+        raise NotADirectoryError(f"sequence folder {seq_dir} is a file, expected a folder")
     if not seq_dir.is_dir():
         raise FileNotFoundError(f"sequence folder {seq_dir} not found")
-    asset = asset if isinstance(asset, BodyAsset) else load_asset(asset)
-    with threadpool_limits(limits=1):  # one core per sequence: BLAS threads only slow these small products down
-        summary = _track(seq_dir, out_dir, asset, config, rig_file, overwrite, progress)
-        if compare_no_shape:
-            other = _track(seq_dir, out_dir / "no_shape", asset, dataclasses.replace(config, shape=False, overlays=False),
-                           rig_file, overwrite, progress)
-            plot_comparison(out_dir / "contour_error.png", summary, other, overwrite)
-            summary.no_shape = NoShapeComparison(other.fps, other.stature_m, other.contour_error_px)
-            write_json(out_dir / "metrics.json", summary.to_json(), overwrite=True)
-    return summary
 
 
 def _track(seq_dir: Path, out_dir: Path, asset: BodyAsset, config: TrackConfig, rig_file, overwrite: bool,
            progress: bool) -> TrackSummary:
     """The frame loop over one sequence, then its outputs."""
     cv2.setNumThreads(1)  # one core per sequence; run sequences in parallel for more
-    out_dir.mkdir(parents=True, exist_ok=True)
-    for name in OUTPUT_FILES:
-        check_writable(out_dir / name, overwrite)
+    stage = staging_folder(out_dir)  # the outputs are written here, then moved into out_dir
     rig = open_rig(seq_dir, config, rig_file)
     cams = rig.cameras
     tracker = Tracker(asset, rig, config)
@@ -178,7 +201,7 @@ def _track(seq_dir: Path, out_dir: Path, asset: BodyAsset, config: TrackConfig, 
         raise ValueError(f"{seq_dir}: the cameras have no frames")
     log = TrackLog(np.full((n_frames, model.n_params), np.nan), np.full((n_frames, len(cams)), np.nan),
                    np.zeros(n_frames, dtype=bool))
-    overlay_dir = out_dir / "overlays"
+    overlay_dir = stage / "overlays"
     iterator = range(n_frames)
     if progress and n_frames > 1:
         from tqdm import tqdm
@@ -210,7 +233,10 @@ def _track(seq_dir: Path, out_dir: Path, asset: BodyAsset, config: TrackConfig, 
             flags=fr.flags,
         ))
     rig.frames.close()
-    return write_outputs(out_dir, seq_dir, asset, model, config, rig, log, overwrite)
+    summary = write_outputs(stage, seq_dir, asset, model, config, rig, log, overwrite)
+    publish(stage, out_dir, last=("metrics.json",), owned=OWNED_OUTPUTS)
+    summary.out_dir = str(out_dir)
+    return summary
 
 
 # ------------------------------------------------------------------ many sequences
@@ -242,8 +268,7 @@ def track(seq_dir: str | Path, out_dir: str | Path, asset="default", config: Tra
     """Track ``seq_dir`` (one sequence, or a folder of sequence folders run as parallel jobs through
     ``mapper``, e.g. ``statbody.jobs.make_mapper``); one ``TrackSummary`` or ``TrackFailure`` per sequence."""
     seq_dir, out_dir = Path(seq_dir), Path(out_dir)
-    if not seq_dir.is_dir():
-        raise FileNotFoundError(f"sequence folder {seq_dir} not found")
+    check_sequence_dir(seq_dir)
     if is_sequence_dir(seq_dir) or rig_file is not None:
         return [track_sequence(seq_dir, out_dir, asset, config, rig_file=rig_file, overwrite=overwrite, progress=progress,
                                compare_no_shape=compare_no_shape)]
