@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .asset import BodyAsset, asset_arrays, asset_from_arrays, with_checksum
+from .asset import ARRAY_FIELDS, BodyAsset, asset_arrays, asset_from_arrays, with_checksum
 from .atomic import atomic_path
 from .validate import AssetError, asset_problems
 
@@ -51,6 +51,10 @@ def read_npz_arrays(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
     except (zipfile.BadZipFile, zipfile.LargeZipFile, zlib.error, EOFError, OSError, ValueError, KeyError) as exc:
         raise AssetError(path, [f"not a readable npz archive (truncated or corrupt): {exc}"]) from None
     if "metadata" not in arrays:
+        if not set(arrays) & set(ARRAY_FIELDS):
+            shown = ", ".join(sorted(arrays)[:8]) + (" ..." if len(arrays) > 8 else "")
+            raise AssetError(path, [f"not a statbody asset: the npz holds array(s) {shown or '(none)'} but no 'metadata' "
+                                    "and none of the asset's fields (mean_vertices, faces, components, ...)"])
         raise AssetError(path, ["missing 'metadata' (a JSON string)"])
     meta_raw = arrays.pop("metadata")
     if meta_raw.dtype.kind != "U" or meta_raw.shape != ():

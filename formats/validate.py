@@ -17,6 +17,15 @@ JOINT_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 ORTHONORMALITY_TOL = 1e-5
 WEIGHT_SUM_TOL = 1e-4
 MAX_INFLUENCES = 8
+# a body model's mean stature (its +Z extent), metres: from a newborn to far beyond the tallest adult
+PLAUSIBLE_STATURE_M = (0.45, 3.0)
+# one standard deviation of a component moves the vertices by at most this share of the stature (RMS)
+MAX_COMPONENT_RMS_SHARE = 0.25
+# the length units a body model is often stored in by mistake, as units per metre
+LIKELY_UNITS = {"millimetres": 1000.0, "centimetres": 100.0, "inches": 1.0 / 0.0254}
+STRING_METADATA = ("schema", "format_version", "asset_version", "name", "description", "license", "units", "up_axis",
+                   "forward_axis", "handedness", "created", "creator", "checksum")
+OBJECT_METADATA = ("build_parameters", "training", "quality")
 
 
 class AssetError(ValueError):
@@ -64,7 +73,7 @@ def asset_problems(arrays: dict, metadata: dict, verify_checksum: bool = True) -
     problems = version_problems(metadata)
     if problems:
         return problems
-    problems = metadata_problems(metadata)
+    problems = metadata_problems(metadata) + metadata_type_problems(metadata) + extra_field_problems(arrays, metadata)
     missing = [n for n in list(ARRAY_FIELDS) + ["total_variance"] if n not in arrays]
     if missing:
         return problems + [f"missing field(s): {', '.join(missing)}"]
@@ -73,7 +82,8 @@ def asset_problems(arrays: dict, metadata: dict, verify_checksum: bool = True) -
         problems += check(a)
         if problems:
             return problems
-    for check in (pca_problems, skeleton_problems, regressor_problems, skinning_problems, landmark_problems):
+    for check in (pca_problems, skeleton_problems, regressor_problems, skinning_problems, landmark_problems,
+                  plausibility_problems):
         problems += check(a)
     if problems or not verify_checksum:
         return problems
@@ -90,6 +100,49 @@ def metadata_problems(metadata: dict) -> list[str]:
     if metadata.get("up_axis", UP_AXIS) != UP_AXIS:
         problems.append(f"metadata.up_axis is {metadata['up_axis']!r}, expected {UP_AXIS!r}")
     return problems
+
+
+def metadata_type_problems(metadata: dict) -> list[str]:
+    """The documented metadata keys with the wrong JSON type: text keys must be strings, ``sources`` a list
+    of ``{id, file, sha256, ...}`` objects with string values, ``build_parameters``/``training``/``quality``
+    objects. Keys the format does not document are free (a newer minor version may add some)."""
+    problems = [f"metadata.{key} must be a string, got {type(metadata[key]).__name__} {metadata[key]!r:.60}"
+                for key in STRING_METADATA if key in metadata and not isinstance(metadata[key], str)]
+    problems += [f"metadata.{key} must be a JSON object, got {type(metadata[key]).__name__}"
+                 for key in OBJECT_METADATA if key in metadata and not isinstance(metadata[key], dict)]
+    if "sources" in metadata:
+        sources = metadata["sources"]
+        if not isinstance(sources, list):
+            problems.append(f"metadata.sources must be a list of {{id, file, sha256}} objects, got "
+                            f"{type(sources).__name__} {sources!r:.60}")
+        else:
+            for i, src in enumerate(sources):
+                if not isinstance(src, dict):
+                    problems.append(f"metadata.sources[{i}] must be an {{id, file, sha256}} object, got {type(src).__name__}")
+                    break
+                bad = [k for k in ("id", "file", "sha256") if not isinstance(src.get(k), str)]
+                bad += [k for k, v in src.items() if k not in bad and not isinstance(v, str)]
+                if bad:
+                    problems.append(f"metadata.sources[{i}] lacks or mistypes {', '.join(bad)} (strings expected)")
+                    break
+    return problems
+
+
+def extra_field_problems(arrays: dict, metadata: dict) -> list[str]:
+    """Arrays the format does not define. A file of a newer minor version may carry optional fields this
+    reader does not know (they are ignored, docs/asset-format.md: Versioning); in a file of this reader's
+    version or older, an unknown array is a problem (a foreign or edited file)."""
+    extra = sorted(set(arrays) - set(ARRAY_FIELDS) - {"total_variance"})
+    if not extra:
+        return []
+    try:
+        minor = parse_format_version(metadata.get("format_version"))[1]
+    except ValueError:
+        minor = None
+    if minor is not None and minor > parse_format_version(FORMAT_VERSION)[1]:
+        return []
+    return [f"unknown array(s) {', '.join(map(repr, extra[:8]))}{' ...' if len(extra) > 8 else ''}: not fields of "
+            f"format {metadata.get('format_version')} (a statbody asset holds only the documented fields)"]
 
 
 def dtype_problems(a: dict) -> list[str]:
@@ -272,6 +325,34 @@ def landmark_problems(a: dict) -> list[str]:
     if lb.size and ((lb < -1e-5).any() or np.abs(lb.sum(axis=1) - 1).max() > 1e-4):
         problems.append("landmark_barycentrics must be non-negative and sum to 1")
     return problems
+
+
+def plausibility_problems(a: dict) -> list[str]:
+    """Lengths in metres with +Z up: the mean body's +Z extent (its stature) within ``PLAUSIBLE_STATURE_M``,
+    and one standard deviation of the first component moving the vertices by less than
+    ``MAX_COMPONENT_RMS_SHARE`` of it. A body stored in millimetres, centimetres or inches (or lying along
+    another axis) is named as such."""
+    lo, hi = PLAUSIBLE_STATURE_M
+    extent = np.ptp(a["mean_vertices"].astype(np.float64), axis=0)
+    stature = float(extent[2])
+    if not lo <= stature <= hi:
+        msg = (f"the mean body is {stature:.4g} m tall along +Z, not a plausible stature ({lo:g}-{hi:g} m; the "
+               "format's lengths are metres)")
+        fits = [f"{name} ({stature / k:.3g} m)" for name, k in LIKELY_UNITS.items() if lo <= stature / k <= hi]
+        lying = [f"{axis} ({extent[i]:.3g} m)" for i, axis in enumerate("XY") if lo <= extent[i] <= hi]
+        if fits:
+            msg += f": the lengths look like {' or '.join(fits)}; convert every length to metres"
+        elif lying:
+            msg += f"; the body extends along {' and '.join(lying)}: is its up axis not +Z?"
+        return [msg]
+    var = a["variances"].astype(np.float64)
+    if var.size and var.max() > 0:
+        rms = float(np.sqrt(var.max() / a["mean_vertices"].shape[0]))
+        if rms > MAX_COMPONENT_RMS_SHARE * stature:
+            return [f"one standard deviation of the first shape component moves the vertices by {rms:.3g} m (RMS), more "
+                    f"than {MAX_COMPONENT_RMS_SHARE:g} of the {stature:.3g} m stature: the variances are not in m^2 "
+                    f"(in mm^2 it would be {rms / 1000:.3g} m)"]
+    return []
 
 
 def checksum_problems(a: dict, metadata: dict) -> list[str]:

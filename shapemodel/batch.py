@@ -20,11 +20,18 @@ Output folder::
     OUT_DIR/template.ply, template_landmarks.json    the template in the reference scan's frame and units
     OUT_DIR/registrations/<id>.ply                   template topology, each in its scan's frame and units
     OUT_DIR/metrics.json                             configuration, template, per-scan QA, failures
-    OUT_DIR/run.json                                 what identifies the run (for resuming)
+    OUT_DIR/run.json                                 what identifies the run (for resuming), and whether it finished
     OUT_DIR/cache/<id>.npz, template.npz             finished work; an interrupted run resumes from it
 
-Every file is written atomically. An existing OUT_DIR from a run with other inputs or options is refused
-unless ``overwrite=True``.
+Every file is written atomically. An existing OUT_DIR holding the finished outputs of a run with other inputs
+or options is refused unless ``overwrite=True``; a run that failed or was interrupted (its ``run.json`` says
+``running``) is replaced by the next one, whatever its options (its cache entries are keyed by content,
+so nothing it finished is lost). Files statbody did not write are never touched.
+
+The template's reference scan, when not given, is the scan closest to the Procrustes mean landmark
+configuration whose mesh makes a template: the scans are tried in order of Procrustes distance, a scan that
+cannot be loaded, cleaned or closed is recorded (``metrics.json``: ``template.chosen.rejected``, and a
+warning) and the next one is tried, so one broken scan never stops the set.
 """
 
 from __future__ import annotations
@@ -41,12 +48,12 @@ from pathlib import Path
 
 import numpy as np
 
-from formats.atomic import OutputError, atomic_path, write_json
+from formats.atomic import OutputError, atomic_path, make_dir, write_json
 from formats.jobs import Mapper, serial_map
 
 from .groupwise import ShapePrior, build_prior
 from .io import MESH_SUFFIXES, ScanError, ScanFrame, write_ply
-from .landmarks import LandmarkError, find_landmark_file, landmark_array, read_landmarks
+from .landmarks import LandmarkError, landmark_array, read_landmarks, resolve_landmark_file
 from .registration import RegistrationConfig, ScanResult, register_scan
 from .template import Template, choose_reference, prepare_template, template_from_mesh, write_template
 
@@ -57,6 +64,8 @@ CACHE_VERSION = 2
 def find_scans(scans_dir: str | Path) -> dict[str, Path]:
     """{id: path} of the mesh files in ``scans_dir`` (or in its ``scans/`` folder when it has none)."""
     scans_dir = Path(scans_dir)
+    if scans_dir.is_file():
+        raise ScanError(f"scan folder {scans_dir} is a file, expected a folder (of scans, or with scans/ and landmarks/)")
     if not scans_dir.is_dir():
         raise ScanError(f"scan folder {scans_dir} does not exist")
 
@@ -293,47 +302,59 @@ class RegistrationRun:
         }
 
 
-def _check_out_dir(out_dir: Path, run_key: str, overwrite: bool) -> None:
-    run_file = out_dir / "run.json"
-    if not out_dir.exists():
-        out_dir.mkdir(parents=True)
-        return
-    if not out_dir.is_dir():
-        raise OutputError(f"{out_dir} exists and is not a folder")
+def _check_out_dir(out_dir: Path, run_key: str, overwrite: bool) -> str | None:
+    """Create ``out_dir`` or check that this run may write into it (module docstring); returns a note when
+    it replaces an unfinished run with other inputs or options."""
+    make_dir(out_dir)
     if not any(out_dir.iterdir()) or overwrite:
-        return
-    if not run_file.is_file():
+        return None
+    previous = _previous_run(out_dir)
+    if previous is None:
         raise OutputError(f"{out_dir} exists, is not empty and is not a statbody registration folder; "
                           "choose another --out or pass --overwrite")
-    try:
-        previous = json.loads(run_file.read_text()).get("run_key")
-    except (OSError, json.JSONDecodeError):
-        previous = None
-    if previous != run_key:
-        raise OutputError(f"{out_dir} holds a registration run with other scans, template or options; "
+    if previous.get("run_key") == run_key:
+        return None
+    finished = previous.get("state", "finished" if (out_dir / "metrics.json").is_file() else "running") == "finished"
+    if finished:
+        raise OutputError(f"{out_dir} holds a finished registration run with other scans, template or options; "
                           "choose another --out or pass --overwrite to replace it")
+    return (f"{out_dir} held an unfinished registration run with other scans, template or options; "
+            "this run replaces it (its cached registrations stay reusable)")
+
+
+def _previous_run(out_dir: Path) -> dict | None:
+    """The content of ``out_dir/run.json`` (None when absent or unreadable)."""
+    try:
+        data = json.loads((out_dir / "run.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) else None
 
 
 def _forget_previous_run(out_dir: Path, run_key: str) -> None:
-    """Before replacing a different run (overwrite): drop its report so it never describes our files."""
-    try:
-        previous = json.loads((out_dir / "run.json").read_text()).get("run_key")
-    except (OSError, json.JSONDecodeError):
-        previous = None
-    if previous != run_key:
+    """Before replacing a different run: drop its report so it never describes our files."""
+    if (_previous_run(out_dir) or {}).get("run_key") != run_key:
         (out_dir / "metrics.json").unlink(missing_ok=True)
 
 
-def _landmark_sets(scans: dict[str, Path], config: RegistrationConfig, errors: dict[str, str]) -> dict[str, Path]:
-    """{id: landmark file} for scans whose landmark file exists and is valid; problems go to ``errors``."""
-    found = {}
+def _landmark_sets(scans: dict[str, Path], config: RegistrationConfig, errors: dict[str, str],
+                   say: Callable[[str], None]) -> dict[str, Path]:
+    """{id: landmark file} for scans whose landmark file exists and is valid; problems go to ``errors``.
+    Scans with several agreeing landmark files (e.g. ``.pp`` and ``.csv``) are summed up in one ``say`` line."""
+    found, agreeing = {}, {}
     for sid, path in scans.items():
         try:
-            lm_path = find_landmark_file(path)
+            lm_path, others = resolve_landmark_file(path)
             landmark_array(read_landmarks(lm_path), config.scheme, lm_path)
             found[sid] = lm_path
+            if others:
+                agreeing[sid] = (lm_path, others)
         except (LandmarkError, OSError) as exc:
             errors[sid] = str(exc)
+    if agreeing:
+        kinds = sorted({f"{u.suffix} over {', '.join(o.suffix for o in others)}" for u, others in agreeing.values()})
+        say(f"{len(agreeing)} scan(s) have several landmark files that agree; used: {'; '.join(kinds)} "
+            f"(e.g. {next(iter(agreeing.values()))[0]})")
     return found
 
 
@@ -368,51 +389,36 @@ def register_dir(scans_dir: str | Path, out_dir: str | Path, config: Registratio
 
     errors: dict[str, str] = {}
     excluded: dict[str, str] = {sid: "excluded by the user" for sid in exclude}
-    landmark_files = _landmark_sets({s: p for s, p in scans.items() if s not in excluded}, config, errors)
+    landmark_files = _landmark_sets({s: p for s, p in scans.items() if s not in excluded}, config, errors, say)
     if not landmark_files:
         raise LandmarkError(f"no scan in {scans_dir} has a usable landmark file: " + "; ".join(errors.values())[:2000])
+    if reference is not None and reference not in landmark_files:
+        raise LandmarkError(f"reference scan {reference}: {errors.get(reference, 'excluded')}")
 
-    # ---- reference and template
-    procrustes = {}
+    # ---- the run's identity and folder
     if template_mesh is not None:
         template_inputs = {"mesh": file_digest(Path(template_mesh)), "landmarks": file_digest(Path(template_landmarks))}
-        chosen = {"kind": "user template", "path": str(template_mesh)}
     else:
-        if reference is None:
-            sets = {s: landmark_array(read_landmarks(p), config.scheme, p) for s, p in landmark_files.items()}
-            reference, procrustes = choose_reference(sets)
-        elif reference not in landmark_files:
-            raise LandmarkError(f"reference scan {reference}: {errors.get(reference, 'excluded')}")
-        template_inputs = {"scan": file_digest(scans[reference]), "landmarks": file_digest(landmark_files[reference])}
-        chosen = {"kind": "reference scan", "id": reference,
-                  "chosen_by": "user" if procrustes == {} else "closest to the Procrustes mean landmark configuration",
-                  "procrustes_distance": {k: round(v, 5) for k, v in procrustes.items()}}
+        template_inputs = {"reference": reference}  # None: chosen from the scans, whose digests are below
     digests = {s: file_digest(p) for s, p in scans.items()}
-    template_key = _key(CACHE_VERSION, template_inputs, config.template_vertices, config.units, config.up,
-                        config.min_component_fraction, config.scheme.to_dict())
     config_dict = config.to_dict()
-    run_key = _key(CACHE_VERSION, template_key, config_dict, qa_strict,
-                   digests)
-    _check_out_dir(out_dir, run_key, overwrite)
+    run_key = _key(CACHE_VERSION, template_inputs, config_dict, qa_strict, digests,
+                   {s: file_digest(p) for s, p in landmark_files.items()})
+    replaced = _check_out_dir(out_dir, run_key, overwrite)
+    if replaced:
+        say(replaced)
     _forget_previous_run(out_dir, run_key)
-    write_json(out_dir / "run.json", {"run_key": run_key, "scans_dir": str(scans_dir), "config": config_dict,
-                                      "template": chosen}, overwrite=True)
+    run_info = {"run_key": run_key, "state": "running", "scans_dir": str(scans_dir), "config": config_dict}
+    write_json(out_dir / "run.json", run_info, overwrite=True)
     cache = out_dir / "cache"
     cache.mkdir(exist_ok=True)
     (out_dir / "registrations").mkdir(exist_ok=True)
 
-    template = _load_template(cache / "template.npz", template_key)
-    if template is None:
-        say(f"preparing the template from {'the user mesh ' + str(template_mesh) if template_mesh else 'scan ' + reference}")
-        if template_mesh is not None:
-            template = template_from_mesh(template_mesh, template_landmarks, config.scheme, config.units, config.up,
-                                          config.landmark_tolerance_mm)
-        else:
-            template = prepare_template(scans[reference], config.scheme, config.template_vertices, config.units,
-                                        config.up, landmark_files[reference], config.min_component_fraction,
-                                        config.landmark_tolerance_mm)
-        _save_template(cache / "template.npz", template, template_key)
+    # ---- reference and template
+    template, chosen = _make_template(scans, landmark_files, config, template_choice, cache, say)
     write_template(template, out_dir, overwrite=True)
+    warnings = [f"scan {sid} could not be made into the template ({why}); the template was made from scan "
+                f"{chosen['id']} instead" for sid, why in chosen.get("rejected", {}).items()]
 
     # ---- per-scan jobs, pass by pass (cached ones are reused)
     inputs = _PassInputs(scans, landmark_files, digests, config, config_dict, cache, mapper, errors, progress, say)
@@ -447,10 +453,78 @@ def register_dir(scans_dir: str | Path, out_dir: str | Path, config: Registratio
         if stale.stem not in written:
             stale.unlink()
     run = RegistrationRun(template, results, errors, excluded, out_dir, str(scans_dir), config_dict, chosen, qa_strict,
-                          warnings=_unit_warnings(results))
+                          warnings=warnings + _cleaning_warnings(results) + _unit_warnings(results))
     run.summary = _summary(run, time.perf_counter() - t_start, prior_info)
     write_json(out_dir / "metrics.json", run.to_json(), overwrite=True)
+    write_json(out_dir / "run.json", {**run_info, "state": "finished", "template": chosen}, overwrite=True)
     return run
+
+
+def _make_template(scans: dict[str, Path], landmark_files: dict[str, Path], config: RegistrationConfig,
+                   choice: TemplateChoice, cache: Path, say: Callable[[str], None]) -> tuple[Template, dict]:
+    """The run's template (from the cache when it was made before) and how it was chosen (``metrics.json``).
+
+    Without a user template or reference, the scans are tried in order of Procrustes distance to the mean
+    landmark configuration; one whose mesh cannot be made into a template is recorded in
+    ``chosen["rejected"]`` and the next is tried. A reference scan given by the user must work.
+    """
+    def key(inputs: dict) -> str:
+        return _key(CACHE_VERSION, inputs, config.template_vertices, config.units, config.up,
+                    config.min_component_fraction, config.scheme.to_dict())
+
+    if choice.mesh is not None:
+        inputs = {"mesh": file_digest(Path(choice.mesh)), "landmarks": file_digest(Path(choice.landmarks))}
+        template = _load_template(cache / "template.npz", key(inputs))
+        if template is None:
+            say(f"preparing the template from the user mesh {choice.mesh}")
+            template = template_from_mesh(choice.mesh, choice.landmarks, config.scheme, config.units, config.up,
+                                          config.landmark_tolerance_mm)
+            _save_template(cache / "template.npz", template, key(inputs))
+        return template, {"kind": "user template", "path": str(choice.mesh)}
+    procrustes: dict[str, float] = {}
+    if choice.reference is not None:
+        candidates = [choice.reference]
+    else:
+        sets = {s: landmark_array(read_landmarks(p), config.scheme, p) for s, p in landmark_files.items()}
+        procrustes = choose_reference(sets)[1]
+        candidates = sorted(procrustes, key=lambda s: (procrustes[s], s))
+    rejected: dict[str, str] = {}
+    for sid in candidates:
+        inputs = {"scan": file_digest(scans[sid]), "landmarks": file_digest(landmark_files[sid])}
+        template = _load_template(cache / "template.npz", key(inputs))
+        if template is None:
+            say(f"preparing the template from scan {sid}")
+            try:
+                template = prepare_template(scans[sid], config.scheme, config.template_vertices, config.units,
+                                            config.up, landmark_files[sid], config.min_component_fraction,
+                                            config.landmark_tolerance_mm)
+            except (ScanError, LandmarkError) as exc:
+                if choice.reference is not None:
+                    raise
+                rejected[sid] = str(exc)
+                say(f"scan {sid} cannot be the template's reference: {exc}; trying the next closest scan")
+                continue
+            _save_template(cache / "template.npz", template, key(inputs))
+        chosen = {"kind": "reference scan", "id": sid,
+                  "chosen_by": "user" if choice.reference is not None else "closest to the Procrustes mean landmark configuration"
+                  + (" among the scans that make a template" if rejected else ""),
+                  "procrustes_distance": {k: round(v, 5) for k, v in procrustes.items()}}
+        if rejected:
+            chosen["rejected"] = rejected
+        return template, chosen
+    raise ScanError("no scan could be made into the template: " + "; ".join(f"{s}: {r}" for s, r in rejected.items())[:3000])
+
+
+def _cleaning_warnings(results: dict[str, ScanResult]) -> list[str]:
+    """One warning per scan whose mesh had vertices with non-finite coordinates (they were dropped)."""
+    out = []
+    for sid, r in sorted(results.items()):
+        n = r.qa.get("cleaning", {}).get("nonfinite_vertices", 0)
+        if n:
+            faces = r.qa["cleaning"].get("nonfinite_faces")
+            out.append(f"{r.scan_path}: {n} vertex/vertices with non-finite coordinates (NaN or inf) were dropped"
+                       + (f", with the {faces} face(s) using them" if faces is not None else ""))
+    return out
 
 
 @dataclass(frozen=True)

@@ -22,7 +22,10 @@ Stages (``docs/model.md``):
 Everything is written into a hidden sibling folder ``.<OUT_DIR name>.partial`` that becomes ``OUT_DIR``
 only when the build has succeeded, so OUT_DIR never holds a half-written asset. A build that is
 interrupted keeps that folder (its registration cache), and the next run with the same OUT_DIR resumes
-from it. An existing OUT_DIR is refused unless ``overwrite``; its registration cache is then reused.
+from it. An existing, non-empty OUT_DIR is refused unless ``overwrite``; its registration cache is then
+reused, and only statbody's own outputs in it (``BUILD_OUTPUTS``) are replaced: each is moved in from the
+staging folder by a rename (``body.npz`` and ``metrics.json`` last), stale ones of the earlier build are
+removed, and every other file in OUT_DIR (a user's notes, say) is kept.
 The same inputs and options give a bit-identical ``body.npz`` apart from ``metadata.created``.
 """
 
@@ -32,7 +35,6 @@ import dataclasses
 import datetime
 import shutil
 import time
-import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,8 +42,9 @@ from pathlib import Path
 import numpy as np
 
 from formats.asset import BodyAsset
-from formats.atomic import OutputError, write_json
+from formats.atomic import OutputError, make_dir, write_json
 from formats.jobs import Mapper, serial_map
+from formats.outdir import publish
 
 from . import evaluation, joints as jr, posture as ps, skeleton as sk
 from .batch import RegistrationRun, TemplateChoice, file_digest, find_scans, register_dir
@@ -51,6 +54,9 @@ from .skinning import heat_weights
 
 DEFAULT_COMPONENTS = 11
 POSTURE_PARALLEL_MIN = 64  # posture fitting goes through the mapper from this many scans on
+# what a build writes into OUT_DIR; --overwrite replaces these and nothing else
+BUILD_OUTPUTS = ("body.npz", "body.usda", "body.usdc", "registrations", "metrics.json", "report", "build.log", "cache",
+                 "template.ply", "template_landmarks.json", "run.json")
 
 
 @dataclass(frozen=True)
@@ -210,16 +216,13 @@ def staging_dir(out_dir: Path) -> Path:
 def check_out_dir(out_dir: Path, overwrite: bool) -> None:
     """Refuse an existing, non-empty OUT_DIR unless ``overwrite``; create its parent folder if needed and
     check that it is writable."""
-    if out_dir.exists():
+    if out_dir.exists() or out_dir.is_symlink():
         if not out_dir.is_dir():
-            raise OutputError(f"{out_dir} exists and is not a folder")
+            raise OutputError(f"the output folder {out_dir} is a file, expected a folder")
         if any(out_dir.iterdir()) and not overwrite:
-            raise OutputError(f"{out_dir} already exists; refusing to overwrite it (pass --overwrite to replace it)")
-    parent = out_dir.parent
-    if not parent.exists():
-        parent.mkdir(parents=True)
-    if not parent.is_dir():
-        raise OutputError(f"cannot write {out_dir}: {parent} is not a folder")
+            raise OutputError(f"{out_dir} already exists; refusing to overwrite it (pass --overwrite to replace "
+                              "statbody's outputs in it; other files are kept)")
+    parent = make_dir(out_dir.parent, "folder of the output folder")
     import os
 
     if not os.access(parent, os.W_OK | os.X_OK):
@@ -227,19 +230,12 @@ def check_out_dir(out_dir: Path, overwrite: bool) -> None:
 
 
 def _publish(stage: Path, out_dir: Path) -> None:
-    """Move the finished staging folder onto ``out_dir`` (replacing an existing one, already allowed)."""
-    old = None
-    if out_dir.exists():
-        old = out_dir.parent / f".{out_dir.name}.old-{uuid.uuid4().hex[:8]}"
-        out_dir.rename(old)
-    try:
+    """Move the finished staging folder onto ``out_dir``: one rename when ``out_dir`` does not exist, else
+    statbody's outputs only, replacing the earlier build's and keeping every other file (module docstring)."""
+    if not out_dir.exists():
         stage.rename(out_dir)
-    except OSError:
-        if old is not None:
-            old.rename(out_dir)
-        raise
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
+        return
+    publish(stage, out_dir, last=("body.npz", "metrics.json"), owned=BUILD_OUTPUTS)
 
 
 # ------------------------------------------------------------------------------------ stages
@@ -279,9 +275,10 @@ def build_model(scans_dir: str | Path, out_dir: str | Path, config: BuildConfig 
     try:
         result = _build(scans_dir, out_dir, stage, config, mapper, progress, say)
     except BaseException:
-        cached = list((stage / "cache").glob("*.npz")) if (stage / "cache").is_dir() else []
-        if cached:
-            say(f"build stopped; {len(cached)} cached registration(s) kept in {stage} for resuming")
+        cached = [p for p in (stage / "cache").glob("*.npz") if p.name != "template.npz"] if (stage / "cache").is_dir() else []
+        if cached or (stage / "cache" / "template.npz").is_file():
+            template = " and the template" if (stage / "cache" / "template.npz").is_file() else ""
+            say(f"build stopped; {len(cached)} cached registration(s){template} kept in {stage} for resuming")
         else:
             shutil.rmtree(stage, ignore_errors=True)
         raise
@@ -316,6 +313,8 @@ def _build(scans_dir: Path, out_dir: Path, stage: Path, config: BuildConfig, map
                        exclude=config.exclude, qa_strict=True, overwrite=True, progress=progress, log=say)
     lap("registration")
     excluded = {**{sid: f"not registered: {msg}" for sid, msg in run.errors.items()}, **dict(run.excluded)}
+    for warning in run.warnings:
+        say(f"warning: {warning}")
     for sid, reason in sorted(excluded.items()):
         say(f"left out {sid}: {reason}")
     template = run.template

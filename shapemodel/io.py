@@ -1,9 +1,13 @@
 """Body scans in: load (PLY/OBJ/STL, binary or ASCII), clean, detect units and up axis; meshes out (PLY).
 
 - :func:`load_mesh` reads a triangle mesh with trimesh (no processing) and refuses empty meshes, point
-  clouds and non-finite coordinates with a :class:`ScanError` naming the file.
-- :func:`clean_mesh` merges duplicate vertices, drops degenerate and duplicate faces, drops small
-  disconnected components ("floaters") and makes the orientation consistent and outward.
+  clouds and out-of-range face indices with a :class:`ScanError` naming the file.
+- :func:`clean_mesh` drops vertices with non-finite coordinates (NaN or inf, as some scanners write for
+  missed points) together with the faces that use them, merges duplicate vertices, drops degenerate and
+  duplicate faces, drops small disconnected components ("floaters") and makes the orientation consistent
+  and outward. It counts what it removed (:class:`CleanReport`); registration turns a non-zero count of
+  non-finite vertices into a warning naming the scan and the count (``shapemodel.batch``), since such a
+  scan is usable but its file is suspect.
 - :class:`ScanFrame` is a scan's units and up axis; ``to_canonical`` maps its coordinates into the
   canonical frame used inside the pipeline: **metres, right-handed, +Z up** (origin and heading as
   scanned), ``from_canonical`` maps back. :func:`detect_frame` finds the up axis from the head-top and
@@ -84,6 +88,7 @@ class CleanReport:
     input_vertices: int
     input_faces: int
     nonfinite_vertices: int
+    nonfinite_faces: int
     merged_vertices: int
     degenerate_faces: int
     duplicate_faces: int
@@ -126,7 +131,8 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, min_component_fraction: 
     n_in, m_in = len(v), len(f)
 
     finite = np.isfinite(v).all(axis=1)
-    f = f[finite[f].all(axis=1)]
+    finite_faces = finite[f].all(axis=1)
+    f = f[finite_faces]
     f = (np.cumsum(finite) - 1)[f]
     v = v[finite]
 
@@ -171,7 +177,8 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, min_component_fraction: 
         reoriented = len(f)
 
     report = CleanReport(
-        input_vertices=n_in, input_faces=m_in, nonfinite_vertices=int((~finite).sum()), merged_vertices=int(merged),
+        input_vertices=n_in, input_faces=m_in, nonfinite_vertices=int((~finite).sum()),
+        nonfinite_faces=int((~finite_faces).sum()), merged_vertices=int(merged),
         degenerate_faces=int(degenerate.sum()), duplicate_faces=int(duplicates), dropped_components=dropped_components,
         dropped_component_faces=dropped_faces, reoriented_faces=reoriented, vertices=len(v), faces=len(f),
     )

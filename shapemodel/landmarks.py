@@ -216,22 +216,66 @@ def write_landmarks_json(path: str | Path, names, points: np.ndarray, overwrite:
     return write_json(path, {str(n): [float(c) for c in p] for n, p in zip(names, np.asarray(points))}, overwrite)
 
 
+# landmark files of one scan agree when no landmark differs by more than this share of the landmarks' extent
+AGREEMENT_TOLERANCE = 5e-4
+
+
 def find_landmark_file(scan_path: str | Path) -> Path:
     """The landmark file of a scan: same stem, beside it or in a ``landmarks/`` folder (module docstring).
 
     Several candidates: the first in the order beside, ``landmarks/`` beside, ``../landmarks/``, and per
-    folder ``.pp``, ``.csv``, ``.json``.
+    folder ``.pp``, ``.csv``, ``.json``; the others must agree with it (:func:`resolve_landmark_file`).
     """
+    return resolve_landmark_file(scan_path)[0]
+
+
+def resolve_landmark_file(scan_path: str | Path) -> tuple[Path, list[Path]]:
+    """The landmark file used for a scan (:func:`find_landmark_file`'s order) and the other files of the same
+    stem that agree with it. Files that disagree (a landmark moved by more than ``AGREEMENT_TOLERANCE`` of
+    the landmarks' extent, or different names) or that cannot be read are a LandmarkError naming both, since
+    statbody cannot tell which one is right."""
     scan_path = Path(scan_path)
     folders = [scan_path.parent, scan_path.parent / "landmarks", scan_path.parent.parent / "landmarks"]
-    candidates = [d / f"{scan_path.stem}{s}" for d in folders for s in LANDMARK_SUFFIXES]
-    for c in candidates:
-        if c.is_file():
-            return c
-    raise LandmarkError(
-        f"no landmark file for scan {scan_path}: looked for {scan_path.stem}{{{','.join(LANDMARK_SUFFIXES)}}} in "
-        + ", ".join(str(d) for d in dict.fromkeys(folders))
-    )
+    candidates = list(dict.fromkeys(d / f"{scan_path.stem}{s}" for d in folders for s in LANDMARK_SUFFIXES))
+    found = [c for c in candidates if c.is_file()]
+    if not found:
+        raise LandmarkError(
+            f"no landmark file for scan {scan_path}: looked for {scan_path.stem}{{{','.join(LANDMARK_SUFFIXES)}}} in "
+            + ", ".join(str(d) for d in dict.fromkeys(folders))
+        )
+    used, others = found[0], found[1:]
+    if not others:
+        return used, []
+    first = read_landmarks(used)
+    pts = np.array(list(first.values()), dtype=np.float64).reshape(-1, 3)
+    finite = pts[np.isfinite(pts).all(axis=1)]
+    extent = float(np.ptp(finite, axis=0).max()) if len(finite) else 0.0
+    tol = AGREEMENT_TOLERANCE * extent
+    for other in others:
+        try:
+            points = read_landmarks(other)
+        except LandmarkError as exc:
+            raise LandmarkError(f"{scan_path}: two landmark files, {used} and {other}, and the second cannot be read "
+                                f"({exc}); remove or fix one of them") from None
+        if set(points) != set(first):
+            diff = sorted(set(points) ^ set(first))
+            raise LandmarkError(f"{scan_path}: landmark files {used} and {other} disagree: landmark(s) "
+                                f"{', '.join(diff[:6])} are in only one of them; remove or fix one of them")
+        d = {n: _gap(points[n], first[n]) for n in first}
+        worst = max(d, key=d.get)
+        if d[worst] > tol:
+            raise LandmarkError(f"{scan_path}: landmark files {used} and {other} disagree: {worst} differs by "
+                                f"{d[worst]:.4g} (in the files' units; tolerance {tol:.2g}); remove or fix one of them")
+    return used, others
+
+
+def _gap(a, b) -> float:
+    """Distance between two landmark positions; inf when only one of them has non-finite coordinates."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    ok = np.isfinite(a)
+    if (ok != np.isfinite(b)).any():
+        return math.inf
+    return float(np.linalg.norm((a - b)[ok]))
 
 
 def landmark_array(points: dict, scheme: LandmarkScheme, source: str | Path) -> np.ndarray:
