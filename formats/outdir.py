@@ -53,19 +53,34 @@ def read_marker(out_dir: Path, command: str) -> dict | None:
 @dataclass(frozen=True)
 class Claim:
     """A folder claimed by one run: ``resumed`` when it takes over the same run interrupted earlier;
-    ``removed`` lists the leftovers of killed runs (staging folders, temporary files) that were deleted."""
+    ``removed`` lists the leftovers of killed runs (staging folders, temporary files) that were deleted;
+    ``created``: the folder did not exist before; ``owned``: the command's output names."""
 
     out_dir: Path
     command: str
     run: str
     resumed: bool
     removed: tuple[str, ...]
+    created: bool
+    owned: tuple[str, ...]
 
     def finish(self) -> None:
         """Mark the run finished (its outputs are complete)."""
         previous = read_marker(self.out_dir, self.command) or {}
         write_json(marker_path(self.out_dir, self.command),
                    {**previous, "state": "finished", "finished": _now()}, overwrite=True)
+
+    def abandon(self) -> None:
+        """After a failure or an interruption: remove the staging folder and temporary files; when no
+        output of the command is in the folder, the marker too (and the folder, when this run created it and
+        it is empty), so a run that wrote nothing leaves nothing. Otherwise the marker stays ``running`` and
+        the same command run again takes the folder over."""
+        remove_leftovers(self.out_dir, self.owned)
+        if any((self.out_dir / n).exists() for n in self.owned):
+            return
+        marker_path(self.out_dir, self.command).unlink(missing_ok=True)
+        if self.created and not any(self.out_dir.iterdir()):
+            self.out_dir.rmdir()
 
 
 def claim(out_dir: str | Path, command: str, identity: dict, owned: Iterable[str], overwrite: bool) -> Claim:
@@ -74,6 +89,7 @@ def claim(out_dir: str | Path, command: str, identity: dict, owned: Iterable[str
     ``owned``: the names (files and folders) the command writes into ``out_dir``. Raises OutputError when
     the folder cannot be created, or holds such outputs of a different or finished run and not ``overwrite``.
     """
+    created = not Path(out_dir).is_dir()
     out_dir = make_dir(out_dir)
     owned = tuple(owned)
     run = run_digest(identity)
@@ -93,7 +109,7 @@ def claim(out_dir: str | Path, command: str, identity: dict, owned: Iterable[str
     write_json(marker_path(out_dir, command), {
         "command": command, "run": run, "state": "running", "started": _now(), "identity": identity,
     }, overwrite=True)
-    return Claim(out_dir, command, run, resumed, tuple(removed))
+    return Claim(out_dir, command, run, resumed, tuple(removed), created, owned)
 
 
 def remove_leftovers(out_dir: Path, owned: Iterable[str] = ()) -> list[str]:

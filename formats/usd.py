@@ -22,6 +22,7 @@ holds asset paths is refused before a stage is built, so no other file is ever o
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -202,8 +203,10 @@ def _export(stage, path: str | Path, overwrite: bool) -> Path:
     with atomic_path(path, overwrite) as tmp:
         try:
             ok = stage.GetRootLayer().Export(str(tmp))
-        except Tf.ErrorException as exc:
-            raise OSError(f"the USD writer failed: {exc}") from None
+        except Tf.ErrorException as exc:  # keep USD's own sentences, not its source locations or our temporary name
+            said = [m for m in re.findall(r" : '(.*)'\s*$", _error_text(exc, 4000, keep_lines=True), re.M)
+                    if tmp.name not in m]
+            raise OSError(f"the USD writer failed: {'; '.join(said) or _error_text(exc)}") from None
         if not ok:
             raise OSError("the USD writer reported a failure")
     return Path(path)
@@ -322,13 +325,13 @@ def layer_problems(layer) -> list[str]:
     return problems
 
 
-def _error_text(exc: Exception) -> str:
+def _error_text(exc: Exception, limit: int = 300, keep_lines: bool = False) -> str:
     """USD's error message, shortened (a corrupt file can put invalid UTF-8 into it)."""
     try:
         text = str(exc)
     except UnicodeDecodeError:
         text = "the parser's message is not valid UTF-8"
-    return " ".join(text.split())[:300]
+    return text[:limit] if keep_lines else " ".join(text.split())[:limit]
 
 
 def open_untrusted(path: str | Path):

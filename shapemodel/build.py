@@ -222,7 +222,9 @@ def check_out_dir(out_dir: Path, overwrite: bool) -> None:
         if any(out_dir.iterdir()) and not overwrite:
             raise OutputError(f"{out_dir} already exists; refusing to overwrite it (pass --overwrite to replace "
                               "statbody's outputs in it; other files are kept)")
-    parent = make_dir(out_dir.parent, "folder of the output folder")
+    if not out_dir.parent.is_dir():  # create the parents, with make_dir's messages naming OUT_DIR
+        make_dir(out_dir).rmdir()
+    parent = out_dir.parent
     import os
 
     if not os.access(parent, os.W_OK | os.X_OK):

@@ -9,11 +9,20 @@ Pipelines take a *mapper*: ``mapper(fn, items)`` yields ``(index, result)`` pair
 - otherwise ``workers`` local processes (``workers <= 1``: in this process, in order).
 
 A job whose worker process dies is retried up to ``retries`` times before it is reported as failed.
+Local workers never outlive the command: each one exits when its parent process dies (``PR_SET_PDEATHSIG``
+on Linux, else a watchdog thread that polls the parent's id), ignores Ctrl-C (the parent handles it), and
+an interrupted or abandoned map terminates its workers instead of waiting for their jobs to end.
 """
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import os
+import signal
+import sys
+import threading
+import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -29,10 +38,48 @@ class SchedulerUnreachable(ConnectionError):
     """The Dask scheduler address did not answer."""
 
 
-def _single_threaded_worker() -> None:
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+WATCHDOG_PERIOD_S = 1.0
+
+
+def _worker_init(parent_pid: int) -> None:
+    """Initialiser of every local worker: single-threaded, deaf to Ctrl-C, and gone with its parent."""
     # Each worker gets one core's worth of threads; N workers then use N cores, not N x cores.
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = "1"
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a terminal's Ctrl-C reaches the whole group; the parent acts
+    exit_with_parent(parent_pid)
+
+
+def exit_with_parent(parent_pid: int) -> None:
+    """Make this process exit when the process ``parent_pid`` (its parent) dies, however it dies."""
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+            if libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) == 0:
+                if os.getppid() != parent_pid:  # the parent died before prctl took effect
+                    os._exit(1)
+                return
+        except (OSError, AttributeError):
+            pass
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(WATCHDOG_PERIOD_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="statbody-parent-watchdog", daemon=True).start()
+
+
+def _terminate(pool: ProcessPoolExecutor) -> None:
+    """Stop ``pool`` now: cancel the queued jobs and kill the running ones' workers."""
+    processes = list(getattr(pool, "_processes", {}).values())  # no public API for this before Python 3.14
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in processes:
+        if proc.is_alive():
+            proc.kill()
+    for proc in processes:
+        proc.join(timeout=5)
 
 
 def process_map(workers: int, retries: int = 2) -> Mapper:
@@ -42,10 +89,9 @@ def process_map(workers: int, retries: int = 2) -> Mapper:
         pending = list(range(len(items)))
         attempts = dict.fromkeys(pending, 0)
         while pending:
-            with ProcessPoolExecutor(
-                max_workers=min(workers, len(pending)), initializer=_single_threaded_worker,
-                mp_context=_spawn_context(),
-            ) as pool:
+            pool = ProcessPoolExecutor(max_workers=min(workers, len(pending)), initializer=_worker_init,
+                                       initargs=(os.getpid(),), mp_context=_spawn_context())
+            try:
                 futures = {pool.submit(fn, items[i]): i for i in pending}
                 pending = []
                 waiting = set(futures)
@@ -54,15 +100,21 @@ def process_map(workers: int, retries: int = 2) -> Mapper:
                     for fut in done:
                         i = futures[fut]
                         try:
-                            yield i, fut.result()
+                            result = fut.result()
                         except BrokenProcessPool:
                             attempts[i] += 1
                             if attempts[i] > retries:
-                                yield i, WorkerDied(f"the worker process died {attempts[i]} times on job {i}")
+                                result = WorkerDied(f"the worker process died {attempts[i]} times on job {i}")
                             else:
                                 pending.append(i)
+                                continue
                         except Exception as exc:
-                            yield i, exc
+                            result = exc
+                        yield i, result
+            except BaseException:  # Ctrl-C, an error in the caller, or the caller stopped iterating
+                _terminate(pool)
+                raise
+            pool.shutdown(wait=True)
 
     return mapper
 

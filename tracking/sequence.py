@@ -33,10 +33,10 @@ from threadpoolctl import threadpool_limits
 from formats import BodyAsset, load_asset
 from formats.atomic import write_json
 from formats.jobs import Mapper, serial_map
-from formats.outdir import claim, publish, remove_leftovers, staging_folder
+from formats.outdir import claim, publish, staging_folder
 
 from .arms import half_masks, recheck_arms, silhouette_mismatch
-from .body import BodyModel, stature
+from .body import BodyModel, dof_set, stature
 from .cameras import CalibrationError, estimate_up
 from .config import TrackConfig
 from .fit import Fitter, FitResult, ShapeMemory
@@ -156,6 +156,7 @@ def track_sequence(seq_dir: str | Path, out_dir: str | Path, asset: BodyAsset | 
     seq_dir, out_dir = Path(seq_dir), Path(out_dir)
     check_sequence_dir(seq_dir)
     asset = asset if isinstance(asset, BodyAsset) else load_asset(asset)
+    dof_set(asset, config.dof)  # a bad --dof is refused before anything is written
     identity = {"sequence": str(seq_dir.absolute()), "asset": asset.metadata.get("checksum"),
                 "rig": None if rig_file is None else str(Path(rig_file).absolute()),
                 "config": json.loads(json.dumps(dataclasses.asdict(config), default=str)),
@@ -171,7 +172,7 @@ def track_sequence(seq_dir: str | Path, out_dir: str | Path, asset: BodyAsset | 
                 summary.no_shape = NoShapeComparison(other.fps, other.stature_m, other.contour_error_px)
                 write_json(out_dir / "metrics.json", summary.to_json(), overwrite=True)
     except BaseException:  # failed or interrupted: no staging folder or temporary file stays behind
-        remove_leftovers(out_dir, OWNED_OUTPUTS)
+        run.abandon()
         raise
     run.finish()
     if run.resumed:
