@@ -21,6 +21,7 @@ from __future__ import annotations
 import datetime
 import hashlib
 import json
+import re
 import shutil
 import uuid
 from collections.abc import Iterable
@@ -129,6 +130,12 @@ def remove_leftovers(out_dir: Path, owned: Iterable[str] = ()) -> list[str]:
                 continue
             removed.append(str(p.relative_to(out_dir)))
     return removed
+
+
+def unstaged(exc: OutputError) -> OutputError:
+    """``exc`` with the paths in its message moved out of the staging folder (the file the user will look
+    for is ``OUT/motion.usda``, not ``OUT/.statbody-partial/motion.usda``)."""
+    return OutputError(re.sub(rf"[/\\]{re.escape(STAGE_NAME)}(?=[/\\])", "", str(exc)))
 
 
 def staging_folder(out_dir: str | Path) -> Path:

@@ -339,11 +339,11 @@ def plausibility_problems(a: dict) -> list[str]:
         msg = (f"the mean body is {stature:.4g} m tall along +Z, not a plausible stature ({lo:g}-{hi:g} m; the "
                "format's lengths are metres)")
         fits = [f"{name} ({stature / k:.3g} m)" for name, k in LIKELY_UNITS.items() if lo <= stature / k <= hi]
-        lying = [f"{axis} ({extent[i]:.3g} m)" for i, axis in enumerate("XY") if lo <= extent[i] <= hi]
+        longest = int(np.argmax(extent))
         if fits:
             msg += f": the lengths look like {' or '.join(fits)}; convert every length to metres"
-        elif lying:
-            msg += f"; the body extends along {' and '.join(lying)}: is its up axis not +Z?"
+        elif longest < 2 and lo <= extent[longest] <= hi:
+            msg += f"; the body is longest along {'XY'[longest]} ({extent[longest]:.3g} m): is its up axis not +Z?"
         return [msg]
     var = a["variances"].astype(np.float64)
     if var.size and var.max() > 0:

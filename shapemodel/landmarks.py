@@ -262,8 +262,8 @@ def resolve_landmark_file(scan_path: str | Path) -> tuple[Path, list[Path]]:
             raise LandmarkError(f"{scan_path}: landmark files {used} and {other} disagree: landmark(s) "
                                 f"{', '.join(diff[:6])} are in only one of them; remove or fix one of them")
         d = {n: _gap(points[n], first[n]) for n in first}
-        worst = max(d, key=d.get)
-        if d[worst] > tol:
+        worst = max(d, key=d.get, default=None)
+        if worst is not None and d[worst] > tol:
             raise LandmarkError(f"{scan_path}: landmark files {used} and {other} disagree: {worst} differs by "
                                 f"{d[worst]:.4g} (in the files' units; tolerance {tol:.2g}); remove or fix one of them")
     return used, others

@@ -177,12 +177,13 @@ def test_overwrite_replaces_an_existing_build_only_when_asked(built, scan_set, t
         build_model(scan_set, out, CONFIG, progress=False)
     assert main(["build", str(scan_set), "--out", str(out), "--components", "3", "--no-progress"]) == 2
     assert (out / "precious.txt").read_text() == "keep me" and not staging_dir(out).exists()
-    # --overwrite: the old folder is replaced by a complete build (its registration cache reused)
+    # --overwrite: statbody's outputs are replaced by a complete build (its registration cache reused); the
+    # user's own file stays
     shutil.copytree(built.out_dir / "cache", out / "cache")
     code = main(["build", str(scan_set), "--out", str(out), "--components", "4", "--name", "cli-body", "--no-report",
                  "--usd", "usdc", "--workers", "1", "--overwrite", "--no-progress"])
     assert code == 0
-    assert not (out / "precious.txt").exists() and (out / "body.usdc").is_file()
+    assert (out / "precious.txt").read_text() == "keep me" and (out / "body.usdc").is_file()
     asset = load_asset(out / "body.npz")
     assert asset.n_components == 4 and asset.metadata["name"] == "cli-body"
     assert NOISY in capsys.readouterr().out  # the left-out scan is named on the console too

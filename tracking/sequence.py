@@ -31,9 +31,9 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from formats import BodyAsset, load_asset
-from formats.atomic import write_json
+from formats.atomic import OutputError, write_json
 from formats.jobs import Mapper, serial_map
-from formats.outdir import claim, publish, staging_folder
+from formats.outdir import claim, publish, staging_folder, unstaged
 
 from .arms import half_masks, recheck_arms, silhouette_mismatch
 from .body import BodyModel, dof_set, stature
@@ -171,6 +171,9 @@ def track_sequence(seq_dir: str | Path, out_dir: str | Path, asset: BodyAsset | 
                 plot_comparison(out_dir / "contour_error.png", summary, other, True)
                 summary.no_shape = NoShapeComparison(other.fps, other.stature_m, other.contour_error_px)
                 write_json(out_dir / "metrics.json", summary.to_json(), overwrite=True)
+    except OutputError as exc:  # a disk that filled up, say: named as the output the user knows
+        run.abandon()
+        raise unstaged(exc) from None
     except BaseException:  # failed or interrupted: no staging folder or temporary file stays behind
         run.abandon()
         raise
