@@ -70,7 +70,9 @@ def check_out_dir(out: Path, overwrite: bool) -> None:
         raise OutputError(f"{out} exists and is not a folder")
     if out.exists() and any(out.iterdir()) and not overwrite:
         raise OutputError(f"{out} already exists and is not empty; refusing to overwrite it (pass --overwrite)")
-    if not out.parent.exists():
+    if out.parent.exists() and not out.parent.is_dir():
+        raise OutputError(f"cannot write {out}: {out.parent} is a file, not a folder")
+    if not out.parent.is_dir():
         raise OutputError(f"cannot write {out}: folder {out.parent} does not exist")
 
 
@@ -105,7 +107,7 @@ def run_demo(out_dir: str | Path, config: DemoConfig = DemoConfig(), overwrite: 
              log: Callable[[str], None] | None = None) -> dict:
     """Run every step into ``out_dir``; returns the summary (also ``report/summary.json``)."""
     import formats
-    from formats.atomic import write_json
+    from formats.atomic import make_dir, write_json
     from formats.io import export_asset
     from shapemodel.build import BuildConfig, build_model
     from shapemodel.synthetic_scans import ScanSimConfig, simulate_scans
@@ -119,7 +121,7 @@ def run_demo(out_dir: str | Path, config: DemoConfig = DemoConfig(), overwrite: 
     say = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     out = Path(out_dir).absolute()
     check_out_dir(out, overwrite)
-    out.mkdir(exist_ok=True)
+    make_dir(out)
     workers = config.workers if config.workers is not None else (os.cpu_count() or 1)
     mapper = make_mapper(workers)
     t_start = time.perf_counter()
