@@ -114,8 +114,13 @@ def main() -> None:
                       f"marker {left['marker']}; rerun exit {code2}, complete {complete}, same track.npz "
                       f"{row['rerun_track_npz_equals_uninterrupted']}, said resumed {row['rerun_said_resumed']}, "
                       f"{t2:.1f} s ({row['rerun_over_uninterrupted']:.2f}x uninterrupted)")
-    report = {"frames": args.frames, "res": args.res, "uninterrupted_s": round(t_ref, 2), "tracker_fps": fps,
-              "trials": trials}
+    again = root / "reference-again"  # the uninterrupted command once more, to show the machine's noise
+    code, _, err, t_again = run(["track", str(seq), "--out", str(again), "--no-progress"])
+    assert code == 0, err
+    print(f"uninterrupted again: {t_again:.1f} s; same track.npz {same_npz(again / 'track.npz', reference / 'track.npz')}")
+    report = {"frames": args.frames, "res": args.res, "uninterrupted_s": round(t_ref, 2),
+              "uninterrupted_again_s": round(t_again, 2), "tracker_fps": fps,
+              "frame_loop_share_of_command": round(args.frames / fps / t_ref, 3), "trials": trials}
     if args.out:
         Path(args.out).write_text(json.dumps(report, indent=1))
     shutil.rmtree(root, ignore_errors=True)

@@ -505,9 +505,8 @@ def _make_template(scans: dict[str, Path], landmark_files: dict[str, Path], conf
                 say(f"scan {sid} cannot be the template's reference: {exc}; trying the next closest scan")
                 continue
             _save_template(cache / "template.npz", template, key(inputs))
-        chosen = {"kind": "reference scan", "id": sid,
-                  "chosen_by": "user" if choice.reference is not None else "closest to the Procrustes mean landmark configuration"
-                  + (" among the scans that make a template" if rejected else ""),
+        by = "closest to the Procrustes mean landmark configuration" + (" among the scans that make a template" if rejected else "")
+        chosen = {"kind": "reference scan", "id": sid, "chosen_by": "user" if choice.reference is not None else by,
                   "procrustes_distance": {k: round(v, 5) for k, v in procrustes.items()}}
         if rejected:
             chosen["rejected"] = rejected

@@ -277,9 +277,10 @@ def build_model(scans_dir: str | Path, out_dir: str | Path, config: BuildConfig 
     try:
         result = _build(scans_dir, out_dir, stage, config, mapper, progress, say)
     except BaseException:
-        cached = [p for p in (stage / "cache").glob("*.npz") if p.name != "template.npz"] if (stage / "cache").is_dir() else []
-        if cached or (stage / "cache" / "template.npz").is_file():
-            template = " and the template" if (stage / "cache" / "template.npz").is_file() else ""
+        cached = [p for p in (stage / "cache").glob("*.npz") if p.name != "template.npz"]  # glob of a missing folder: []
+        has_template = (stage / "cache" / "template.npz").is_file()
+        if cached or has_template:
+            template = " and the template" if has_template else ""
             say(f"build stopped; {len(cached)} cached registration(s){template} kept in {stage} for resuming")
         else:
             shutil.rmtree(stage, ignore_errors=True)

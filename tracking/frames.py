@@ -3,8 +3,8 @@
 Frames are matched by index across cameras (the n-th file in name order, or the n-th video frame).
 A camera whose files run out, whose video ends early or whose file cannot be decoded yields ``None``
 with a message for that frame instead of stopping the sequence; a video that cannot be opened at all
-leaves its camera with a ``problem`` (``tracking.rig`` then tracks without that camera). Every input is untrusted: decoding
-goes through OpenCV only.
+leaves its camera with a ``problem`` (``tracking.rig`` then tracks without that camera). Every input is
+untrusted: decoding goes through OpenCV only.
 """
 
 from __future__ import annotations

@@ -179,7 +179,8 @@ def track_sequence(seq_dir: str | Path, out_dir: str | Path, asset: BodyAsset | 
         raise
     run.finish()
     if run.resumed:
-        summary.warnings.append(f"{out_dir} held this same run, interrupted earlier; it was tracked again from frame 0")
+        summary.warnings.append(f"{out_dir} held this same run, interrupted earlier; it was tracked again from frame 0"
+                                + (f" (removed what it left: {', '.join(run.removed)})" if run.removed else ""))
     return summary
 
 
