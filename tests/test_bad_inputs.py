@@ -24,6 +24,7 @@ import fnmatch
 import hashlib
 import io
 import json
+import os
 import re
 import shutil
 import signal
@@ -158,7 +159,7 @@ class Expect:
     (stdout + stderr) must match. out: the folder to watch; replaced: glob patterns (relative paths) of
     files in it that the run may create or replace. then: checks afterwards. fault: installs a fault
     (full disk) with the monkeypatch. interrupt: (signal, trigger) to run the command as a subprocess and
-    send it the signal once ``trigger()`` is true.
+    send it the signal once ``trigger()`` is true (to its process group with ``group``).
     """
 
     argv: list[str]
@@ -169,6 +170,7 @@ class Expect:
     then: Callable[[], None] | None = None
     fault: FullDisk | None = None
     interrupt: tuple[int, Callable[[], bool]] | None = None
+    group: bool = False  # send the signal to the whole process group, as Ctrl-C in a terminal does
 
 
 def listing(folder: Path | None) -> dict[str, str]:
@@ -201,16 +203,20 @@ def run_cli(argv: list[str]) -> tuple[int, str, str]:
     return code, out.getvalue(), err.getvalue()
 
 
-def run_interrupted(argv: list[str], sig: int, trigger: Callable[[], bool], timeout: float = 120.0) -> tuple[int, str, str]:
+def run_interrupted(argv: list[str], sig: int, trigger: Callable[[], bool], group: bool = False,
+                    timeout: float = 120.0) -> tuple[int, str, str]:
     """``statbody ARGV`` as a subprocess, sent ``sig`` as soon as ``trigger()`` holds."""
     proc = subprocess.Popen([sys.executable, "-m", "statbody.cli", *map(str, argv)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, start_new_session=group)
     t0 = time.monotonic()
     while proc.poll() is None and not trigger():
         assert time.monotonic() - t0 < timeout, "the trigger never fired"
         time.sleep(0.005)
     assert proc.poll() is None, "the command ended before the signal could be sent"
-    proc.send_signal(sig)
+    if group:
+        os.killpg(proc.pid, sig)
+    else:
+        proc.send_signal(sig)
     out, err = proc.communicate(timeout=timeout)
     return proc.returncode, out, err
 
@@ -700,17 +706,19 @@ def build_stopped_counts_registrations_not_the_template(tmp, data):
                    r"build stopped; 3 cached registration\(s\) and the template kept"))
 
 
-@case()
-def build_workers_exit_when_the_command_is_killed(tmp, data):
+def _build_with_workers_interrupted(tmp, data, sig: int, group: bool) -> Expect:
+    """``build --workers 2`` sent ``sig`` once both workers run: no worker (nor multiprocessing's resource
+    tracker) may survive the command."""
     scans = copy_scans(data, tmp / "scans", SCAN_IDS[:4])
     procs: dict[str, list] = {}
 
     def workers_running() -> bool:
-        me = psutil.Process()
-        kids = [k for c in me.children() for k in c.children(recursive=True)]
+        kids = [k for c in psutil.Process().children() for k in c.children(recursive=True)]
         procs["kids"] = kids
-        return sum("multiprocessing" in " ".join(k.cmdline()) and "resource_tracker" not in " ".join(k.cmdline())
-                   for k in kids if k.is_running()) >= 2
+        with contextlib.suppress(psutil.Error):
+            return sum("multiprocessing" in " ".join(k.cmdline()) and "resource_tracker" not in " ".join(k.cmdline())
+                       for k in kids) >= 2
+        return False
 
     def then():
         deadline = time.monotonic() + 10.0
@@ -724,7 +732,19 @@ def build_workers_exit_when_the_command_is_killed(tmp, data):
 
     argv = ["build", scans, "--out", tmp / "model", "--components", "2", "--no-progress", "--workers", "2",
             "--template-vertices", "800"]
-    return Expect(argv, -signal.SIGKILL, then=then, interrupt=(signal.SIGKILL, workers_running))
+    says = (r"interrupted; .*run the same command again",) if sig == signal.SIGINT else ()
+    return Expect(argv, 130 if sig == signal.SIGINT else -sig, says, then=then, interrupt=(sig, workers_running),
+                  group=group)
+
+
+@case()
+def build_workers_exit_when_the_command_is_killed(tmp, data):
+    return _build_with_workers_interrupted(tmp, data, signal.SIGKILL, group=False)
+
+
+@case()
+def build_ctrl_c_with_workers_stops_them_without_tracebacks(tmp, data):
+    return _build_with_workers_interrupted(tmp, data, signal.SIGINT, group=True)
 
 
 # ----------------------------------------------------------------------------------------- the runner
@@ -740,7 +760,7 @@ def test_bad_input(row, data, tmp_path, monkeypatch):
     if expect.fault is not None:
         expect.fault.install(monkeypatch)
     if expect.interrupt is not None:
-        code, out, err = run_interrupted(expect.argv, *expect.interrupt)
+        code, out, err = run_interrupted(expect.argv, *expect.interrupt, group=expect.group)
     else:
         code, out, err = run_cli(expect.argv)
     text = out + err
