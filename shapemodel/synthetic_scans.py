@@ -505,7 +505,7 @@ def simulate_scans(asset: BodyAsset | str | Path, out_dir: str | Path, config: S
     this process. Refuses an ``out_dir`` holding a manifest or scans unless ``overwrite``. Returns the
     manifest path. A failed scan raises after the others are written (no manifest then).
     """
-    from formats.atomic import OutputError, write_json
+    from formats.atomic import OutputError, make_dir, write_json
 
     out = Path(out_dir)
     manifest_path = out / "manifest.json"
@@ -514,8 +514,9 @@ def simulate_scans(asset: BodyAsset | str | Path, out_dir: str | Path, config: S
     if not overwrite and (manifest_path.exists() or any((out / sub).is_dir() and any((out / sub).iterdir())
                                                        for sub in ("scans", "landmarks", "gt"))):
         raise OutputError(f"{out} already holds a scan set; refusing to overwrite it (pass --overwrite to replace it)")
+    make_dir(out)
     for sub in ("scans", "landmarks", "gt"):
-        (out / sub).mkdir(parents=True, exist_ok=True)
+        (out / sub).mkdir(exist_ok=True)
     if isinstance(asset, BodyAsset):
         asset_obj, asset_path, loaded = asset, None, asset
     else:

@@ -747,6 +747,20 @@ def build_ctrl_c_with_workers_stops_them_without_tracebacks(tmp, data):
     return _build_with_workers_interrupted(tmp, data, signal.SIGINT, group=True)
 
 
+# ----------------------------------------------------------------------------------------- synth
+@case()
+def synth_sequence_out_under_a_regular_file(tmp, data):
+    (tmp / "afile").write_text("x")
+    return Expect(["synth", "sequence", "--out", tmp / "afile" / "seq", "--frames", "2", "--res", "64x48"], 2,
+                  (r"cannot create the output folder .*afile/seq: .*afile is a file, not a folder",), out=tmp)
+
+
+@case()
+def synth_scans_out_in_a_folder_that_refuses_folders(tmp, data):
+    return Expect(["synth", "scans", "--out", "/proc/statbody-scans", "--n", "1", "--vertices", "3000", "--no-progress"],
+                  2, (r"cannot create the output folder /proc/statbody-scans: .*/proc",))
+
+
 # ----------------------------------------------------------------------------------------- the runner
 def test_table_size():
     """The table covers every class of issue 14 and the cases that already held."""

@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from formats import BodyAsset, rodrigues
-from formats.atomic import OutputError, atomic_path, write_bytes, write_json
+from formats.atomic import OutputError, atomic_path, make_dir, write_bytes, write_json
 
 from .body import BodyModel, skeleton_roles, stature
 from .cameras import Camera, look_at, write_easymocap
@@ -290,8 +290,11 @@ def synth_sequence(asset: BodyAsset, out_dir: str | Path, config: SynthConfig = 
     w, h = config.res
     if w < 32 or h < 32:
         raise ValueError(f"resolution {w}x{h} is too small")
+    if out.exists() and not out.is_dir():
+        raise OutputError(f"the output folder {out} is a file, expected a folder")
     if out.exists() and any(out.iterdir()) and not overwrite:
         raise OutputError(f"{out} exists and is not empty; refusing to overwrite it (pass overwrite / --overwrite)")
+    make_dir(out)
     rng = np.random.default_rng(config.seed)
     b = sample_shape(asset, rng, config.shape_sigma) if shape is None else np.asarray(shape, dtype=np.float64)
     if str(config.motion).lower().endswith(".bvh"):
@@ -310,7 +313,6 @@ def synth_sequence(asset: BodyAsset, out_dir: str | Path, config: SynthConfig = 
     renderer = Renderer(cams, asset.faces)
     verts, joints = asset.evaluate(np.broadcast_to(b, (frames, b.size)), poses, trans)
 
-    out.mkdir(parents=True, exist_ok=True)
     for sub in ("images", "masks"):
         for c in cams:
             (out / sub / c.name).mkdir(parents=True, exist_ok=True)
