@@ -398,21 +398,27 @@ def track_overwrite_keeps_foreign_files(tmp, data):
                   then=then)
 
 
-def _resume_after(tmp, data, sig: int, stage_file: str | None) -> Expect:
-    """Interrupt ``track`` with ``sig`` once its staging folder (or ``stage_file`` in it) exists; the same
-    command run again must finish without --overwrite."""
+def _resume_after(tmp, data, sig: int, moment: str) -> Expect:
+    """Interrupt ``track --overlays`` with ``sig`` in the frame loop (once the first overlay image exists) or
+    while it writes its outputs (once track.npz, or its temporary file, exists), wherever the version under
+    test puts them; the same command run again must finish without --overwrite and leave nothing behind."""
     out = tmp / "out"
     out.mkdir()
     (out / "notes.txt").write_text("the user's own file")
-    stage = out / STAGE_NAME
-    trigger = (lambda: stage.is_dir()) if stage_file is None else (lambda: (stage / stage_file).is_file())
-    argv = ["track", data.seq, "--out", out, *TRACK]
+    first = "000000.jpg" if moment == "frames" else "track"
+
+    def trigger() -> bool:
+        return any(p.name.startswith(first) or p.name.startswith(f".{first}.partial-") for p in out.rglob("*"))
+
+    argv = ["track", data.seq, "--out", out, "--overlays", *TRACK]
 
     def then():
         code, stdout, err = run_cli(argv)
         assert code == 0, err
         assert "tracked  " in stdout
-        assert {"track.npz", "metrics.json", "motion.bvh", "motion.usda", "stature.png", "notes.txt"} <= {p.name for p in out.iterdir()}
+        names = {p.name for p in out.iterdir()}
+        assert {"track.npz", "metrics.json", "motion.bvh", "motion.usda", "stature.png", "overlays", "notes.txt"} <= names
+        assert len(list((out / "overlays").rglob("*.jpg"))) == 6
         assert json.loads((out / ".statbody-track.json").read_text())["state"] == "finished"
         assert not leftovers(out)
         assert bool(np.load(out / "track.npz")["tracked"].all())
@@ -423,12 +429,12 @@ def _resume_after(tmp, data, sig: int, stage_file: str | None) -> Expect:
 
 @case()
 def track_killed_while_writing_resumes(tmp, data):
-    return _resume_after(tmp, data, signal.SIGKILL, "track.npz")
+    return _resume_after(tmp, data, signal.SIGKILL, "writing")
 
 
 @case()
 def track_interrupted_in_the_frame_loop_resumes(tmp, data):
-    return _resume_after(tmp, data, signal.SIGINT, None)
+    return _resume_after(tmp, data, signal.SIGINT, "frames")
 
 
 # ----------------------------------------------------------------------------------------- assets
