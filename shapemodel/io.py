@@ -279,6 +279,43 @@ def detect_frame(vertices: np.ndarray, landmarks: np.ndarray, scheme: LandmarkSc
     return ScanFrame(units=unit, up=up_axis, detected=detected)
 
 
+def surface_frames(vertices: np.ndarray, units: str = "auto", up: str = "auto", source: str = "scan",
+                   axis_share: float = 0.85) -> list[ScanFrame]:
+    """Candidate frames of a scan without landmarks (cleaned vertices (n, 3), scan coordinates).
+
+    ``up="auto"``: every axis whose extent is at least ``axis_share`` of the longest one, in both signs
+    (a standing body is longest along up; arms spread as wide as the body is tall leave two axes); which
+    sign and axis is right is for the model fit to decide. Units: as :func:`detect_frame`, from the extent
+    along the axis. A mesh no unit makes a plausible stature along any candidate is a ScanError.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    extent = np.ptp(v, axis=0)
+    if up == "auto":
+        axes = [a for a in range(3) if extent[a] >= axis_share * extent.max()]
+        ups = [s + "xyz"[a] for a in axes for s in ("", "-")]
+    elif up in _UP_ROTATIONS:
+        ups = [up]
+    else:
+        raise ValueError(f"unknown up axis {up!r}; expected auto or one of {', '.join(UP_AXES)}")
+    if units != "auto" and units not in UNITS_PER_METRE:
+        raise ValueError(f"unknown units {units!r}; expected auto, mm, cm or m")
+    lo, hi = STATURE_RANGE_M
+    frames, tried = [], []
+    for axis in ups:
+        stature = float(extent["xyz".index(axis[-1])])
+        fits = [u for u, k in UNITS_PER_METRE.items() if lo <= stature / k <= hi] if units == "auto" else \
+            ([units] if lo <= stature / UNITS_PER_METRE[units] <= hi else [])
+        tried.append(f"{stature:.4g} units along {axis[-1]}")
+        if fits:
+            frames.append(ScanFrame(units=fits[0], up=axis, detected={
+                "stature_m": round(stature / UNITS_PER_METRE[fits[0]], 4), "up_from": "surface extent"}))
+    if not frames:
+        unit_text = "any unit (mm, cm, m)" if units == "auto" else units
+        raise ScanError(f"{source}: the mesh is {', '.join(dict.fromkeys(tried))}; in {unit_text} none is a plausible "
+                        f"stature ({lo}-{hi} m). Is this a whole standing body? (check --units/--up)")
+    return frames
+
+
 # ------------------------------------------------------------------ writing
 def mesh_bytes(vertices: np.ndarray, faces: np.ndarray, file_type: str = "ply") -> bytes:
     """A mesh encoded as binary PLY (float32 coordinates) or another trimesh export type."""

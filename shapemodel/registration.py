@@ -69,6 +69,8 @@ class RegistrationConfig:
     normal_agreement: float = 0.5  # cos of the largest normal angle for a correspondence
     add_control_points: int = 30  # per iteration, where the warp is farther than add_distance_mm ...
     add_distance_mm: float = 3.0
+    add_scan_controls: int = 0  # per iteration, scan samples added where the scan is farther than add_distance_mm
+    #   from the warp (parts the start lacks, e.g. toes a model fit leaves short; 0 = off, as register)
     control_spacing_mm: float = 20.0  # ... and at least this far from every other control point
     # group-wise passes (shapemodel.groupwise, run by shapemodel.batch): each pass after the first starts
     # every scan from a shape prior (mean + PCA of the previous pass) fitted to it; 1 = single reference
@@ -239,6 +241,9 @@ def fit_warp(template: Template, scan: Scan, config: RegistrationConfig,
     t_lm, s_lm = landmarks if landmarks is not None else (template.landmark_positions, scan.landmarks)
     t_ctrl = geometry.farthest_point_order(tv, config.control_points)
     s_ctrl = _spread_sample(scan.vertices, config.scan_samples, rng)
+    if config.add_scan_controls:  # candidates for added scan samples (s_ctrl among them)
+        pool = np.union1d(s_ctrl, rng.choice(len(scan.vertices), min(len(scan.vertices), 10 * config.scan_samples),
+                                              replace=False))
     spacing = config.control_spacing_mm * MM
     n_lm = len(t_lm)
 
@@ -275,6 +280,11 @@ def fit_warp(template: Template, scan: Scan, config: RegistrationConfig,
         history.append(float(dist.mean()))
         if config.add_control_points:  # seed step 6: new controls where the warp is still far from the scan
             t_ctrl = _add_controls(tv, t_ctrl, dist, config.add_distance_mm * MM, spacing, config.add_control_points)
+        if config.add_scan_controls:  # and scan samples where the scan is still far from the warp
+            far = geometry.SurfaceQuery(warped, tf, config.threads).closest(scan.vertices[pool]).distance
+            kept = _add_controls(scan.vertices[pool], np.searchsorted(pool, s_ctrl), far, config.add_distance_mm * MM,
+                                 spacing, config.add_scan_controls)
+            s_ctrl = pool[kept]
         dmax = max(dmax * config.distance_shrink, config.min_distance_mm * MM)
         if dmax <= config.min_distance_mm * MM and history[-2] - history[-1] < config.tolerance_mm * MM:
             break
