@@ -9,9 +9,9 @@ Shape model (Styner et al. 2003; Davies et al. 2008), all errors as the mean Euc
   (``FOLDS`` folds) replaces leave-one-out.
 - ``specificity``: random shapes b ~ N(0, I_t) from the model, each compared with its nearest training
   shape; averaged over ``n_samples`` samples, for t = 1 ... t_max.
-- ``measurements`` / ``measurement_ranges``: stature, breadths, lengths, girths (convex hull of the
-  horizontal section, like a tape measure) and volume, of the training shapes and of the shapes the model
-  spans (each component at -3 / +3 sd, and random samples).
+- ``measurement_ranges``: the body measurements of ``shapemodel.measure`` (heights, breadths, lengths,
+  convex "tape measure" girths, volume) of the training shapes and of the shapes the model spans (each
+  component at -3 / +3 sd, and random samples).
 
 Rig: ``pose_inversions`` counts triangles that turn inside out when the mean body is posed
 (``POSE_TESTS``: shoulder +-90 deg about both of its swing axes, elbow and knee flexed 120 deg, both sides).
@@ -21,8 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import skeleton as sk
-from .joints import MeshSections, SectionLoop
+from .joints import MeshSections
+from .measure import MEASUREMENTS, measurements  # noqa: F401 - the one definition (shapemodel.measure)
 from .pca import fit_pca, project
 
 LOO_MAX = 200
@@ -96,47 +96,6 @@ def specificity(pca, meshes: np.ndarray, t_max: int, n_samples: int = 100, seed:
 
 
 # --------------------------------------------------------------------------------- measurements
-MEASUREMENTS = {
-    "stature": "highest minus lowest vertex, m",
-    "biacromial_breadth": "distance between the acromia, m",
-    "arm_length": "acromion-radiale-stylion, mean of both sides, m",
-    "trochanterion_height": "greater trochanter above the floor, mean of both sides, m",
-    "chest_girth": "convex girth of the horizontal torso section 60% of the way from omphalion to suprasternale, m",
-    "waist_girth": "convex girth of the horizontal torso section at the omphalion, m",
-    "hip_girth": "convex girth of the horizontal section midway between ASIS and trochanterion heights, m",
-    "volume": "enclosed volume, litres",
-}
-
-
-def measurements(vertices: np.ndarray, landmarks: dict[str, np.ndarray], sections: MeshSections) -> dict[str, float]:
-    """Body measurements of one rest-posture mesh (k, 3), metres (see ``MEASUREMENTS``)."""
-    v = np.asarray(vertices, np.float64)
-    L = landmarks
-    up = sk.UP
-
-    def torso_loop(z: float, hint_xy: np.ndarray) -> SectionLoop:
-        return sections.loop(v, np.array([0.0, 0.0, z]), up, np.array([hint_xy[0], hint_xy[1], z]))
-
-    mid_asis = (L["asis_l"] + L["asis_r"]) / 2.0
-    back = mid_asis[:2] + np.array([0.0, 0.08])  # inside the torso, behind the navel
-    z_omph, z_sup = L["omphalion"][2], L["suprasternale"][2]
-    chest_xy = ((L["cervicale"] + L["suprasternale"]) / 2.0)[:2]
-    tri = v[sections.faces]
-    volume = float(np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6.0)
-    floor = v[:, 2].min()
-    return {
-        "stature": float(v[:, 2].max() - floor),
-        "biacromial_breadth": float(np.linalg.norm(L["acromion_l"] - L["acromion_r"])),
-        "arm_length": float(np.mean([np.linalg.norm(L[f"acromion_{s}"] - L[f"radiale_{s}"])
-                                     + np.linalg.norm(L[f"radiale_{s}"] - L[f"stylion_{s}"]) for s in "lr"])),
-        "trochanterion_height": float(np.mean([L[f"trochanterion_{s}"][2] for s in "lr"]) - floor),
-        "chest_girth": torso_loop(z_omph + 0.6 * (z_sup - z_omph), chest_xy).girth,
-        "waist_girth": torso_loop(z_omph, back).girth,
-        "hip_girth": torso_loop((mid_asis[2] + np.mean([L[f"trochanterion_{s}"][2] for s in "lr"])) / 2.0, back).girth,
-        "volume": volume * 1000.0,
-    }
-
-
 def measurement_ranges(pca, meshes: np.ndarray, landmark_fn, sections: MeshSections, n_components: int | None = None,
                        n_samples: int = 200, seed: int = 0) -> dict:
     """What the training set and the model span, per measurement.
@@ -161,16 +120,22 @@ def measurement_ranges(pca, meshes: np.ndarray, landmark_fn, sections: MeshSecti
     for i in range(t):
         ends = table(np.stack([pca.mean - 3.0 * pca.basis[i], pca.mean + 3.0 * pca.basis[i]]))
         for name in MEASUREMENTS:
-            per[name].append([float(ends[name][0]), float(ends[name][1])])
+            per[name].append([float(x) if np.isfinite(x) else None for x in ends[name]])
     return {
         "units": {name: ("L" if name == "volume" else "m") for name in MEASUREMENTS},
         "definitions": dict(MEASUREMENTS),
-        "training": {n: {"min": float(a.min()), "max": float(a.max()), "mean": float(a.mean())} for n, a in train.items()},
-        "model_samples": {n: {"p2.5": float(np.percentile(a, 2.5)), "p97.5": float(np.percentile(a, 97.5))}
+        "training": {n: {"min": _finite(np.nanmin, a), "max": _finite(np.nanmax, a), "mean": _finite(np.nanmean, a)}
+                     for n, a in train.items()},
+        "model_samples": {n: {"p2.5": _finite(np.nanpercentile, a, 2.5), "p97.5": _finite(np.nanpercentile, a, 97.5)}
                           for n, a in samples.items()},
         "per_component_minus3_plus3": per,
         "samples": n_samples,
     }
+
+
+def _finite(fn, a: np.ndarray, *args) -> float | None:
+    """``fn`` over the finite values of ``a`` (a measurement is NaN where its section misses), None if none."""
+    return float(fn(a, *args)) if np.isfinite(a).any() else None
 
 
 def training_parameters(pca, meshes: np.ndarray, n_components: int | None = None) -> np.ndarray:

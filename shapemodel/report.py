@@ -350,7 +350,7 @@ def _html(asset, metrics: dict, run, ids: list[str]) -> str:
         tr, sm = m["training"][name], m["model_samples"][name]
         pc1 = m["per_component_minus3_plus3"][name][0]
         meas_rows.append([name, unit, _fmt(tr["min"], 3), _fmt(tr["max"], 3), _fmt(sm["p2.5"], 3), _fmt(sm["p97.5"], 3),
-                          f"{pc1[0]:.3f} → {pc1[1]:.3f}"])
+                          f"{_fmt(pc1[0], 3)} → {_fmt(pc1[1], 3)}", m["definitions"].get(name, "")])
     inv = metrics["skinning"]["pose_inversions"]
     inv_rows = [[label, v["side_l"]["limb"], v["side_r"]["limb"], v["side_l"]["all"], v["side_r"]["all"]] for label, v in inv.items()]
     left_out = "".join(f"<li><b>{html.escape(k)}</b>: {html.escape(v)}</li>" for k, v in sorted(s["left_out"].items()))
@@ -375,7 +375,8 @@ explaining {100 * q['explained_variance']:.2f}% of the shape variance, {asset.n_
 <h2>Posture drift per component</h2><p class="note">Largest change of any bone direction between b = −3 and b = +3.</p>
 {_table(['component', 'max change (°)', 'bone'], drift_rows)}
 <h2>Joint regressor vs anatomical rules</h2>{_table(['joint', 'mean (mm)', 'max (mm)'], joint_rows)}
-<h2>Measurements</h2>{_table(['measure', 'unit', 'training min', 'training max', 'model 2.5%', 'model 97.5%', 'PC1 −3 → +3 sd'], meas_rows)}
+<h2>Measurements</h2><p class="note">The definitions of <code>shapemodel.measure</code> (docs/measurements.md), the same as in <code>statbody fit</code>'s measurements.csv and the viewer.</p>
+{_table(['measure', 'unit', 'training min', 'training max', 'model 2.5%', 'model 97.5%', 'PC1 −3 → +3 sd', 'definition'], meas_rows)}
 <h2>QA per scan</h2>{_table(['scan', 'status', 'reg→scan mean (mm)', 'reg→scan p95 (mm)', 'scan→reg mean (mm)', 'landmark max (mm)', 'filled (%)', 'flipped', 'time (s)', 'posture fix (°)', 'largest at', 'b1', 'b2', 'b3', 'problems'], qa_rows)}
 </body></html>
 """

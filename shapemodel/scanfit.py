@@ -73,7 +73,9 @@ class FitConfig:
     min_component_fraction: float = 0.01
     # heading search (similarity only, mean body)
     headings: int = 8
-    heading_iterations: int = 8
+    heading_screen_iterations: int = 3  # every start (up-axis candidate x heading) ...
+    heading_finalists: int = 4  # ... and the best ones further
+    heading_iterations: int = 6
     heading_keep: int = 2  # starts carried into the shape-and-pose stage
     heading_model_samples: int = 400
     scan_samples: int = 2500  # scan points pulling the model (random, area-uniform)
@@ -93,7 +95,7 @@ class FitConfig:
     # refinement (shapemodel.registration stages)
     refine: bool = True
     refine_start_mm: float = 60.0
-    refine_iterations: int = 12
+    refine_iterations: int = 8
     pin_max_mm: float = 6.0  # the refinement holds a fitted landmark (projected onto the scan) only where the
     #   model fit explains the scan around it this well (mean distance within pin_radius_mm, both ways)
     pin_radius_mm: float = 40.0
@@ -475,16 +477,26 @@ def _search(model: _Model, targets: list[_Target], config: FitConfig, landmarks:
             headings = [(h, _initial_state(model, target, 2 * np.pi * h / config.headings, t))
                         for h in range(config.headings)]
         for h, state in headings:
-            state = _similarity_icp(model, target, state, config, config.heading_iterations, config.robust_mm[:2])
-            cost = _robust_cost(state.place(model.mean[model.heading_ids]), target, config.robust_mm[1] * MM)
-            starts.append((cost, ti, h, state))
+            starts.append((ti, state))
+    # every start a few steps, the best few to the end (most starts of a scan converge to the same placement)
+    ranked = []
+    for ti, state in starts:
+        state = _similarity_icp(model, targets[ti], state, config, config.heading_screen_iterations, config.robust_mm[:1] * 2)
+        ranked.append((_robust_cost(state.place(model.mean[model.heading_ids]), targets[ti], config.robust_mm[1] * MM), ti, state))
+    ranked.sort(key=lambda s: s[0])
+    starts = []
+    for _, ti, state in ranked[: config.heading_finalists]:
+        state = _similarity_icp(model, targets[ti], state, config, config.heading_iterations, config.robust_mm[:2])
+        starts.append((_robust_cost(state.place(model.mean[model.heading_ids]), targets[ti], config.robust_mm[1] * MM),
+                       ti, state))
     starts.sort(key=lambda s: s[0])
+    starts = _distinct(starts, targets)
     log["heading_search"] = [{"up": targets[ti].frame.up, "heading_deg": round(_heading_deg(st.rotation), 1),
-                              "cost": round(c, 4)} for c, ti, _, st in starts]
+                              "cost": round(c, 4)} for c, ti, st in starts]
     best = None
     n_shape = min(config.coarse_components, t)
     tried = []
-    for rank, (_, ti, _, state) in enumerate(starts[: config.heading_keep]):
+    for rank, (_, ti, state) in enumerate(starts[: config.heading_keep]):
         pose_starts = POSE_STARTS if rank == 0 else POSE_STARTS[:1]
         for name, start in pose_starts:
             st = _size_to_shape(model, state, n_shape)
@@ -499,6 +511,18 @@ def _search(model: _Model, targets: list[_Target], config: FitConfig, landmarks:
                 best = (cost, ti, st)
     log["pose_starts"] = tried
     return targets[best[1]], best[2]
+
+
+def _distinct(starts: list, targets: list[_Target], min_deg: float = 30.0) -> list:
+    """``starts`` (cost, target index, state), best first, without those that ended where a better one did
+    (same up axis, heading within ``min_deg``)."""
+    kept = []
+    for c, ti, st in starts:
+        h = _heading_deg(st.rotation)
+        if not any(targets[tj].frame.up == targets[ti].frame.up and abs((h - _heading_deg(sk.rotation) + 180) % 360 - 180)
+                   < min_deg for _, tj, sk in kept):
+            kept.append((c, ti, st))
+    return kept
 
 
 def _size_to_shape(model: _Model, state: _State, n_shape: int) -> _State:

@@ -137,7 +137,18 @@ def viewer_data(asset: BodyAsset) -> dict:
         "landmark_faces": _b64(asset.landmark_faces, np.uint32),
         "landmark_barycentrics": _b64(asset.landmark_barycentrics, np.float32),
         "presets": {name: [float(x) for x in p.ravel()] for name, p in pose_presets(asset).items()},
+        "measure": measure_data(),
     }
+
+
+def measure_data() -> dict:
+    """The measurement definitions the page implements (``shapemodel.measure``): parameters, and per
+    measurement [name, label, unit] in the order of ``measurements.csv``."""
+    from shapemodel import measure
+
+    names = [[n, n.replace("_", " ").capitalize(), "L" if measure.GROUPS[n] == "volume" else "m"]
+             for n in measure.DEFINITIONS]
+    return {"parameters": dict(measure.PARAMETERS), "names": names}
 
 
 def _template(name: str) -> str:

@@ -177,35 +177,40 @@ def test_viewer_skinning_matches_the_python_model(browser_page, asset):
     assert not problems, problems
 
 
-def test_viewer_measurements_match_independent_sections(browser_page, asset):
+def test_viewer_measurements_are_the_python_definitions(browser_page, asset):
+    """One definition (shapemodel.measure): the page's numbers equal the Python ones for several shapes, and
+    the sections themselves check out against trimesh's plane section (an independent implementation)."""
     import trimesh
-    from scipy.spatial import ConvexHull
+
+    from shapemodel import measure
+    from shapemodel.joints import MeshSections
 
     page, problems = browser_page
-    b = np.zeros(asset.n_components)
-    b[:3] = [-1.5, 1.0, 0.8]
-    page.evaluate(f"window.statbody.setShape({json.dumps(b.tolist())})")
-    m = page.evaluate("window.statbody.measurements()")
-    v = asset.shaped_vertices(b)
-    lm = dict(zip([str(n) for n in asset.landmark_names], asset.landmarks_of(v)))
-    mesh = trimesh.Trimesh(v, asset.faces, process=False)
+    sections = MeshSections(asset.faces)
+    names = [str(n) for n in asset.landmark_names]
+    rng = np.random.default_rng(3)
+    for b in (np.zeros(asset.n_components), np.array([-1.5, 1.0, 0.8]), np.clip(rng.standard_normal(asset.n_components), -2.5, 2.5)):
+        page.evaluate(f"window.statbody.setShape({json.dumps(b.tolist())})")
+        js = page.evaluate("window.statbody.measurements()")
+        v = asset.shaped_vertices(b)
+        py = measure.measurements(v, dict(zip(names, asset.landmarks_of(v))), sections)
+        assert set(js) == set(py) == set(measure.DEFINITIONS)
+        for name, value in py.items():
+            assert np.isfinite(value), name
+            assert js[name] == pytest.approx(value, abs=2e-5 if name != "volume" else 1e-3), (name, js[name], value)
+    # the waist section against trimesh (the heading of the mean body is ~0, so x, y are nearly the asset's)
+    v = asset.shaped_vertices(np.array([-1.5, 1.0, 0.8]))
+    lm = dict(zip(names, asset.landmarks_of(v)))
+    rot, shift = measure.heading_transform(lm)
+    w = v @ rot.T + shift
+    z = (lm["omphalion"] @ rot.T + shift)[2]
+    loops = trimesh.Trimesh(w, asset.faces, process=False).section(plane_origin=[0, 0, z], plane_normal=[0, 0, 1]).discrete
+    torso = max(loops, key=lambda p: -np.linalg.norm(p[:, :2].mean(axis=0)))  # the loop around x = y = 0
+    from scipy.spatial import ConvexHull
 
-    def girth(h, lo, hi):
-        section = mesh.section(plane_origin=[0, 0, h], plane_normal=[0, 0, 1])
-        loops = [d[:, :2] for d in section.discrete]
-        pts = np.vstack([p for p in loops if lo <= p[:, 0].mean() <= hi])
-        return ConvexHull(pts).area  # the perimeter in 2D
-
-    assert m["stature"] == pytest.approx(np.ptp(v[:, 2]), abs=1e-6)
-    assert m["shoulder_width"] == pytest.approx(np.linalg.norm(lm["acromion_l"] - lm["acromion_r"]), abs=1e-6)
-    ax = 0.5 * (lm["asis_l"][0] + lm["asis_r"][0])
-    aw = 1.2 * abs(lm["asis_l"][0] - lm["asis_r"][0])
-    assert m["waist_girth"] == pytest.approx(girth(lm["omphalion"][2], ax - aw, ax + aw), abs=1e-3)
-    tx = 0.5 * (lm["trochanterion_l"][0] + lm["trochanterion_r"][0])
-    tw = 0.6 * abs(lm["trochanterion_l"][0] - lm["trochanterion_r"][0])
-    th = 0.5 * (lm["trochanterion_l"][2] + lm["trochanterion_r"][2])
-    assert m["hip_girth"] == pytest.approx(girth(th, tx - tw, tx + tw), abs=1e-3)
+    assert measure.measurements(v, lm, sections)["waist_girth"] == pytest.approx(ConvexHull(torso[:, :2]).area, abs=1e-3)
     for key, (lo, hi) in {"chest_girth": (0.6, 1.6), "waist_girth": (0.5, 1.5), "hip_girth": (0.7, 1.6),
-                          "arm_length": (0.4, 0.75)}.items():
-        assert lo < m[key] < hi, (key, m[key])
+                          "arm_length": (0.4, 0.75), "neck_girth": (0.25, 0.5), "thigh_girth": (0.35, 0.8),
+                          "upper_arm_girth": (0.18, 0.45), "crotch_height": (0.6, 0.95)}.items():
+        assert lo < py[key] < hi, (key, py[key])
     assert not problems, problems

@@ -164,25 +164,67 @@
   }
 
   // ------------------------------------------------------------------ measurements (rest posture)
-  // Horizontal section z = h of the mesh as closed loops of (x, y) points.
-  function sectionLoops(v, h) {
-    const point = new Map(); // undirected edge key -> [x, y]
-    const links = new Map(); // edge key -> keys of the edges it connects to within crossed faces
+  // The definitions of shapemodel.measure (docs/measurements.md), with its parameters from DATA.measure;
+  // tests/test_viewer.py checks that these numbers equal the Python ones.
+  const MP = DATA.measure.parameters;
+  const sub = (a, b) => [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
+  const add = (a, b) => [a[0] + b[0], a[1] + b[1], a[2] + b[2]];
+  const scale = (a, s) => [a[0] * s, a[1] * s, a[2] * s];
+  const dot = (a, b) => a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+  const crossV = (a, b) => [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]];
+  const unit = (a) => scale(a, 1 / Math.hypot(a[0], a[1], a[2]));
+  const dist = (a, b) => Math.hypot(a[0] - b[0], a[1] - b[1], a[2] - b[2]);
+
+  // Turn the body about +Z so that its left (acromion + ASIS + trochanterion, left minus right) is +X and
+  // the ASIS midpoint is at x = y = 0 (posture.heading_transform).
+  function headingNormalised(v, L) {
+    const left = [0, 0, 0];
+    for (const n of ["acromion", "asis", "trochanterion"]) {
+      const d = sub(L[n + "_l"], L[n + "_r"]);
+      left[0] += d[0]; left[1] += d[1];
+    }
+    const a = Math.atan2(left[1], left[0]), c = Math.cos(-a), s = Math.sin(-a);
+    const m = scale(add(L.asis_l, L.asis_r), 0.5);
+    const tx = -(c * m[0] - s * m[1]), ty = -(s * m[0] + c * m[1]);
+    const f = (p) => [c * p[0] - s * p[1] + tx, s * p[0] + c * p[1] + ty, p[2]];
+    const out = new Float64Array(v.length);
+    for (let k = 0; k < K; k++) {
+      const q = f([v[3 * k], v[3 * k + 1], v[3 * k + 2]]);
+      out[3 * k] = q[0]; out[3 * k + 1] = q[1]; out[3 * k + 2] = q[2];
+    }
+    const LL = {};
+    for (const n in L) LL[n] = f(L[n]);
+    return [out, LL];
+  }
+
+  // In-plane axes as joints.MeshSections.loop: e1 = unit(n x (x or y axis)), e2 = n x e1.
+  function planeBasis(n) {
+    const e1 = unit(crossV(n, Math.abs(n[0]) < 0.9 ? [1, 0, 0] : [0, 1, 0]));
+    return [e1, crossV(n, e1)];
+  }
+
+  // The plane section's closed loops as lists of 3-D points (in order around each loop).
+  function planeLoops(v, origin, n) {
+    const d = new Float64Array(K);
+    for (let k = 0; k < K; k++) {
+      const x = (v[3 * k] - origin[0]) * n[0] + (v[3 * k + 1] - origin[1]) * n[1] + (v[3 * k + 2] - origin[2]) * n[2];
+      d[k] = x === 0 ? 1e-12 : x;
+    }
+    const point = new Map(), links = new Map();
     const key = (a, b) => (a < b ? a * K + b : b * K + a);
     const cross = (a, b) => {
       const k = key(a, b);
       if (!point.has(k)) {
-        const za = v[3 * a + 2] - h, zb = v[3 * b + 2] - h, t = za / (za - zb);
-        point.set(k, [v[3 * a] + t * (v[3 * b] - v[3 * a]), v[3 * a + 1] + t * (v[3 * b + 1] - v[3 * a + 1])]);
+        const t = d[a] / (d[a] - d[b]);
+        point.set(k, [0, 1, 2].map((c) => v[3 * a + c] + t * (v[3 * b + c] - v[3 * a + c])));
       }
       return k;
     };
     for (let f = 0; f < FACES.length; f += 3) {
-      const ids = [FACES[f], FACES[f + 1], FACES[f + 2]];
       const hits = [];
       for (let e = 0; e < 3; e++) {
-        const a = ids[e], b = ids[(e + 1) % 3];
-        if ((v[3 * a + 2] >= h) !== (v[3 * b + 2] >= h)) hits.push(cross(a, b));
+        const a = FACES[f + e], b = FACES[f + (e + 1) % 3];
+        if ((d[a] > 0) !== (d[b] > 0)) hits.push(cross(a, b));
       }
       if (hits.length === 2) {
         for (const [p, q] of [[hits[0], hits[1]], [hits[1], hits[0]]]) {
@@ -199,7 +241,7 @@
       while (cur !== undefined && !seen.has(cur)) {
         seen.add(cur);
         loop.push(point.get(cur));
-        const next = links.get(cur).find((n) => n !== prev && !seen.has(n));
+        const next = links.get(cur).find((q) => q !== prev && !seen.has(q));
         prev = cur; cur = next;
       }
       if (loop.length >= 3) loops.push(loop);
@@ -209,7 +251,7 @@
 
   function hullPerimeter(points) { // convex hull (monotone chain): what a tape measure spans
     const p = points.slice().sort((a, b) => a[0] - b[0] || a[1] - b[1]);
-    if (p.length < 3) return 0;
+    if (p.length < 3) return NaN;
     const crossZ = (o, a, b) => (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]);
     const lower = [], upper = [];
     for (const q of p) { while (lower.length >= 2 && crossZ(lower[lower.length - 2], lower[lower.length - 1], q) <= 0) lower.pop(); lower.push(q); }
@@ -220,55 +262,92 @@
     return len;
   }
 
-  // Girth at height h over the section loops whose centroid x lies in [xmin, xmax] (leaves out arms/hands).
-  function girth(v, h, xmin, xmax) {
-    const pts = [];
-    for (const loop of sectionLoops(v, h)) {
-      let cx = 0;
-      for (const q of loop) cx += q[0];
-      cx /= loop.length;
-      if (cx >= xmin && cx <= xmax) pts.push(...loop);
+  // Convex girth of the section loop the hint selects: the largest loop containing it, else the nearest
+  // (joints.MeshSections.loop); keepX = [sign, x0] keeps the points with sign * (x - x0) >= 0.
+  function girth(v, origin, normal, hint, keepX) {
+    const n = unit(normal), [e1, e2] = planeBasis(n);
+    const h = sub(hint, origin), hx = dot(h, e1), hy = dot(h, e2);
+    let best = null, bestArea = -1, nearest = null, nearestDist = Infinity;
+    for (const loop of planeLoops(v, origin, n)) {
+      const q2 = loop.map((p) => { const r = sub(p, origin); return [dot(r, e1), dot(r, e2)]; });
+      let area = 0, crossings = 0, dmin = Infinity;
+      for (let i = 0; i < q2.length; i++) {
+        const a = q2[i], b = q2[(i + 1) % q2.length];
+        area += a[0] * b[1] - b[0] * a[1];
+        if ((a[1] > hy) !== (b[1] > hy) && a[0] + (hy - a[1]) * (b[0] - a[0]) / (b[1] - a[1]) > hx) crossings++;
+        dmin = Math.min(dmin, Math.hypot((a[0] + b[0]) / 2 - hx, (a[1] + b[1]) / 2 - hy));
+      }
+      area = Math.abs(area) / 2;
+      if (area <= 1e-12) continue;
+      if (crossings % 2 === 1 && area > bestArea) { best = [loop, q2]; bestArea = area; }
+      if (dmin < nearestDist) { nearest = [loop, q2]; nearestDist = dmin; }
     }
-    return pts.length ? hullPerimeter(pts) : NaN;
+    const chosen = best || nearest;
+    if (!chosen) return NaN;
+    const [loop, q2] = chosen;
+    const pts = keepX ? q2.filter((_, i) => keepX[0] * (loop[i][0] - keepX[1]) >= 0) : q2;
+    return hullPerimeter(pts);
   }
 
-  const dist = (a, b) => Math.hypot(a[0] - b[0], a[1] - b[1], a[2] - b[2]);
+  // The lowest downward-facing surface point straight above (x, y), or null (measure.crotch_point).
+  function crotchPoint(v, x, y) {
+    let best = Infinity;
+    for (let f = 0; f < FACES.length; f += 3) {
+      const a = 3 * FACES[f], b = 3 * FACES[f + 1], c = 3 * FACES[f + 2];
+      const nz = (v[b] - v[a]) * (v[c + 1] - v[a + 1]) - (v[b + 1] - v[a + 1]) * (v[c] - v[a]);
+      if (!(nz < 0)) continue;
+      const w1 = ((x - v[a]) * (v[c + 1] - v[a + 1]) - (y - v[a + 1]) * (v[c] - v[a])) / nz;
+      const w2 = ((v[b] - v[a]) * (y - v[a + 1]) - (v[b + 1] - v[a + 1]) * (x - v[a])) / nz;
+      if (w1 >= 0 && w2 >= 0 && w1 + w2 <= 1) best = Math.min(best, v[a + 2] + w1 * (v[b + 2] - v[a + 2]) + w2 * (v[c + 2] - v[a + 2]));
+    }
+    return best < Infinity ? [x, y, best] : null;
+  }
 
-  function measurements(v) {
-    const m = {};
+  function measurements(v0) {
+    const [v, L] = headingNormalised(v0, landmarks(v0));
+    const m = {}, up = [0, 0, 1];
     let zmin = Infinity, zmax = -Infinity;
     for (let k = 0; k < K; k++) { const z = v[3 * k + 2]; if (z < zmin) zmin = z; if (z > zmax) zmax = z; }
     m.stature = zmax - zmin;
-    const L = landmarks(v);
-    const has = (...names) => names.every((n) => n in L);
-    if (has("acromion_l", "acromion_r")) m.shoulder_width = dist(L.acromion_l, L.acromion_r);
-    if (has("suprasternale", "omphalion", "acromion_l", "acromion_r")) {
-      const h = L.suprasternale[2] - 0.4 * (L.suprasternale[2] - L.omphalion[2]);
-      const c = 0.5 * (L.acromion_l[0] + L.acromion_r[0]), w = 0.35 * Math.abs(L.acromion_l[0] - L.acromion_r[0]);
-      m.chest_girth = girth(v, h, c - w, c + w);
-    }
-    if (has("omphalion", "asis_l", "asis_r")) {
-      const c = 0.5 * (L.asis_l[0] + L.asis_r[0]), w = 1.2 * Math.abs(L.asis_l[0] - L.asis_r[0]);
-      m.waist_girth = girth(v, L.omphalion[2], c - w, c + w);
-    }
-    if (has("trochanterion_l", "trochanterion_r")) {
-      const c = 0.5 * (L.trochanterion_l[0] + L.trochanterion_r[0]), w = 0.6 * Math.abs(L.trochanterion_l[0] - L.trochanterion_r[0]);
-      m.hip_girth = girth(v, 0.5 * (L.trochanterion_l[2] + L.trochanterion_r[2]), c - w, c + w);
-    }
-    const arms = [];
-    for (const s of ["_l", "_r"]) {
-      if (has("acromion" + s, "radiale" + s, "stylion" + s)) {
-        arms.push(dist(L["acromion" + s], L["radiale" + s]) + dist(L["radiale" + s], L["stylion" + s]));
+    const midAsis = scale(add(L.asis_l, L.asis_r), 0.5);
+    const back = add(midAsis, [0, MP.torso_hint_back_m, 0]);
+    const torso = (z, hint) => girth(v, [0, 0, z], up, [hint[0], hint[1], z]);
+    const trochZ = 0.5 * (L.trochanterion_l[2] + L.trochanterion_r[2]);
+    const base = scale(add(L.cervicale, L.suprasternale), 0.5);
+    const axis = sub(L.vertex, base), neckO = add(base, scale(axis, MP.neck_fraction));
+    const crotch = crotchPoint(v, 0.5 * (L.trochanterion_l[0] + L.trochanterion_r[0]), 0.5 * (L.trochanterion_l[1] + L.trochanterion_r[1]));
+    const thighs = [], arms = [];
+    for (const [s, sign] of [["_l", 1], ["_r", -1]]) {
+      const mid = scale(add(L["acromion" + s], L["radiale" + s]), 0.5);
+      arms.push(girth(v, mid, sub(L["radiale" + s], L["acromion" + s]), mid));
+      if (crotch) {
+        const z = crotch[2] - MP.thigh_below_crotch_m, t = L["trochanterion" + s];
+        thighs.push(girth(v, [0, 0, z], up, [0.5 * (crotch[0] + t[0]), 0.5 * (crotch[1] + t[1]), z], [sign, crotch[0]]));
       }
     }
-    if (arms.length) m.arm_length = arms.reduce((a, b) => a + b, 0) / arms.length;
+    const mean = (a) => (a.length ? a.reduce((x, y) => x + y, 0) / a.length : NaN);
+    m.crotch_height = crotch ? crotch[2] - zmin : NaN;
+    m.trochanterion_height = trochZ - zmin;
+    m.biacromial_breadth = dist(L.acromion_l, L.acromion_r);
+    m.arm_length = mean(["_l", "_r"].map((s) => dist(L["acromion" + s], L["radiale" + s]) + dist(L["radiale" + s], L["stylion" + s])));
+    m.neck_girth = girth(v, neckO, axis, neckO);
+    const zo = L.omphalion[2], zs = L.suprasternale[2];
+    m.chest_girth = torso(zo + MP.chest_fraction * (zs - zo), base);
+    m.waist_girth = torso(zo, back);
+    m.hip_girth = torso(0.5 * (midAsis[2] + trochZ), back);
+    m.thigh_girth = mean(thighs);
+    m.upper_arm_girth = mean(arms);
+    let vol = 0;
+    for (let f = 0; f < FACES.length; f += 3) {
+      const a = 3 * FACES[f], b = 3 * FACES[f + 1], c = 3 * FACES[f + 2];
+      vol += v[a] * (v[b + 1] * v[c + 2] - v[b + 2] * v[c + 1]) + v[a + 1] * (v[b + 2] * v[c] - v[b] * v[c + 2])
+        + v[a + 2] * (v[b] * v[c + 1] - v[b + 1] * v[c]);
+    }
+    m.volume = 1000 * vol / 6;
     return m;
   }
 
-  const MEASURES = [
-    ["stature", "Stature"], ["shoulder_width", "Shoulder width (biacromial)"], ["chest_girth", "Chest girth"],
-    ["waist_girth", "Waist girth (omphalion)"], ["hip_girth", "Hip girth (trochanterion)"], ["arm_length", "Arm length (acromion-radiale-stylion)"],
-  ];
+  const MEASURES = DATA.measure.names; // [name, label, unit] in the order of measurements.csv
 
   // ------------------------------------------------------------------ state
   const state = {
@@ -466,11 +545,12 @@
   function showMeasures() {
     const table = $("measurements");
     table.textContent = "";
-    for (const [key, label] of MEASURES) {
+    for (const [key, label, unit] of MEASURES) {
       const value = state.measures[key];
       const tr = el("tr");
       tr.appendChild(el("th", {}, label));
-      tr.appendChild(el("td", { id: "m-" + key }, value === undefined || Number.isNaN(value) ? "n/a" : (100 * value).toFixed(1) + " cm"));
+      const text = value === undefined || Number.isNaN(value) ? "n/a" : unit === "L" ? value.toFixed(1) + " L" : (100 * value).toFixed(1) + " cm";
+      tr.appendChild(el("td", { id: "m-" + key }, text));
       table.appendChild(tr);
     }
     $("stature").textContent = (1000 * state.measures.stature).toFixed(0) + " mm";
