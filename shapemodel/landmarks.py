@@ -25,7 +25,9 @@ import json
 import math
 import tomllib
 import xml.etree.ElementTree as ET
+from collections.abc import Sequence
 from dataclasses import dataclass
+from xml.sax.saxutils import quoteattr
 from pathlib import Path
 
 import numpy as np
@@ -207,6 +209,21 @@ def read_landmarks(path: str | Path) -> dict[str, tuple[float, float, float]]:
     if reader is None:
         raise LandmarkError(f"{path}: unknown landmark file type {path.suffix!r}; expected {', '.join(LANDMARK_SUFFIXES)}")
     return reader(path)
+
+
+def pp_text(names: Sequence[str], points: np.ndarray, mesh_name: str = "scan") -> str:
+    """MeshLab PickedPoints XML for named points (L, 3)."""
+    rows = "".join(f' <point x="{p[0]:.6f}" y="{p[1]:.6f}" z="{p[2]:.6f}" active="1" name={quoteattr(str(n))}/>\n'
+                   for n, p in zip(names, np.asarray(points, np.float64)))
+    return ("<!DOCTYPE PickedPoints>\n<PickedPoints>\n <DocumentData>\n"
+            f"  <DataFileName name={quoteattr(mesh_name)}/>\n  <templateName name=\"\"/>\n </DocumentData>\n"
+            f"{rows}</PickedPoints>\n")
+
+
+def csv_text(names: Sequence[str], points: np.ndarray) -> str:
+    """``name,x,y,z`` CSV with a header row."""
+    return "name,x,y,z\n" + "".join(f"{n},{p[0]:.6f},{p[1]:.6f},{p[2]:.6f}\n"
+                                    for n, p in zip(names, np.asarray(points, np.float64)))
 
 
 def write_landmarks_json(path: str | Path, names, points: np.ndarray, overwrite: bool = False) -> Path:

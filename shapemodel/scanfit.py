@@ -45,7 +45,9 @@ from formats.asset import BodyAsset, rodrigues
 from formats.jacobian import PosedJacobians
 
 from . import geometry
-from .io import ScanError, ScanFrame, clean_mesh, load_mesh, surface_frames
+from .io import ScanFrame, clean_mesh, load_mesh, surface_frames
+from .joints import MeshSections
+from .measure import measurements
 from .registration import MM, RegistrationConfig, Scan, fit_surface, fit_warp, project_onto_scan, qa_metrics, qa_problems
 from .template import Template
 
@@ -135,6 +137,7 @@ class FitResult:
     ``x = scale * rotation @ lbs(shape, pose) + translation``); heading_deg: the subject's left
     (asset +X) turned this far about +Z in the canonical frame.
     qa: metrics (docs/fit.md); quality: "ok" or "flagged"; problems: why it is flagged.
+    measurements: ``shapemodel.measure`` of the registration (metres, volume in litres).
     """
 
     scan_id: str
@@ -154,6 +157,7 @@ class FitResult:
     qa: dict
     quality: str
     problems: list[str] = field(default_factory=list)
+    measurements: dict = field(default_factory=dict)
     landmark_path: str | None = None
 
 
@@ -236,6 +240,7 @@ class _Model:
         for r, joints in enumerate(REGIONS.values()):
             self.region[np.isin(dominant, [names.index(j) for j in joints if j in names])] = r
         self.joint_names = names
+        self.sections = MeshSections(self.faces)
 
 
 @dataclass
@@ -614,6 +619,7 @@ def fit_scan(asset: BodyAsset, scan_path: str | Path, config: FitConfig = FitCon
                                          zip(asset.landmark_names, np.linalg.norm(landmarks_fit - model_lm, axis=1))},
     }
     problems = _problems(model_qa, reg_qa, state, reg_config, config)
+    values = measurements(vertices, dict(zip(template.landmark_names, landmarks_fit)), model.sections)
     qa.update({"time_s": round(time.perf_counter() - t0, 4), "cpu_time_s": round(time.process_time() - c0, 4),
                "time_load_s": round(t1 - t0, 4), "time_model_fit_s": round(t2 - t1, 4),
                "time_refine_s": round(t3 - t2, 4)})
@@ -622,7 +628,7 @@ def fit_scan(asset: BodyAsset, scan_path: str | Path, config: FitConfig = FitCon
         vertices_canonical=vertices, model_vertices_canonical=model_v, landmarks=frame.from_canonical(landmarks_fit),
         landmarks_canonical=landmarks_fit, frame=frame, shape=state.shape.copy(), pose=state.pose.copy(),
         rotation=state.rotation, scale=state.scale, translation=state.translation, heading_deg=_heading_deg(state.rotation),
-        qa=qa, quality="flagged" if problems else "ok", problems=problems,
+        qa=qa, quality="flagged" if problems else "ok", problems=problems, measurements=values,
         landmark_path=str(lm_path) if lm_path else None)
 
 

@@ -52,6 +52,7 @@ from formats.asset import BodyAsset, rodrigues
 
 from . import geometry
 from .io import UNITS_PER_METRE, ScanFrame, mesh_bytes
+from .landmarks import csv_text, pp_text
 
 POSTURE_JOINTS = ("neck", "shoulder_l", "shoulder_r", "elbow_l", "elbow_r", "wrist_l", "wrist_r")
 # marching-cubes vertices per (area / voxel^2) on a smooth body surface (measured)
@@ -432,23 +433,6 @@ def simulate_scan(asset: BodyAsset, config: ScanSimConfig, index: int) -> Synthe
 
 
 # ------------------------------------------------------------------ files
-def pp_text(names: Sequence[str], points: np.ndarray, mesh_name: str = "scan") -> str:
-    """MeshLab PickedPoints XML for named points (L, 3)."""
-    from xml.sax.saxutils import quoteattr
-
-    rows = "".join(f' <point x="{p[0]:.6f}" y="{p[1]:.6f}" z="{p[2]:.6f}" active="1" name={quoteattr(str(n))}/>\n'
-                   for n, p in zip(names, np.asarray(points, np.float64)))
-    return ("<!DOCTYPE PickedPoints>\n<PickedPoints>\n <DocumentData>\n"
-            f"  <DataFileName name={quoteattr(mesh_name)}/>\n  <templateName name=\"\"/>\n </DocumentData>\n"
-            f"{rows}</PickedPoints>\n")
-
-
-def csv_text(names: Sequence[str], points: np.ndarray) -> str:
-    """``name,x,y,z`` CSV with a header row."""
-    return "name,x,y,z\n" + "".join(f"{n},{p[0]:.6f},{p[1]:.6f},{p[2]:.6f}\n"
-                                    for n, p in zip(names, np.asarray(points, np.float64)))
-
-
 def npz_bytes(arrays: dict) -> bytes:
     import io
 

@@ -194,6 +194,55 @@ def run_register(args) -> int:
     return 0 if not run.errors and not run.qa_failures else 1
 
 
+# ----------------------------------------------------------------------- fit
+def add_fit(sub) -> None:
+    p = sub.add_parser(
+        "fit",
+        help="fit the body model to scans without landmarks: registrations, landmarks, measurements",
+        description="Fit a statbody asset to raw body scans (PLY/OBJ/STL; no landmark files needed): up axis and units "
+        "from the surface, heading searched (any direction about the vertical, backwards too), similarity + pose + "
+        "shape by robust two-way closest-point terms, then refined like `register`. Writes OUT_DIR/registrations/<id>.ply "
+        "(the asset's topology, each in its scan's frame and units), landmarks/<id>.csv and .pp (the asset's landmarks "
+        "read from the fit: open them in MeshLab, or feed them to register/build), measurements.csv and metrics.json "
+        "(shape in sigma, pose, frame, heading, QA, a quality flag with reasons). A rerun resumes from OUT_DIR/cache. "
+        "Exit status 0 when every scan fitted well, 1 when some were flagged or could not be fitted (they are named), "
+        "2 on unusable input.",
+    )
+    p.add_argument("scans", metavar="SCANS", help="a scan file, or a folder of scans (or a folder with scans/)")
+    p.add_argument("--out", required=True, metavar="OUT_DIR", help="output folder")
+    p.add_argument("--asset", default="default", help="body asset (.npz/.usda/.usdc) or 'default' (default: %(default)s)")
+    p.add_argument("--use-landmarks", action="store_true",
+                   help="use the landmark files that exist (same discovery as register) as extra constraints, and their "
+                   "heels -> head top for the up axis")
+    p.add_argument("--units", choices=["auto", "mm", "cm", "m"], default="auto", help="scan units (default: detected from the stature)")
+    p.add_argument("--up", choices=["auto", "x", "y", "z", "-x", "-y", "-z"], default="auto",
+                   help="scan up axis (default: the longest axis, the sign chosen by the fit)")
+    _jobs_args(p, "per-scan jobs")
+    p.add_argument("--overwrite", action="store_true", help="replace the outputs of a different earlier run in OUT_DIR")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run_fit)
+
+
+def run_fit(args) -> int:
+    from shapemodel.autofit import fit_scans
+    from shapemodel.scanfit import FitConfig
+
+    config = FitConfig(units=args.units, up=args.up, use_landmarks=args.use_landmarks)
+    with _mapper(args) as mapper:
+        run = fit_scans(args.scans, args.out, args.asset, config, mapper, overwrite=args.overwrite,
+                        progress=not args.no_progress, log=lambda msg: print(msg, file=sys.stderr))
+    s = run.metrics["summary"]
+    print(f"fitted {s['fitted']} of {s['scans']} scans with {run.asset.metadata.get('name', args.asset)}; {s['ok']} fitted "
+          f"well; outputs in {run.out_dir} (registrations/, landmarks/, measurements.csv)")
+    for sid, r in sorted(run.results.items()):
+        if r.quality != "ok":
+            print(f"FLAGGED  {sid}: {'; '.join(r.problems)}")
+    for sid, reason in sorted(run.errors.items()):
+        print(f"ERROR    {sid}: {reason}")
+    print(f"metrics: {run.files['metrics']}")
+    return run.exit_code
+
+
 # --------------------------------------------------------------------- track
 def add_track(sub) -> None:
     p = sub.add_parser(
@@ -513,7 +562,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"statbody {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for add in (add_validate, add_info, add_export, add_register, add_build, add_track, add_synth, add_view, add_demo):
+    for add in (add_validate, add_info, add_export, add_register, add_fit, add_build, add_track, add_synth, add_view, add_demo):
         add(sub)
     return parser
 
