@@ -240,12 +240,14 @@ def _forget_previous_run(out_dir: Path, run_key: str) -> None:
         (out_dir / "metrics.json").unlink(missing_ok=True)
 
 
-def _landmark_sets(scans: dict[str, Path], config: RegistrationConfig, errors: dict[str, str]) -> dict[str, Path]:
-    """{id: landmark file} for scans whose landmark file exists and is valid; problems go to ``errors``."""
+def _landmark_sets(scans: dict[str, Path], config: RegistrationConfig, errors: dict[str, str],
+                   given: dict[str, Path] | None = None) -> dict[str, Path]:
+    """{id: landmark file} for scans whose landmark file (``given`` or beside the scan) exists and is valid;
+    problems go to ``errors``."""
     found = {}
     for sid, path in scans.items():
         try:
-            lm_path = find_landmark_file(path)
+            lm_path = Path(given[sid]) if given and sid in given else find_landmark_file(path)
             landmark_array(read_landmarks(lm_path), config.scheme, lm_path)
             found[sid] = lm_path
         except (LandmarkError, OSError) as exc:
@@ -257,7 +259,8 @@ def register_dir(scans_dir: str | Path, out_dir: str | Path, config: Registratio
                  mapper: Mapper = serial_mapper, reference: str | None = None,
                  template_mesh: str | Path | None = None, template_landmarks: str | Path | None = None,
                  exclude: Sequence[str] = (), qa_strict: bool = False, overwrite: bool = False,
-                 progress: bool = True, log: Callable[[str], None] | None = None) -> RegistrationRun:
+                 progress: bool = True, log: Callable[[str], None] | None = None,
+                 landmark_files: dict[str, Path] | None = None) -> RegistrationRun:
     """Register every scan in ``scans_dir`` onto one template and write the outputs to ``out_dir``.
 
     Args:
@@ -270,6 +273,8 @@ def register_dir(scans_dir: str | Path, out_dir: str | Path, config: Registratio
         qa_strict: leave out every scan that misses a QA limit (otherwise it is written and flagged).
         overwrite: replace the outputs of a different earlier run in ``out_dir``.
         progress: show a progress bar over scans (stderr). log: where status lines go (default: none).
+        landmark_files: {id: landmark file} used instead of the file beside those scans (``build --landmarks
+            auto`` passes the ones ``statbody fit`` made).
     Returns a :class:`RegistrationRun`. Scans with unusable input are reported in ``errors`` while the
     rest registers; no usable scan at all, or an unusable reference/template, raises.
     """
@@ -287,7 +292,8 @@ def register_dir(scans_dir: str | Path, out_dir: str | Path, config: Registratio
 
     errors: dict[str, str] = {}
     excluded: dict[str, str] = {sid: "excluded by the user" for sid in exclude}
-    landmark_files = _landmark_sets({s: p for s, p in scans.items() if s not in excluded}, config, errors)
+    given = landmark_files
+    landmark_files = _landmark_sets({s: p for s, p in scans.items() if s not in excluded}, config, errors, given)
     if not landmark_files:
         raise LandmarkError(f"no scan in {scans_dir} has a usable landmark file: " + "; ".join(errors.values())[:2000])
 

@@ -68,6 +68,8 @@ class BuildConfig:
     specificity_samples, measurement_samples: random model shapes for those measures.
     usd: also write ``body.usda`` or ``body.usdc`` (or ``none``). report: write ``report/``.
     seed: seed of every random choice (the builds are deterministic).
+    landmarks: ``files`` (every scan has a landmark file) or ``auto``: scans without one are landmarked by
+        ``statbody fit`` with ``fit_asset`` (``shapemodel.autofit``; OUT_DIR/autofit/), flagged fits are left out.
     """
 
     registration: RegistrationConfig = RegistrationConfig()
@@ -92,6 +94,8 @@ class BuildConfig:
     usd: str = "usda"
     report: bool = True
     seed: int = 0
+    landmarks: str = "files"  # "files": every scan needs a landmark file; "auto": scans without one are fitted
+    fit_asset: str = "default"  # the body asset that landmarks the scans without a file (landmarks="auto")
 
     def __post_init__(self):
         if self.components is not None and self.variance is not None:
@@ -106,6 +110,8 @@ class BuildConfig:
             raise ValueError(f"pca_method must be one of {', '.join(METHODS)}, got {self.pca_method!r}")
         if not 1 <= self.max_influences <= 8:
             raise ValueError(f"max_influences must be 1..8, got {self.max_influences}")
+        if self.landmarks not in ("files", "auto"):
+            raise ValueError(f"landmarks must be files or auto, got {self.landmarks!r}")
 
     @property
     def n_components(self) -> int | None:
@@ -122,7 +128,7 @@ class BuildConfig:
         d["registration"] = self.registration.to_dict()
         d["exclude"] = list(self.exclude)
         d["n_components"] = self.n_components
-        for key in ("template_mesh", "template_landmarks"):
+        for key in ("template_mesh", "template_landmarks", "fit_asset"):
             if d[key] is not None:
                 d[key] = Path(d[key]).name
         return d
@@ -229,6 +235,8 @@ def build_model(scans_dir: str | Path, out_dir: str | Path, config: BuildConfig 
     stage.mkdir(exist_ok=True)
     if overwrite and (out_dir / "cache").is_dir() and not (stage / "cache").exists():
         shutil.copytree(out_dir / "cache", stage / "cache")  # reuse the earlier build's registrations
+    if overwrite and (out_dir / "autofit").is_dir() and not (stage / "autofit").exists():
+        shutil.copytree(out_dir / "autofit", stage / "autofit")  # and its automatic landmarks
     (stage / "build.log").unlink(missing_ok=True)
     say = BuildLog(stage / "build.log", log)
     say(f"statbody build {scans_dir} -> {out_dir}" + (" (resuming)" if resumed else ""))
@@ -267,12 +275,16 @@ def _build(scans_dir: Path, out_dir: Path, stage: Path, config: BuildConfig, map
         timings[name] = round(now - clock, 3)
         clock = now
 
-    # ---- 1. registration
+    # ---- 0. automatic landmarks (landmarks="auto"), 1. registration
+    auto, auto_files, auto_left_out = _auto_landmarks(scans_dir, stage, config, mapper, progress, say)
+    if auto is not None:
+        lap("auto_landmarks")
     run = register_dir(scans_dir, stage, config.registration, mapper, reference=config.reference,
                        template_mesh=config.template_mesh, template_landmarks=config.template_landmarks,
-                       exclude=config.exclude, qa_strict=True, overwrite=True, progress=progress, log=say)
+                       exclude=config.exclude, qa_strict=True, overwrite=True, progress=progress, log=say,
+                       landmark_files=auto_files)
     lap("registration")
-    excluded = {**{sid: f"not registered: {msg}" for sid, msg in run.errors.items()}, **dict(run.excluded)}
+    excluded = {**{sid: f"not registered: {msg}" for sid, msg in run.errors.items()}, **dict(run.excluded), **auto_left_out}
     for sid, reason in sorted(excluded.items()):
         say(f"left out {sid}: {reason}")
     template = run.template
@@ -323,7 +335,7 @@ def _build(scans_dir: Path, out_dir: Path, stage: Path, config: BuildConfig, map
                                     max_influences=config.max_influences, smoothing=config.skin_smoothing)
     lap("rig")
 
-    sources = _sources(run, ids, scans_dir)
+    sources = _sources(run, ids, scans_dir, set(auto_files))
     created = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     asset = BodyAsset(
         mean_vertices=mean.astype(np.float32), faces=faces.astype(np.int32),
@@ -358,6 +370,7 @@ def _build(scans_dir: Path, out_dir: Path, stage: Path, config: BuildConfig, map
     summary = {
         "scans_found": len(find_scans(scans_dir)),
         "scans_used": len(ids), "used": ids, "left_out": excluded,
+        "auto_landmarked": sorted(auto_files), "auto_landmarks": auto,
         "timings_s": timings,
     }
     metrics = {"summary": summary, **metrics, "registration": run.metrics}
@@ -373,14 +386,64 @@ def _build(scans_dir: Path, out_dir: Path, stage: Path, config: BuildConfig, map
     return BuildResult(out_dir=out_dir, files=files, asset=written, metrics=metrics, excluded=excluded)
 
 
-def _sources(run, ids, scans_dir: Path) -> list[dict]:
+def _sources(run, ids, scans_dir: Path, auto: set[str] = frozenset()) -> list[dict]:
     out = []
     for sid in ids:
         r = run.results[sid]
         scan, marks = Path(r.scan_path), Path(r.landmark_path)
         out.append({"id": sid, "file": _relative(scan, scans_dir), "sha256": file_digest(scan),
-                    "landmarks": _relative(marks, scans_dir), "landmarks_sha256": file_digest(marks)})
+                    "landmarks": f"autofit/landmarks/{marks.name}" if sid in auto else _relative(marks, scans_dir),
+                    "landmarks_sha256": file_digest(marks), **({"landmarks_by": "statbody fit"} if sid in auto else {})})
     return out
+
+
+def _auto_landmarks(scans_dir: Path, stage: Path, config: BuildConfig, mapper: Mapper, progress: bool, say
+                    ) -> tuple[dict | None, dict[str, Path], dict[str, str]]:
+    """With ``landmarks="auto"``: the scans without a landmark file fitted by ``statbody fit`` into
+    ``stage/autofit``. Returns (per-scan summary or None, {id: landmark file} of the good fits,
+    {id: why left out} of the flagged and failed ones)."""
+    if config.landmarks != "auto":
+        return None, {}, {}
+    from .autofit import fit_scans
+    from .landmarks import LandmarkError, find_landmark_file
+    from .scanfit import FitConfig
+
+    bare = {}
+    for sid, path in find_scans(scans_dir).items():
+        if sid in config.exclude:
+            continue
+        try:
+            find_landmark_file(path)
+        except LandmarkError:
+            bare[sid] = path
+    if not bare:
+        say("--landmarks auto: every scan has a landmark file")
+        return {}, {}, {}
+    from formats.io import load_asset
+
+    asset = load_asset(config.fit_asset)
+    names = tuple(str(n) for n in asset.landmark_names)
+    missing = [n for n in config.registration.scheme.names if n not in names]
+    if missing:
+        raise ValueError(f"--landmarks auto: the fit asset {config.fit_asset} has no landmark(s) {', '.join(missing)} "
+                         "of the landmark scheme; use an asset whose landmarks include the scheme's")
+    say(f"--landmarks auto: fitting {asset.metadata.get('name', config.fit_asset)} to {len(bare)} scan(s) without a "
+        "landmark file")
+    reg = config.registration
+    fit = fit_scans(bare, stage / "autofit", asset, FitConfig(units=reg.units, up=reg.up), mapper, progress=progress,
+                    log=say)
+    files, left_out, summary = {}, {}, {}
+    for sid, reason in fit.errors.items():
+        left_out[sid] = f"automatic landmarks failed: {reason}"
+        summary[sid] = {"quality": "error", "reason": reason}
+    for sid, r in fit.results.items():
+        summary[sid] = {"quality": r.quality, "problems": r.problems, "landmarks": f"autofit/landmarks/{sid}.pp"}
+        if r.quality == "ok":
+            files[sid] = stage / "autofit" / "landmarks" / f"{sid}.pp"
+        else:
+            left_out[sid] = "automatic landmarks flagged: " + "; ".join(r.problems)
+    say(f"--landmarks auto: {len(files)} scan(s) landmarked, {len(left_out)} left out")
+    return summary, files, left_out
 
 
 def _relative(path: Path, root: Path) -> str:

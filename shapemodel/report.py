@@ -278,6 +278,16 @@ def _table(header: list[str], rows: list[list], cls: str = "") -> str:
     return f'<table class="{cls}"><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>'
 
 
+def _auto_landmarks_html(summary: dict) -> str:
+    """The scans ``build --landmarks auto`` landmarked with ``statbody fit`` (empty when none)."""
+    auto = summary.get("auto_landmarked") or []
+    if not auto:
+        return ""
+    return (f"<h2>Automatic landmarks</h2><p>{len(auto)} scan(s) had no landmark file and were landmarked by "
+            f"<code>statbody fit</code> (files in <code>autofit/landmarks/</code>, QA in <code>autofit/metrics.json</code>): "
+            f"{html.escape(', '.join(auto))}.</p>")
+
+
 def _fmt(x, digits: int = 2) -> str:
     return "–" if x is None else f"{x:.{digits}f}"
 
@@ -362,7 +372,7 @@ def _html(asset, metrics: dict, run, ids: list[str]) -> str:
 explaining {100 * q['explained_variance']:.2f}% of the shape variance, {asset.n_joints} joints, up to
 {asset.skin_joint_indices.shape[1]} skin influences per vertex. Created {html.escape(meta.get('created', ''))} by
 {html.escape(meta.get('creator', ''))}. Stage times: {html.escape(timing)}.</p>
-{'<h2>Left out</h2><ul>' + left_out + '</ul>' if left_out else ''}
+{'<h2>Left out</h2><ul>' + left_out + '</ul>' if left_out else ''}{_auto_landmarks_html(s)}
 <h2>Targets</h2>{_table(['measure', 'target', 'this build'], targets)}
 <h2>Compactness</h2><img src="variance.png" alt="cumulative variance against the number of components">
 <h2>Generalisation and specificity</h2><img src="curves.png" alt="generalisation and specificity in mm against t">

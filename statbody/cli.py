@@ -488,6 +488,10 @@ def add_build(sub) -> None:
     p.add_argument("--max-influences", type=int, default=4, metavar="N", help="skin influences per vertex, 1-8 (default: %(default)s)")
     p.add_argument("--usd", choices=["usda", "usdc", "none"], default="usda", help="USD file written beside body.npz (default: %(default)s)")
     p.add_argument("--no-report", action="store_true", help="skip report/ (the figures take a few seconds)")
+    p.add_argument("--landmarks", choices=["files", "auto"], default="files",
+                   help="files: every scan needs a landmark file; auto: scans without one are landmarked by `statbody fit` "
+                   "with --asset (OUT_DIR/autofit/), flagged fits are left out (default: %(default)s)")
+    p.add_argument("--asset", default="default", help="with --landmarks auto: the body asset that fits the bare scans (default: %(default)s)")
     _jobs_args(p, "per-scan jobs")
     p.add_argument("--overwrite", action="store_true", help="replace an existing OUT_DIR (its registration cache is reused)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -501,7 +505,7 @@ def run_build(args) -> int:
                          name=args.name, asset_version=args.asset_version, license=args.license,
                          reference=args.reference, template_mesh=args.template, template_landmarks=args.template_landmarks,
                          exclude=tuple(args.exclude), pca_method=args.pca, max_influences=args.max_influences,
-                         usd=args.usd, report=not args.no_report)
+                         usd=args.usd, report=not args.no_report, landmarks=args.landmarks, fit_asset=args.asset)
     with _mapper(args) as mapper:
         result = build_model(args.scans_dir, args.out, config, mapper, overwrite=args.overwrite,
                              progress=not args.no_progress, log=lambda msg: print(msg, file=sys.stderr))
@@ -509,6 +513,8 @@ def run_build(args) -> int:
     s = result.metrics["summary"]
     print(f"built {result.files['npz']}: {s['scans_used']} scans, {q['components']} components "
           f"({100 * q['explained_variance']:.2f}% of the variance), max posture drift {q['max_bone_direction_drift_deg']:.2f} deg")
+    if s.get("auto_landmarked"):
+        print(f"auto-landmarked by statbody fit: {', '.join(s['auto_landmarked'])}")
     for sid, reason in sorted(result.excluded.items()):
         print(f"LEFT OUT {sid}: {reason}")
     for key in ("usd", "report", "metrics"):
