@@ -90,6 +90,7 @@ class FitConfig:
     normal_agreement: float = 0.3
     shape_noise_mm: float = 6.0  # residual scale weighing the shape prior |b|^2 against the data
     pose_prior_deg: float = 30.0
+    limit_margin_deg: float = 10.0  # the fit may turn a joint this far beyond the asset's limits
     scale_prior: float = 0.01  # sigma of log(scale): the shape explains size (PC1 sigma is ~5 % of stature)
     data_weight: float = 400.0  # the data terms count as this many independent residuals
     landmark_weight: float = 0.2  # with use_landmarks: share of the data weight given to the landmarks
@@ -228,7 +229,10 @@ class _Model:
         limits = asset.joint_dof_limits.astype(np.float64)
         free = limits[:, :, 1] > limits[:, :, 0]
         free[0] = False  # the root's rotation is the placement's
-        self.limits = limits
+        # the rest posture is the training scans' mean, so a limit at 0 (a knee that only flexes) is the mean
+        # subject's angle, not an anatomical stop: the fit may go limit_margin_deg beyond every limit
+        margin = np.radians(config.limit_margin_deg)
+        self.limits = np.where(free[:, :, None], limits + np.array([-margin, margin]), 0.0)
         self.free = free
         limb = np.zeros_like(free)
         for j, n in enumerate(names):
@@ -591,7 +595,7 @@ def fit_scan(asset: BodyAsset, scan_path: str | Path, config: FitConfig = FitCon
     reg_config = config.registration()
     model_qa = _model_fit_qa(model, model_v, target, bare, config)
     if config.refine:
-        held = np.ones(len(pin), bool) if landmarks is not None else _reliable(model_v, model_lm, target, config)
+        held = np.ones(len(pin), bool) if landmarks is not None else _reliable(model_v, faces, model_lm, target, config)
         warped, warp_info = fit_warp(template, bare, reg_config, (model_lm[held], pin[held]))
         warp_info["held_landmarks"] = [str(nm) for nm, h in zip(asset.landmark_names, held) if h]
         if config.second_warp and landmarks is None and not held.all():
@@ -632,21 +636,22 @@ def fit_scan(asset: BodyAsset, scan_path: str | Path, config: FitConfig = FitCon
         landmark_path=str(lm_path) if lm_path else None)
 
 
-def _reliable(model_v: np.ndarray, model_lm: np.ndarray, target: _Target, config: FitConfig) -> np.ndarray:
-    """(L,) True for landmarks around which the model fit explains the scan (mean distance both ways within
-    ``pin_radius_mm`` below ``pin_max_mm``); at least the 4 best (a spline needs 4)."""
-    tree = cKDTree(model_v)
-    d_scan, nearest = tree.query(target.vertices, k=1, distance_upper_bound=0.1)
+def _reliable(model_v: np.ndarray, faces: np.ndarray, model_lm: np.ndarray, target: _Target, config: FitConfig,
+              min_held: int = 8) -> np.ndarray:
+    """(L,) True for landmarks around which the model fit explains the scan: the mean distance, both ways,
+    over the model vertices and scan points within ``pin_radius_mm`` of the landmark is below
+    ``pin_max_mm``. Fewer than ``min_held`` such landmarks (a poor fit): all are held, as fitted."""
+    rng = np.random.default_rng(config.seed)
+    pts = target.vertices[rng.choice(len(target.vertices), min(len(target.vertices), 10_000), replace=False)]
+    d_scan = geometry.SurfaceQuery(model_v, faces, config.threads).closest(pts).distance
     d_model, _ = target.tree.query(model_v, k=1, distance_upper_bound=0.1)
-    d_scan, d_model = np.minimum(d_scan, 0.1), np.minimum(d_model, 0.1)
+    d_model = np.minimum(d_model, 0.1)
+    _, nearest = cKDTree(model_v).query(pts, k=1)
     around = np.linalg.norm(model_lm[:, None, :] - model_v[None], axis=2) < config.pin_radius_mm * MM  # (L, k)
-    found = nearest < len(model_v)
-    scan_around = around[:, nearest[found]]  # (L, n') scan points whose closest model vertex is near the landmark
     mean = lambda d, m: (m * d).sum(axis=1) / np.maximum(m.sum(axis=1), 1)  # noqa: E731
-    residual = np.maximum(mean(d_model[None], around), mean(d_scan[found][None], scan_around))
+    residual = np.maximum(mean(d_model[None], around), mean(d_scan[None], around[:, nearest]))
     held = residual < config.pin_max_mm * MM
-    held[np.argsort(residual)[:4]] = True
-    return held
+    return held if held.sum() >= min_held else np.ones(len(model_lm), bool)
 
 
 def _model_fit_qa(model: _Model, model_v: np.ndarray, target: _Target, scan: Scan, config: FitConfig) -> dict:
