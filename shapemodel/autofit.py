@@ -63,6 +63,7 @@ class FitJob:
     """Everything one worker needs to fit one scan."""
 
     asset: BodyAsset
+    scan_id: str
     scan_path: str
     config: FitConfig
     landmark_path: str | None = None
@@ -81,7 +82,7 @@ def fit_job(job: FitJob) -> FitResult:
     model = _MODELS.get(key)
     if model is None:
         model = _MODELS[key] = _Model(job.asset, job.config)
-    return fit_scan(job.asset, job.scan_path, job.config, job.landmark_path, model)
+    return fit_scan(job.asset, job.scan_path, job.config, job.landmark_path, model, job.scan_id)
 
 
 # ------------------------------------------------------------------ cache
@@ -187,7 +188,14 @@ def fit_scans(scans: str | Path | dict, out_dir: str | Path, asset: BodyAsset | 
                 landmark_files[sid] = find_landmark_file(path)
             except LandmarkError:
                 pass
-    digests = {sid: file_digest(p) for sid, p in scans.items()}
+    errors: dict[str, str] = {}
+    digests = {}
+    for sid, p in scans.items():
+        try:
+            digests[sid] = file_digest(p)
+        except OSError as exc:
+            errors[sid] = f"scan {p} cannot be read: {exc.strerror or exc}" if p.exists() else f"scan {p} does not exist"
+    scans = {sid: p for sid, p in scans.items() if sid in digests}
     lm_digests = {sid: file_digest(p) for sid, p in landmark_files.items()}
     config_dict = config.to_dict()
     run_key = _key(CACHE_VERSION, asset_key, config_dict, digests, lm_digests)
@@ -200,7 +208,6 @@ def fit_scans(scans: str | Path | dict, out_dir: str | Path, asset: BodyAsset | 
     cache.mkdir(exist_ok=True)
 
     results: dict[str, FitResult] = {}
-    errors: dict[str, str] = {}
     jobs, keys = [], {}
     for sid, path in scans.items():
         keys[sid] = _key(CACHE_VERSION, asset_key, config_dict, digests[sid], lm_digests.get(sid))
@@ -209,7 +216,7 @@ def fit_scans(scans: str | Path | dict, out_dir: str | Path, asset: BodyAsset | 
             results[sid] = cached
         else:
             lm = landmark_files.get(sid)
-            jobs.append(FitJob(asset, str(path), config, str(lm) if lm else None))
+            jobs.append(FitJob(asset, sid, str(path), config, str(lm) if lm else None))
     if results:
         say(f"{len(results)} scan(s) already fitted in {cache}, {len(jobs)} to go")
 
@@ -217,7 +224,7 @@ def fit_scans(scans: str | Path | dict, out_dir: str | Path, asset: BodyAsset | 
 
     with tqdm(total=len(jobs), desc="fitting", unit="scan", disable=not progress or not jobs) as bar:
         for i, outcome in mapper(fit_job, jobs):
-            sid = Path(jobs[i].scan_path).stem
+            sid = jobs[i].scan_id
             if isinstance(outcome, BaseException):
                 errors[sid] = str(outcome) if isinstance(outcome, ValueError) else f"{outcome.__class__.__name__}: {outcome}"
             else:

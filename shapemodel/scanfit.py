@@ -80,6 +80,7 @@ class FitConfig:
     heading_iterations: int = 6
     heading_keep: int = 2  # starts carried into the shape-and-pose stage
     heading_model_samples: int = 400
+    heading_scan_samples: int = 1000
     scan_samples: int = 2500  # scan points pulling the model (random, area-uniform)
     # shape and pose
     model_samples: int = 900  # model vertices in the coarse stages (farthest-point spread); all at the end
@@ -98,7 +99,7 @@ class FitConfig:
     # refinement (shapemodel.registration stages)
     refine: bool = True
     refine_start_mm: float = 60.0
-    refine_iterations: int = 8
+    refine_iterations: int = 5
     pin_max_mm: float = 6.0  # the refinement holds a fitted landmark (projected onto the scan) only where the
     #   model fit explains the scan around it this well (mean distance within pin_radius_mm, both ways)
     pin_radius_mm: float = 40.0
@@ -278,14 +279,15 @@ def _gm_weights(d: np.ndarray, c: float) -> np.ndarray:
     return (c * c / (c * c + d * d)) ** 2
 
 
-def _pairs(model_v: np.ndarray, model_n: np.ndarray, target: _Target, c: float, cos_min: float, fine: bool):
+def _pairs(model_v: np.ndarray, model_n: np.ndarray, target: _Target, c: float, cos_min: float, fine: bool,
+           n_scan: int | None = None):
     """Both-way correspondences of posed model points (m, 3) with normals and the scan (its samples only
-    unless ``fine``).
+    unless ``fine``; the first ``n_scan`` samples pull the model).
 
     Returns (vertex index into model_v (p,), plane normal (p, 3), target point (p, 3), weight (p,), distance
     (p,), direction label (p,) 0 = model -> scan, 1 = scan -> model).
     """
-    bound = 4.0 * c  # farther pairs weigh < 0.4 %; bounded queries stay fast (KD-trees are slow far away)
+    bound = min(4.0 * c, 0.15)  # farther pairs weigh < 5 %; bounded queries stay fast (KD-trees are slow far away)
     if fine:
         d1, j1 = target.tree.query(model_v, k=1, distance_upper_bound=bound)
     else:
@@ -294,10 +296,11 @@ def _pairs(model_v: np.ndarray, model_n: np.ndarray, target: _Target, c: float, 
     ok1 = np.isfinite(d1)
     ok1[ok1] = np.einsum("ij,ij->i", target.normals[j1[ok1]], model_n[ok1]) > cos_min
     n1 = target.normals[np.where(ok1, j1, 0)]
-    p = target.vertices[target.samples]
+    samples = target.samples[:n_scan]
+    p = target.vertices[samples]
     d2, i2 = cKDTree(model_v).query(p, k=1, distance_upper_bound=bound)
     ok2 = np.isfinite(d2)
-    ok2[ok2] = np.einsum("ij,ij->i", model_n[i2[ok2]], target.normals[target.samples[ok2]]) > cos_min
+    ok2[ok2] = np.einsum("ij,ij->i", model_n[i2[ok2]], target.normals[samples[ok2]]) > cos_min
     idx = np.concatenate([np.flatnonzero(ok1), i2[ok2]])
     normal = np.vstack([n1[ok1], model_n[i2[ok2]]])
     point = np.vstack([target.vertices[j1[ok1]], p[ok2]])
@@ -329,7 +332,8 @@ def _similarity_icp(model: _Model, target: _Target, state: _State, config: FitCo
         c = robust_mm[0] * (robust_mm[1] / robust_mm[0]) ** (it / max(iterations - 1, 1)) * MM
         y = state.place(x)
         ny = nx @ state.rotation.T
-        idx, nrm, pt, w, _, _ = _pairs(y, ny, target, c, config.normal_agreement, fine=False)
+        idx, nrm, pt, w, _, _ = _pairs(y, ny, target, c, config.normal_agreement, fine=False,
+                                       n_scan=config.heading_scan_samples)
         a = y[idx] - state.translation
         r = np.einsum("ij,ij->i", nrm, y[idx] - pt)
         jac = np.hstack([nrm, np.cross(a, nrm), np.einsum("ij,ij->i", a, nrm)[:, None]])  # t, omega, log s
@@ -349,6 +353,16 @@ def _apply_placement(state: _State, dt: np.ndarray, omega: np.ndarray, dlog_s: f
     state.rotation = turn @ state.rotation
     state.translation = state.translation + dt
     state.log_scale = float(state.log_scale + np.clip(dlog_s, -0.1, 0.1))
+
+
+def _principal_heading(target: _Target) -> float:
+    """Angle (rad) about +Z of the scan's longest horizontal principal axis: the heading starts are taken
+    relative to it, so a scan turned about the vertical gets the same starts relative to the body."""
+    xy = target.vertices[target.samples, :2]
+    xy = xy - xy.mean(axis=0)
+    w, v = np.linalg.eigh(xy.T @ xy)
+    major = v[:, np.argmax(w)]
+    return float(np.arctan2(major[1], major[0]))  # the sign does not matter: the starts repeat every 45 deg
 
 
 def _initial_state(model: _Model, target: _Target, heading: float, t: int) -> _State:
@@ -483,7 +497,8 @@ def _search(model: _Model, targets: list[_Target], config: FitConfig, landmarks:
             state = _State(r, float(np.log(s)), tr, np.zeros(t), np.zeros((asset.n_joints, 3)))
             headings = [(0, state)]
         else:
-            headings = [(h, _initial_state(model, target, 2 * np.pi * h / config.headings, t))
+            base = _principal_heading(target)
+            headings = [(h, _initial_state(model, target, base + 2 * np.pi * h / config.headings, t))
                         for h in range(config.headings)]
         for h, state in headings:
             starts.append((ti, state))
@@ -545,16 +560,35 @@ def _size_to_shape(model: _Model, state: _State, n_shape: int) -> _State:
     return state
 
 
+class _Clock:
+    """Wall and CPU seconds per stage of one fit."""
+
+    def __init__(self):
+        self.t0, self.c0 = time.perf_counter(), time.process_time()
+        self.last = self.c0
+        self.cpu: dict[str, float] = {}
+
+    def lap(self, stage: str) -> None:
+        now = time.process_time()
+        self.cpu[stage] = round(now - self.last, 4)
+        self.last = now
+
+    def totals(self) -> dict:
+        return {"time_s": round(time.perf_counter() - self.t0, 4), "cpu_time_s": round(time.process_time() - self.c0, 4),
+                "cpu_time_per_stage_s": self.cpu}
+
+
 def fit_scan(asset: BodyAsset, scan_path: str | Path, config: FitConfig = FitConfig(),
-             landmark_path: str | Path | None = None, model: _Model | None = None) -> FitResult:
-    """Fit ``asset`` to one scan file and refine it (module docstring). ScanError for unusable input."""
-    t0, c0 = time.perf_counter(), time.process_time()
+             landmark_path: str | Path | None = None, model: _Model | None = None, scan_id: str | None = None
+             ) -> FitResult:
+    """Fit ``asset`` to one scan file and refine it (module docstring). ScanError for unusable input.
+
+    ``model``: the asset prepared once for many scans (``_Model``); ``scan_id``: default the file stem."""
+    clock = _Clock()
     scan_path = Path(scan_path)
     scan = load_bare_scan(scan_path, config)
     model = model or _Model(asset, config)
-    landmarks_raw, lm_path = None, None
-    if config.use_landmarks:
-        landmarks_raw, lm_path = _scan_landmarks(asset, scan_path, landmark_path)
+    landmarks_raw, lm_path = _scan_landmarks(asset, scan_path, landmark_path) if config.use_landmarks else (None, None)
     if landmarks_raw is not None:
         from .io import detect_frame
 
@@ -566,74 +600,76 @@ def fit_scan(asset: BodyAsset, scan_path: str | Path, config: FitConfig = FitCon
     samples = rng.choice(n, size=min(n, config.scan_samples), replace=False, p=scan.area_weights / scan.area_weights.sum())
     targets = [_target(scan, f, samples) for f in frames]
     landmarks = frames[0].to_canonical(landmarks_raw) if landmarks_raw is not None else None
-    t1 = time.perf_counter()
+    clock.lap("load")
 
     log: dict = {}
     target, state = _search(model, targets, config, landmarks, log)
-    t_all = asset.n_components
+    clock.lap("search")
     half = config.fine_iterations // 2
-    state = _fit_stage(model, target, state, config, ids=model.coarse_ids, n_shape=t_all, dof_mask=model.free,
-                       iterations=half, robust=config.robust_mm[1:3], landmarks=landmarks)
-    state = _fit_stage(model, target, state, config, ids=None, n_shape=t_all, dof_mask=model.free,
-                       iterations=config.fine_iterations - half, robust=config.robust_mm[2:4], landmarks=landmarks)
+    for ids, iterations, robust in ((model.coarse_ids, half, config.robust_mm[1:3]),
+                                    (None, config.fine_iterations - half, config.robust_mm[2:4])):
+        state = _fit_stage(model, target, state, config, ids=ids, n_shape=asset.n_components, dof_mask=model.free,
+                           iterations=iterations, robust=robust, landmarks=landmarks)
     model_v = state.place(asset.evaluate(state.shape, state.pose)[0])
-    t2 = time.perf_counter()
+    clock.lap("shape_pose")
 
-    frame = target.frame
-    faces = model.faces
+    frame, faces = target.frame, model.faces
     query = geometry.SurfaceQuery(target.vertices, scan.faces, config.threads)
     template = Template(model_v, faces, tuple(str(x) for x in asset.landmark_names), asset.landmark_faces.astype(np.int64),
                         asset.landmark_barycentrics.astype(np.float64), frame, {"fit": scan_path.stem})
     model_lm = template.landmark_positions
-    if landmarks is not None:
-        pin, pin_distance = landmarks, query.closest(landmarks).distance
-    else:
-        hits = query.closest(model_lm)
-        pin, pin_distance = hits.points, hits.distance
-    bare = Scan(target.vertices, scan.faces, target.normals, scan.boundary, pin, pin_distance, frame, query,
-                scan.cleaning, Path(lm_path) if lm_path else Path("(fitted)"))
+    hits = query.closest(model_lm if landmarks is None else landmarks)
+    pin = hits.points if landmarks is None else landmarks
+    bare = Scan(target.vertices, scan.faces, target.normals, scan.boundary, pin, hits.distance, frame,
+                query, scan.cleaning, Path(lm_path) if lm_path else Path("(fitted)"))
     reg_config = config.registration()
     model_qa = _model_fit_qa(model, model_v, target, bare, config)
     if config.refine:
-        held = np.ones(len(pin), bool) if landmarks is not None else _reliable(model_v, faces, model_lm, target, config)
-        warped, warp_info = fit_warp(template, bare, reg_config, (model_lm[held], pin[held]))
-        warp_info["held_landmarks"] = [str(nm) for nm, h in zip(asset.landmark_names, held) if h]
-        if config.second_warp and landmarks is None and not held.all():
-            # the landmarks found by the first warp, all held: a spline through them stretches what the model
-            # left short (a foot) evenly, where the first warp's control points stretch it unevenly
-            second = query.closest(template.landmarks_of(warped)).points
-            warped, warp2 = fit_warp(template, bare, replace(reg_config, start_distance_mm=config.second_warp_start_mm,
-                                                             max_iterations=config.second_warp_iterations), (model_lm, second))
-            warp_info["second"] = warp2
-        projected, filled, proj_info = project_onto_scan(template, warped, bare, reg_config)
-        vertices, surface_info = fit_surface(template, projected, bare, geometry.face_normals(warped, faces), reg_config)
+        vertices, warped, filled, refinement = _refine(model, template, bare, target, reg_config, config, landmarks is not None)
     else:
-        warped, vertices, filled = model_v, model_v, np.zeros(len(model_v), bool)
-        warp_info, proj_info, surface_info = {}, {}, {}
+        vertices, warped, filled, refinement = model_v, model_v, np.zeros(len(model_v), bool), {}
+    clock.lap("refine")
     reg_qa, _ = qa_metrics(template, vertices, warped, bare, filled, config.threads)
-    t3 = time.perf_counter()
     landmarks_fit = template.landmarks_of(vertices)
+    problems = _problems(model_qa, reg_qa, state, reg_config, config)
+    values = measurements(vertices, dict(zip(template.landmark_names, landmarks_fit)), model.sections)
+    clock.lap("qa")
     qa = {
-        "model_fit": model_qa,
-        "registration": reg_qa,
-        "search": log,
-        "refinement": {"warp": warp_info, "projection": {**proj_info, "surface_fit": surface_info}},
+        "model_fit": model_qa, "registration": reg_qa, "search": log, "refinement": refinement,
         "frame": frame.to_dict(), "cleaning": scan.cleaning, "scan_vertices": n,
         "landmark_refinement_shift_mm": {str(nm): round(float(d / MM), 2) for nm, d in
                                          zip(asset.landmark_names, np.linalg.norm(landmarks_fit - model_lm, axis=1))},
+        **clock.totals(),
     }
-    problems = _problems(model_qa, reg_qa, state, reg_config, config)
-    values = measurements(vertices, dict(zip(template.landmark_names, landmarks_fit)), model.sections)
-    qa.update({"time_s": round(time.perf_counter() - t0, 4), "cpu_time_s": round(time.process_time() - c0, 4),
-               "time_load_s": round(t1 - t0, 4), "time_model_fit_s": round(t2 - t1, 4),
-               "time_refine_s": round(t3 - t2, 4)})
     return FitResult(
-        scan_id=scan_path.stem, scan_path=str(scan_path), vertices=frame.from_canonical(vertices),
+        scan_id=scan_id or scan_path.stem, scan_path=str(scan_path), vertices=frame.from_canonical(vertices),
         vertices_canonical=vertices, model_vertices_canonical=model_v, landmarks=frame.from_canonical(landmarks_fit),
         landmarks_canonical=landmarks_fit, frame=frame, shape=state.shape.copy(), pose=state.pose.copy(),
         rotation=state.rotation, scale=state.scale, translation=state.translation, heading_deg=_heading_deg(state.rotation),
         qa=qa, quality="flagged" if problems else "ok", problems=problems, measurements=values,
         landmark_path=str(lm_path) if lm_path else None)
+
+
+def _refine(model: _Model, template: Template, scan: Scan, target: _Target, reg_config: RegistrationConfig,
+            config: FitConfig, given_landmarks: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+    """The registration's stages from the model fit: spline + control points holding the landmarks the fit
+    explains (all of a landmark file's), then -- with every landmark found by that first warp -- a second
+    warp, normal projection and the surface fit. Returns (vertices, warped, filled (k,), info)."""
+    model_v, faces = template.vertices, template.faces
+    model_lm = template.landmark_positions
+    held = np.ones(len(model_lm), bool) if given_landmarks else _reliable(model_v, faces, model_lm, target, config)
+    warped, warp_info = fit_warp(template, scan, reg_config, (model_lm[held], scan.landmarks[held]))
+    warp_info["held_landmarks"] = [n for n, h in zip(template.landmark_names, held) if h]
+    if config.second_warp and not held.all():
+        # the landmarks found by the first warp, all held: a spline through them stretches what the model
+        # left short (a foot) evenly, where the first warp's control points stretch it unevenly
+        second = scan.query.closest(template.landmarks_of(warped)).points
+        warped, warp_info["second"] = fit_warp(template, scan, replace(
+            reg_config, start_distance_mm=config.second_warp_start_mm, max_iterations=config.second_warp_iterations),
+            (model_lm, second))
+    projected, filled, proj_info = project_onto_scan(template, warped, scan, reg_config)
+    vertices, surface_info = fit_surface(template, projected, scan, geometry.face_normals(warped, faces), reg_config)
+    return vertices, warped, filled, {"warp": warp_info, "projection": {**proj_info, "surface_fit": surface_info}}
 
 
 def _reliable(model_v: np.ndarray, faces: np.ndarray, model_lm: np.ndarray, target: _Target, config: FitConfig,

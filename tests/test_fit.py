@@ -1,0 +1,235 @@
+"""``statbody fit``: the body model fitted to scans without landmarks (shapemodel.scanfit / autofit).
+
+Real numbers on realistic data: a synthetic scan of a known body (``shapemodel.synthetic_scans``, from the
+shipped asset, turned to face backwards) fitted with the shipped asset; a dev scan with its landmarks
+hidden; meshes that are no standing person; the CLI's outputs, resume and exit codes; the same scan in
+other units, axes and heading; the exact LBS derivatives the fit uses.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import trimesh
+
+import formats
+from conftest import shared_path
+from formats.jacobian import PosedJacobians
+from shapemodel import measure
+from shapemodel import synthetic_scans as ss
+from shapemodel.autofit import fit_scans
+from shapemodel.io import ScanFrame, load_mesh, write_ply
+from shapemodel.joints import MeshSections
+from shapemodel.landmarks import read_landmarks
+from shapemodel.scanfit import FitConfig, _Model, fit_scan
+from statbody.cli import main
+
+TURN_DEG = 155.0  # the synthetic subject faces (almost) backwards
+
+
+@pytest.fixture(scope="module")
+def asset():
+    return formats.load_asset("default")
+
+
+@pytest.fixture(scope="module")
+def model(asset):
+    return _Model(asset, FitConfig())
+
+
+def _turn(vertices: np.ndarray, degrees: float) -> np.ndarray:
+    a = np.radians(degrees)
+    rz = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    return vertices @ rz.T
+
+
+@pytest.fixture(scope="module")
+def synthetic(asset, tmp_path_factory):
+    """One simulated scan (50k vertices, posture +-8 deg, mm, z up) turned by TURN_DEG, and its truth."""
+    scan = ss.simulate_scan(asset, ss.ScanSimConfig(n=1, seed=5, vertices=50_000, posture_deg=8.0), 0)
+    root = tmp_path_factory.mktemp("synthetic")
+    path = root / "scans" / "syn000.ply"
+    path.parent.mkdir()
+    write_ply(path, _turn(scan.vertices, TURN_DEG), scan.faces)
+    truth = {"landmarks": _turn(scan.gt["landmarks"], TURN_DEG), "vertices": _turn(scan.gt["vertices"].astype(float), TURN_DEG),
+             "shape": scan.gt["shape"], "yaw_deg": scan.info["yaw_deg"] + TURN_DEG}
+    return path, truth
+
+
+@pytest.fixture(scope="module")
+def synthetic_fit(asset, model, synthetic):
+    return fit_scan(asset, synthetic[0], FitConfig(), model=model)
+
+
+# ------------------------------------------------------------------ the derivatives
+def test_lbs_jacobian_matches_finite_differences(asset):
+    rng = np.random.default_rng(1)
+    b, theta = rng.normal(size=asset.n_components), rng.normal(size=(asset.n_joints, 3)) * 0.3
+    state = PosedJacobians(asset).pose(b, theta)
+    v, _ = asset.evaluate(b, theta)
+    assert np.abs(state.vertices - v).max() < 1e-12
+    eps = 1e-6
+    for i in (0, 5, asset.n_components - 1):
+        db = np.zeros_like(b)
+        db[i] = eps
+        fd = (asset.evaluate(b + db, theta)[0] - v) / eps
+        assert np.abs(fd - state.d_shape[:, :, i]).max() < 1e-6 * max(1.0, np.abs(fd).max())
+    d_pose = state.d_pose
+    for j, c in ((0, 0), (2, 1), (5, 2), (7, 0), (13, 0), (16, 2)):
+        dt = np.zeros_like(theta)
+        dt[j, c] = eps
+        fd = (asset.evaluate(b, theta + dt)[0] - v) / eps
+        assert np.abs(fd - d_pose[:, :, j, c]).max() < 1e-5, (j, c)
+    force = rng.normal(size=(asset.n_vertices, 3))
+    rows_b, rows_p = state.rows(force)
+    assert np.allclose(rows_b, np.einsum("na,nat->nt", force, state.d_shape))
+    assert np.allclose(rows_p, np.einsum("na,najc->njc", force, d_pose))
+
+
+# ------------------------------------------------------------------ a known body
+def test_fit_finds_a_backwards_facing_known_body(synthetic, synthetic_fit, asset):
+    _, truth = synthetic
+    r = synthetic_fit
+    assert r.quality == "ok", r.problems
+    assert (r.frame.units, r.frame.up) == ("mm", "z")
+    heading_error = (r.heading_deg - truth["yaw_deg"] + 180.0) % 360.0 - 180.0
+    assert abs(heading_error) < 3.0
+    err = np.linalg.norm(r.landmarks - truth["landmarks"], axis=1)  # mm, the scan's units
+    assert np.median(err) < 4.0 and np.percentile(err, 95) < 15.0, np.round(err, 1)
+    # in-sample model: the first components are recovered (sigma units)
+    assert np.abs(r.shape[:3] - truth["shape"][:3]).max() < 0.4, (r.shape[:3], truth["shape"][:3])
+    qa = r.qa["model_fit"]
+    assert qa["explained_fraction"] > 0.97 and qa["scan_to_fit_mm"]["mean"] < 4.0
+    assert r.qa["registration"]["scan_to_registration_mm"]["mean"] < 1.2
+    assert r.vertices.shape == (asset.n_vertices, 3)
+
+
+def test_fit_measurements_match_the_truth(synthetic, synthetic_fit, asset):
+    _, truth = synthetic
+    frame = ScanFrame("mm", "z")
+    v = frame.to_canonical(truth["vertices"])
+    names = [str(n) for n in asset.landmark_names]
+    true = measure.measurements(v, dict(zip(names, asset.landmarks_of(v))), MeshSections(asset.faces))
+    fit = synthetic_fit.measurements
+    assert set(fit) == set(measure.DEFINITIONS)
+    for name, tol_mm in {"stature": 4, "biacromial_breadth": 6, "arm_length": 8, "trochanterion_height": 6,
+                         "chest_girth": 12, "waist_girth": 12, "hip_girth": 12, "thigh_girth": 12}.items():
+        assert abs(fit[name] - true[name]) * 1000 < tol_mm, (name, fit[name], true[name])
+    assert abs(fit["volume"] - true["volume"]) < 1.5  # litres
+
+
+def test_fit_dev_scan_with_its_landmarks_hidden(asset, model, tmp_path):
+    dev = shared_path("bodyscans", "dev")
+    bare = tmp_path / "dev007.ply"
+    shutil.copy(dev / "scans" / "dev007.ply", bare)  # alone: no landmark file beside it
+    r = fit_scan(asset, bare, FitConfig(), model=model)
+    assert r.quality == "ok", r.problems
+    with np.load(dev / "gt" / "dev007.npz", allow_pickle=False) as z:
+        true = z["vertices"][z["landmark_vertex"]].astype(np.float64)
+    err = np.linalg.norm(r.landmarks - true, axis=1)
+    assert np.median(err) < 6.0 and np.percentile(err, 95) < 20.0, np.round(err, 1)
+    assert abs(r.measurements["stature"] * 1000 - json.loads((dev / "manifest.json").read_text())["subjects"][7]["stature_mm"]) < 6.0
+
+
+def test_fit_same_scan_in_metres_y_up_other_heading_gives_the_same_landmarks(asset, model, synthetic, synthetic_fit, tmp_path):
+    path, _ = synthetic
+    v, f = load_mesh(path)
+    src, dst = ScanFrame("mm", "z"), ScanFrame("m", "y")
+    moved = tmp_path / "moved.ply"
+    write_ply(moved, dst.from_canonical(_turn(src.to_canonical(v), -100.0)), f)
+    r = fit_scan(asset, moved, FitConfig(), model=model)
+    assert (r.frame.units, r.frame.up) == ("m", "y")
+    back = src.from_canonical(_turn(dst.to_canonical(r.landmarks), 100.0))
+    assert np.linalg.norm(back - synthetic_fit.landmarks, axis=1).max() < 2.0
+
+
+# ------------------------------------------------------------------ bad input
+def _upper_half(v: np.ndarray, f: np.ndarray):
+    keep = v[:, 2] > v[:, 2].min() + 0.55 * np.ptp(v[:, 2])
+    faces = f[keep[f].all(axis=1)]
+    used = np.unique(faces)
+    remap = -np.ones(len(v), np.int64)
+    remap[used] = np.arange(len(used))
+    return v[used], remap[faces]
+
+
+def test_not_a_standing_person_is_flagged_with_the_reason(asset, model, synthetic, tmp_path):
+    v, f = load_mesh(synthetic[0])
+    cube = trimesh.creation.box(extents=(600.0, 600.0, 600.0)).subdivide().subdivide().subdivide()
+    sphere = trimesh.creation.icosphere(subdivisions=5, radius=850.0)
+    meshes = {"cube": (cube.vertices, cube.faces), "sphere": (sphere.vertices, sphere.faces),
+              "two_people": (np.vstack([v, v + [700.0, 0.0, 0.0]]), np.vstack([f, f + len(v)])),
+              "upper_half": _upper_half(v, f)}
+    for name, (vv, ff) in meshes.items():
+        write_ply(tmp_path / f"{name}.ply", np.asarray(vv), np.asarray(ff))
+        r = fit_scan(asset, tmp_path / f"{name}.ply", FitConfig(), model=model)
+        assert r.quality == "flagged", name
+        assert "explains only" in r.problems[0], (name, r.problems)
+        assert r.qa["model_fit"]["explained_fraction"] < 0.7, name
+        if name == "upper_half":
+            regions = r.qa["model_fit"]["regions"]
+            assert any(p.startswith(("left leg", "right leg")) for p in r.problems), r.problems
+            assert min(regions["left leg"]["coverage"], regions["right leg"]["coverage"]) < 0.9 or \
+                max(regions["left leg"]["mean_mm"], regions["right leg"]["mean_mm"]) > 20
+
+
+def test_a_region_that_fits_poorly_is_named(asset, model, synthetic, tmp_path):
+    """The scan's left forearm and hand bent away from the body: the flag names the left arm, in mm."""
+    v, f = load_mesh(synthetic[0])
+    r0 = fit_scan(asset, synthetic[0], FitConfig(), model=model)
+    names = [str(n) for n in asset.landmark_names]
+    elbow, wrist = r0.landmarks[names.index("radiale_l")], r0.landmarks[names.index("stylion_l")]
+    forearm = np.linalg.norm(v - wrist, axis=1) < np.linalg.norm(elbow - wrist) * 0.9
+    bent = v.copy()
+    bent[forearm] += np.array([0.0, 0.0, 120.0])  # torn 12 cm up: no pose of the model explains it
+    write_ply(tmp_path / "bent.ply", bent, f)
+    r = fit_scan(asset, tmp_path / "bent.ply", FitConfig(), model=model)
+    assert r.quality == "flagged"
+    assert any(p.startswith("left arm: ") and p.endswith(" mm") for p in r.problems), r.problems
+
+
+# ------------------------------------------------------------------ the command
+def test_cli_fit_outputs_resume_and_exit_codes(synthetic, tmp_path, capsys, asset):
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    shutil.copy(synthetic[0], scans / "good.ply")
+    (scans / "broken.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nend_header\n1 2\n")
+    out = tmp_path / "out"
+    assert main(["fit", str(scans), "--out", str(out), "--workers", "1", "--no-progress"]) == 1  # one scan unusable
+    printed = capsys.readouterr().out
+    assert "ERROR    broken" in printed
+    reg = trimesh.load(out / "registrations" / "good.ply", process=False)
+    assert len(reg.vertices) == asset.n_vertices and np.array_equal(reg.faces, asset.faces)
+    lm_csv, lm_pp = read_landmarks(out / "landmarks" / "good.csv"), read_landmarks(out / "landmarks" / "good.pp")
+    assert list(lm_csv) == [str(n) for n in asset.landmark_names]
+    assert max(np.abs(np.subtract(lm_csv[n], lm_pp[n])).max() for n in lm_csv) < 1e-3
+    rows = (out / "measurements.csv").read_text().splitlines()
+    header = rows[0].split(",")
+    assert header[0] == "id" and "stature_mm" in header and "volume_l" in header and header[-1] == "quality"
+    assert len(rows) == 2 and rows[1].startswith("good,")
+    metrics = json.loads((out / "metrics.json").read_text())
+    entry = metrics["scans"]["good"]
+    assert entry["quality"] == "ok" and entry["units"] == "mm" and entry["up"] == "z"
+    assert len(entry["shape_sigma"]) == asset.n_components and "fit_to_scan_mm" in entry["qa"]["model_fit"]
+    assert metrics["scans"]["broken"]["status"] == "error" and "broken.ply" in metrics["scans"]["broken"]["reason"]
+    # a rerun resumes: nothing is fitted again
+    stamp = (out / "cache" / "good.npz").stat().st_mtime_ns
+    (scans / "broken.ply").unlink()
+    assert main(["fit", str(scans), "--out", str(out), "--workers", "1", "--no-progress"]) == 2  # other scans: refused
+    assert main(["fit", str(scans), "--out", str(out), "--workers", "1", "--no-progress", "--overwrite"]) == 0
+    assert (out / "cache" / "good.npz").stat().st_mtime_ns == stamp
+    assert not (out / "landmarks" / "broken.csv").exists()
+    # the landmark files feed straight back into register
+    (scans / "landmarks").mkdir()
+    shutil.copy(out / "landmarks" / "good.pp", scans / "landmarks" / "good.pp")
+    assert main(["register", str(scans), "--out", str(tmp_path / "reg"), "--workers", "1", "--no-progress"]) == 0
+
+
+def test_fit_scans_api_names_errors_and_keeps_the_rest(synthetic, tmp_path, asset):
+    with pytest.raises(Exception, match="no scans"):
+        fit_scans(tmp_path, tmp_path / "out", asset)
+    run = fit_scans({"a": synthetic[0], "gone": tmp_path / "missing.ply"}, tmp_path / "out2", asset, progress=False)
+    assert set(run.results) == {"a"} and "does not exist" in run.errors["gone"] and run.exit_code == 1
