@@ -691,8 +691,12 @@ def _reliable(model_v: np.ndarray, faces: np.ndarray, model_lm: np.ndarray, targ
 
 
 def _model_fit_qa(model: _Model, model_v: np.ndarray, target: _Target, scan: Scan, config: FitConfig) -> dict:
-    """Distances of the model fit both ways (mm), the share of the scan it explains, per-region residuals."""
-    to_model = geometry.SurfaceQuery(model_v, model.faces, config.threads).closest(target.vertices[target.samples]).distance
+    """Distances of the model fit both ways (mm), the share of the scan it explains, and per body region:
+    the mean distance each way (model vertices with scan surface around them -> scan; scan samples whose
+    nearest model vertex is in the region -> model), the larger of the two, and the region's coverage."""
+    samples = target.vertices[target.samples]
+    to_model = geometry.SurfaceQuery(model_v, model.faces, config.threads).closest(samples).distance
+    _, nearest = cKDTree(model_v).query(samples, k=1)
     hits = scan.query.closest(model_v)
     rim_face = scan.boundary[scan.faces].any(axis=1)
     covered = ~rim_face[hits.face_ids]  # the closest scan point is not on the rim of a hole: surface is there
@@ -700,7 +704,13 @@ def _model_fit_qa(model: _Model, model_v: np.ndarray, target: _Target, scan: Sca
     for r, name in enumerate(REGIONS):
         mask = model.region == r
         cov = covered & mask
-        regions[name] = {"mean_mm": round(float(hits.distance[cov].mean() / MM), 2) if cov.any() else None,
+        mine = model.region[nearest] == r
+        fit_to_scan = float(hits.distance[cov].mean() / MM) if cov.any() else None
+        scan_to_fit = float(to_model[mine].mean() / MM) if mine.any() else None
+        worst = max((x for x in (fit_to_scan, scan_to_fit) if x is not None), default=None)
+        regions[name] = {"mean_mm": round(worst, 2) if worst is not None else None,
+                         "fit_to_scan_mm": round(fit_to_scan, 2) if fit_to_scan is not None else None,
+                         "scan_to_fit_mm": round(scan_to_fit, 2) if scan_to_fit is not None else None,
                          "coverage": round(float(cov.sum() / max(mask.sum(), 1)), 3)}
     return {
         "scan_to_fit_mm": _stats_mm(to_model), "fit_to_scan_mm": _stats_mm(hits.distance[covered]) if covered.any() else None,

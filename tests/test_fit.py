@@ -176,19 +176,24 @@ def test_not_a_standing_person_is_flagged_with_the_reason(asset, model, syntheti
                 max(regions["left leg"]["mean_mm"], regions["right leg"]["mean_mm"]) > 20
 
 
-def test_a_region_that_fits_poorly_is_named(asset, model, synthetic, tmp_path):
-    """The scan's left forearm and hand bent away from the body: the flag names the left arm, in mm."""
+def test_a_region_that_fits_poorly_is_named(asset, model, synthetic, synthetic_fit, tmp_path):
+    """The scan's left arm swollen by 50 mm (a thick sleeve): no shape or pose of the model explains one arm
+    alone, and the flag names the region with its residual in mm."""
+    from scipy.spatial import cKDTree
+
+    from shapemodel.geometry import vertex_normals
+    from shapemodel.scanfit import REGIONS
+
     v, f = load_mesh(synthetic[0])
-    r0 = fit_scan(asset, synthetic[0], FitConfig(), model=model)
-    names = [str(n) for n in asset.landmark_names]
-    elbow, wrist = r0.landmarks[names.index("radiale_l")], r0.landmarks[names.index("stylion_l")]
-    forearm = np.linalg.norm(v - wrist, axis=1) < np.linalg.norm(elbow - wrist) * 0.9
-    bent = v.copy()
-    bent[forearm] += np.array([0.0, 0.0, 120.0])  # torn 12 cm up: no pose of the model explains it
-    write_ply(tmp_path / "bent.ply", bent, f)
-    r = fit_scan(asset, tmp_path / "bent.ply", FitConfig(), model=model)
+    _, nearest = cKDTree(synthetic_fit.vertices).query(v)
+    arm = model.region[nearest] == list(REGIONS).index("left arm")
+    swollen = v + 50.0 * arm[:, None] * vertex_normals(v, f)
+    write_ply(tmp_path / "swollen.ply", swollen, f)
+    r = fit_scan(asset, tmp_path / "swollen.ply", FitConfig(), model=model)
     assert r.quality == "flagged"
-    assert any(p.startswith("left arm: ") and p.endswith(" mm") for p in r.problems), r.problems
+    named = [p for p in r.problems if p.startswith("left arm: ")]
+    assert named and named[0].endswith(" mm") and float(named[0].split()[2]) > 20, r.problems
+    assert not any(p.startswith(("head", "torso", "right arm", "left leg", "right leg")) for p in r.problems), r.problems
 
 
 # ------------------------------------------------------------------ the command
