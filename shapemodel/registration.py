@@ -242,7 +242,7 @@ def fit_warp(template: Template, scan: Scan, config: RegistrationConfig,
     t_ctrl = geometry.farthest_point_order(tv, config.control_points)
     s_ctrl = _spread_sample(scan.vertices, config.scan_samples, rng)
     if config.add_scan_controls:  # candidates for added scan samples (s_ctrl among them)
-        pool = np.union1d(s_ctrl, rng.choice(len(scan.vertices), min(len(scan.vertices), 10 * config.scan_samples),
+        pool = np.union1d(s_ctrl, rng.choice(len(scan.vertices), min(len(scan.vertices), 5 * config.scan_samples),
                                               replace=False))
     spacing = config.control_spacing_mm * MM
     n_lm = len(t_lm)
@@ -253,11 +253,12 @@ def fit_warp(template: Template, scan: Scan, config: RegistrationConfig,
     history = [float(scan.query.closest(warped).distance.mean())]
     rejected_steps = 0
     iterations = 0
+    warped_query = None  # the query of the current warp, when already built
     for iterations in range(1, config.max_iterations + 1):
         vn = geometry.vertex_normals(warped, tf)
         hits = scan.query.closest(warped[t_ctrl])
         ok = (hits.distance < dmax) & (np.einsum("ij,ij->i", hits.normals, vn[t_ctrl]) > config.normal_agreement)
-        back = geometry.SurfaceQuery(warped, tf, config.threads).closest(scan.vertices[s_ctrl])
+        back = (warped_query or geometry.SurfaceQuery(warped, tf, config.threads)).closest(scan.vertices[s_ctrl])
         ok2 = (back.distance < dmax) & (
             np.einsum("ij,ij->i", normals[back.face_ids], scan.normals[s_ctrl]) > config.normal_agreement)
         src = np.vstack([t_lm, tv[t_ctrl[ok]],
@@ -281,7 +282,8 @@ def fit_warp(template: Template, scan: Scan, config: RegistrationConfig,
         if config.add_control_points:  # seed step 6: new controls where the warp is still far from the scan
             t_ctrl = _add_controls(tv, t_ctrl, dist, config.add_distance_mm * MM, spacing, config.add_control_points)
         if config.add_scan_controls:  # and scan samples where the scan is still far from the warp
-            far = geometry.SurfaceQuery(warped, tf, config.threads).closest(scan.vertices[pool]).distance
+            warped_query = geometry.SurfaceQuery(warped, tf, config.threads)
+            far = warped_query.closest(scan.vertices[pool]).distance
             kept = _add_controls(scan.vertices[pool], np.searchsorted(pool, s_ctrl), far, config.add_distance_mm * MM,
                                  spacing, config.add_scan_controls)
             s_ctrl = pool[kept]

@@ -105,7 +105,7 @@ class FitConfig:
     pin_radius_mm: float = 40.0
     second_warp: bool = True
     second_warp_start_mm: float = 20.0
-    second_warp_iterations: int = 6
+    second_warp_iterations: int = 5
     # quality flags
     explained_mm: float = 20.0  # a scan point within this of the model fit counts as explained
     qa_min_explained: float = 0.93
