@@ -14,22 +14,26 @@ Method (docs/fit.md), canonical frame (metres, +Z up) throughout:
 1. **Load and clean** as ``register`` does; the up axis and units come from the surface
    (``io.surface_frames``: the longest axis, both signs, the unit that makes it a plausible stature),
    or from the landmark file with ``use_landmarks``.
-2. **Heading search**: the mean body, scaled to the scan's height and put on its floor, is fitted by a
-   robust similarity ICP (rotation about any axis, translation, scale) from ``headings`` headings
-   about the vertical for every up-axis candidate; the starts are ranked by a robust two-way cost.
-3. **Shape and pose**: the best starts get the shape (first components) and the limbs' pose, from a few
-   arm/leg pose starts each; the best of them then all components and every joint's degrees of freedom,
-   coarse to fine (Geman-McClure scale ``robust_mm`` shrinking). Each step is a damped Gauss-Newton step on
-   point-to-plane residuals in both directions (model vertices -> closest scan vertex, scan samples ->
-   closest model vertex; pairs whose normals disagree are dropped), with a Gaussian prior on ``b`` (sigma
-   units), a prior on the joint angles and their limits; the derivatives of linear blend skinning are
-   exact (``formats.jacobian``).
-4. **Refinement** with the registration's own stages (``shapemodel.registration``): spline with control
-   points (the fitted landmarks projected onto the scan pinned), normal projection with hole filling, the
-   least-squares surface fit.
+2. **Heading search**: the mean body, scaled to the scan's height and put on its floor and centre, is
+   fitted by a robust similarity ICP (rotation about any axis, translation, scale) from ``headings``
+   headings about the vertical (relative to the scan's horizontal principal axis) for every up-axis
+   candidate; every start runs a few steps, the best ones to the end, ranked by a robust two-way cost.
+3. **Shape and pose**: the best distinct starts get the first components and the limbs' pose, from a few
+   arm pose starts; the best of them then all components and every joint's degrees of freedom, coarse
+   to fine (Geman-McClure scale ``robust_mm`` shrinking, more model vertices). Each step is a damped
+   Gauss-Newton step on point-to-plane residuals in both directions (model vertices -> closest scan
+   vertex, scan samples -> closest model vertex; pairs whose normals disagree are dropped), with a
+   Gaussian prior on ``b`` (sigma units), on the joint angles and on the scale, and the joint limits
+   (``limit_margin_deg`` beyond the asset's: its rest posture is the training mean); the derivatives of
+   linear blend skinning are exact (``formats.jacobian``).
+4. **Refinement** with the registration's own stages (``shapemodel.registration``): a spline with control
+   points from the model fit, holding the fitted landmarks (projected onto the scan) where the model
+   explains the scan around them, adding scan samples where the scan is still far (parts the model
+   leaves short); a second spline through all landmarks where that first warp put them (it stretches
+   a foot the model left short evenly); normal projection with hole filling; the least-squares surface fit.
 5. **QA and quality flag**: two-way distances of the model fit and of the registration, the share of the
    scan the fitted body explains, per-region residuals and coverage, shape parameters inside the model's
-   range. A fit outside any limit is flagged with the reasons (``problems``).
+   range. A fit outside any limit is flagged with the reasons (``problems``), the model fit's first.
 """
 
 from __future__ import annotations
@@ -110,7 +114,7 @@ class FitConfig:
     explained_mm: float = 20.0  # a scan point within this of the model fit counts as explained
     qa_min_explained: float = 0.93
     qa_max_fit_mean_mm: float = 8.0  # mean scan -> model fit distance
-    qa_max_region_mm: float = 20.0  # mean model fit -> scan distance over a region's covered vertices
+    qa_max_region_mm: float = 20.0  # a body region's mean distance (the larger way, _model_fit_qa)
     qa_min_region_coverage: float = 0.5  # share of a region's vertices with scan surface around them
     qa_max_shape_sigma: float = 4.0
     threads: int = 1

@@ -238,3 +238,33 @@ def test_fit_scans_api_names_errors_and_keeps_the_rest(synthetic, tmp_path, asse
         fit_scans(tmp_path, tmp_path / "out", asset)
     run = fit_scans({"a": synthetic[0], "gone": tmp_path / "missing.ply"}, tmp_path / "out2", asset, progress=False)
     assert set(run.results) == {"a"} and "does not exist" in run.errors["gone"] and run.exit_code == 1
+
+
+# ------------------------------------------------------------------ build --landmarks auto
+def test_build_with_automatic_landmarks(asset, tmp_path):
+    """Three simulated scans, two of them without landmark files: fitted first, then built as usual."""
+    from shapemodel.build import BuildConfig, build_model
+
+    data = tmp_path / "data"
+    ss.simulate_scans(asset, data, ss.ScanSimConfig(n=3, seed=3, vertices=30_000), progress=False)
+    bare = ["syn001", "syn002"]
+    for sid in bare:
+        for suffix in (".pp", ".csv"):
+            (data / "landmarks" / f"{sid}{suffix}").unlink()
+    out = tmp_path / "model"
+    result = build_model(data, out, BuildConfig(components=2, landmarks="auto", usd="none", specificity_samples=10,
+                                                measurement_samples=5, max_eval_components=2), progress=False)
+    summary = result.metrics["summary"]
+    assert summary["auto_landmarked"] == bare and summary["scans_used"] == 3
+    assert {s["id"]: s.get("landmarks_by") for s in result.asset.metadata["sources"]} == \
+        {"syn000": None, "syn001": "statbody fit", "syn002": "statbody fit"}
+    names = [str(n) for n in asset.landmark_names]
+    for sid in bare:
+        found = read_landmarks(out / "autofit" / "landmarks" / f"{sid}.pp")
+        with np.load(data / "gt" / f"{sid}.npz", allow_pickle=False) as z:
+            true = z["landmarks"].astype(np.float64)
+        err = np.linalg.norm(np.array([found[n] for n in names]) - true, axis=1)
+        assert np.median(err) < 5.0, (sid, np.round(err, 1))
+        assert (out / "registrations" / f"{sid}.ply").is_file()
+    page = (out / "report" / "index.html").read_text()
+    assert "Automatic landmarks" in page and "syn001, syn002" in page
