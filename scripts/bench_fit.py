@@ -16,7 +16,9 @@
    truth), for the fit and for the baseline; scan -> registration mean; the measurements of
    ``shapemodel.measure`` on the fit vs the same definitions on the ground-truth mesh with its landmark
    vertices: mean error and the 95 % confidence interval of the mean (t distribution) against the
-   ISO 20685-1 maximum allowable errors; CPU seconds per scan (loading included, one core each).
+   ISO 20685-1 maximum allowable errors, beside the baseline's and a perfect registration's (the truth
+   resampled at the asset's vertices: what the asset's resolution alone costs); CPU seconds per scan
+   (loading included, one core each).
 4. ``invariance``: the test scans turned by random headings about the vertical, written in metres and y-up,
    fitted again: the landmarks mapped back must agree within 2 mm.
    ``scaling``: wall time of 2, 4 and 8 scans with 1 and 2 workers (fresh folders, no cache).
@@ -123,6 +125,28 @@ def correspondence(data: Path, template_ply: Path, reference: str, registrations
     return out
 
 
+def topology_floor(data: Path, template_ply: Path, reference: str, ids: list[str], frame: ScanFrame, asset) -> dict:
+    """{measurement: [error per scan]} of a perfect registration: each scan's truth resampled at the asset's
+    vertices (the template's points on it), measured, minus the truth measured: what the asset's resolution
+    alone costs (lengths in mm, volume in L)."""
+    import trimesh
+
+    template = np.asarray(trimesh.load(template_ply, process=False).vertices, np.float64)
+    with np.load(data / "gt" / f"{reference}.npz", allow_pickle=False) as z:
+        hits = SurfaceQuery(z["vertices"].astype(np.float64), z["faces"].astype(np.int64), threads=0).closest(template)
+    sections = MeshSections(asset.faces)
+    out: dict[str, list[float]] = {}
+    for sid in ids:
+        gt = truth(data, sid, frame)
+        resampled = points_on_faces(gt["canonical"], gt["faces"], hits.face_ids, hits.barycentrics)
+        marks = dict(zip(gt["names"], gt["landmarks_canonical"]))
+        full = measure.measurements(gt["canonical"], marks, MeshSections(gt["faces"]))
+        coarse = measure.measurements(resampled, marks, sections)
+        for name in measure.DEFINITIONS:
+            out.setdefault(name, []).append((1.0 if measure.GROUPS[name] == "volume" else 1000.0) * (coarse[name] - full[name]))
+    return out
+
+
 def stats(e: np.ndarray) -> dict:
     return {"median": round(float(np.median(e)), 3), "p95": round(float(np.percentile(e, 95)), 3),
             "mean": round(float(np.mean(e)), 3)}
@@ -197,9 +221,10 @@ def evaluate(data: Path, model_dir: Path, test: list[str], work: Path, workers: 
         reg_m = measure.measurements(rr.vertices_canonical, dict(zip(names, asset.landmarks_of(rr.vertices_canonical))),
                                      sections_asset) if rr is not None else None
         for name in measure.DEFINITIONS:
-            meas_fit.setdefault(name, []).append(1000.0 * (r.measurements[name] - true_m[name]))
+            k = 1.0 if measure.GROUPS[name] == "volume" else 1000.0  # litres, mm
+            meas_fit.setdefault(name, []).append(k * (r.measurements[name] - true_m[name]))
             if reg_m is not None:
-                meas_reg.setdefault(name, []).append(1000.0 * (reg_m[name] - true_m[name]))
+                meas_reg.setdefault(name, []).append(k * (reg_m[name] - true_m[name]))
         per_scan[sid] = {
             "quality": r.quality, "problems": r.problems, "heading_error_deg": round(angle, 2), "left_right_swapped": lr,
             "landmark_median_mm": round(float(np.median(err)), 2), "landmark_max_mm": round(float(err.max()), 2),
@@ -247,6 +272,8 @@ def evaluate(data: Path, model_dir: Path, test: list[str], work: Path, workers: 
             [r.qa["scan_to_registration_mm"]["mean"] for r in reg.results.values()])), 4),
         "measurements_fit_minus_truth": table(meas_fit),
         "measurements_register_minus_truth": table(meas_reg),
+        "measurements_perfect_registration_minus_truth": table(topology_floor(
+            data, model_dir / "template.ply", reference, test, frame, asset)),
         "cpu_time_per_scan_s": {"median": round(float(np.median(cpu)), 3), "max": round(float(np.max(cpu)), 3)},
         "fit_wall_time_s": round(fit_wall, 1), "workers": workers,
         "per_scan": per_scan,
@@ -409,13 +436,16 @@ def print_report(res: dict) -> None:
     print(f"scan -> registration mean {e['scan_to_registration_mean_mm']} mm (register {e['register_scan_to_registration_mean_mm']} mm)")
     print(f"CPU per scan: median {e['cpu_time_per_scan_s']['median']} s, max {e['cpu_time_per_scan_s']['max']} s "
           f"({e['workers']} workers, wall {e['fit_wall_time_s']} s)")
-    print("\nmeasurement error (fit - truth, 10 scans): mean, sd, 95% CI of the mean | ISO max | register - truth")
+    print("\nmeasurement error (fit - truth, 10 scans): mean, sd, 95% CI of the mean | ISO max | register - truth"
+          " | perfect registration in the asset topology - truth")
     for name, m in e["measurements_fit_minus_truth"].items():
         r = e["measurements_register_minus_truth"].get(name, {})
+        f = e["measurements_perfect_registration_minus_truth"][name]
         iso = f"+-{m['iso_max_mm']:g}" if m["iso_max_mm"] is not None else "  - "
         ok = {True: "ok", False: "MISS", None: ""}[m["ci_within_iso"]]
         print(f"  {name:22s} {m['mean']:7.2f} {m['sd']:6.2f} [{m['ci95'][0]:7.2f}, {m['ci95'][1]:7.2f}] {m['unit']:2s} {iso:>5s} {ok:4s}"
-              f" | {r.get('mean', float('nan')):7.2f} [{r.get('ci95', [np.nan, np.nan])[0]:7.2f}, {r.get('ci95', [np.nan, np.nan])[1]:7.2f}]")
+              f" | {r.get('mean', float('nan')):7.2f} [{r.get('ci95', [np.nan, np.nan])[0]:7.2f}, {r.get('ci95', [np.nan, np.nan])[1]:7.2f}]"
+              f" | {f['mean']:7.2f} [{f['ci95'][0]:7.2f}, {f['ci95'][1]:7.2f}]")
     if "invariance" in res:
         i = res["invariance"]
         print(f"\ninvariance (random heading, metres, y-up): landmarks max {i['max_mm']} mm, p95 {i['p95_mm']} mm")
