@@ -116,7 +116,7 @@ class FitConfig:
     qa_max_fit_mean_mm: float = 8.0  # mean scan -> model fit distance
     qa_max_region_mm: float = 20.0  # a body region's mean distance (the larger way, _model_fit_qa)
     qa_min_region_coverage: float = 0.5  # share of a region's vertices with scan surface around them
-    qa_max_shape_sigma: float = 4.0
+    qa_shape_quantile: float = 0.999  # |b| beyond this quantile of the model's population (chi, t dof) is flagged
     threads: int = 1
     seed: int = 0
 
@@ -496,20 +496,18 @@ def _search(model: _Model, targets: list[_Target], config: FitConfig, landmarks:
     t = asset.n_components
     starts = []
     for ti, target in enumerate(targets):
-        if landmarks is not None:
+        if landmarks is not None:  # one start: the mean body's landmarks onto the scan's
             s, r, tr = geometry.similarity(asset.landmarks_of(model.mean), landmarks)
-            state = _State(r, float(np.log(s)), tr, np.zeros(t), np.zeros((asset.n_joints, 3)))
-            headings = [(0, state)]
+            starts.append((ti, _State(r, float(np.log(s)), tr, np.zeros(t), np.zeros((asset.n_joints, 3)))))
         else:
             base = _principal_heading(target)
-            headings = [(h, _initial_state(model, target, base + 2 * np.pi * h / config.headings, t))
-                        for h in range(config.headings)]
-        for h, state in headings:
-            starts.append((ti, state))
+            starts += [(ti, _initial_state(model, target, base + 2 * np.pi * h / config.headings, t))
+                       for h in range(config.headings)]
     # every start a few steps, the best few to the end (most starts of a scan converge to the same placement)
     ranked = []
     for ti, state in starts:
-        state = _similarity_icp(model, targets[ti], state, config, config.heading_screen_iterations, config.robust_mm[:1] * 2)
+        state = _similarity_icp(model, targets[ti], state, config, config.heading_screen_iterations,
+                                (config.robust_mm[0],) * 2)
         ranked.append((_robust_cost(state.place(model.mean[model.heading_ids]), targets[ti], config.robust_mm[1] * MM), ti, state))
     ranked.sort(key=lambda s: s[0])
     starts = []
@@ -742,10 +740,14 @@ def _problems(model_qa: dict, reg_qa: dict, state: _State, reg_config: Registrat
             out.append(f"{name}: no scan surface for {1 - r['coverage']:.0%} of it")
         elif r["mean_mm"] is not None and r["mean_mm"] > config.qa_max_region_mm:
             out.append(f"{name}: {r['mean_mm']:.0f} mm")
-    worst = int(np.argmax(np.abs(state.shape))) if len(state.shape) else None
-    if worst is not None and abs(state.shape[worst]) > config.qa_max_shape_sigma:
-        out.append(f"shape parameter {worst + 1} at {state.shape[worst]:+.1f} sigma, outside the model's range "
-                   f"(|b| <= {config.qa_max_shape_sigma:g})")
+    if len(state.shape):
+        from scipy.stats import chi2
+
+        norm, limit = float(np.linalg.norm(state.shape)), float(np.sqrt(chi2.ppf(config.qa_shape_quantile, len(state.shape))))
+        if norm > limit:
+            worst = int(np.argmax(np.abs(state.shape)))
+            out.append(f"shape |b| = {norm:.1f} sigma (component {worst + 1} at {state.shape[worst]:+.1f}), outside the "
+                       f"model's population (|b| <= {limit:.1f}, its {config.qa_shape_quantile:.1%})")
     out += [f"registration: {p}" for p in qa_problems(reg_qa, reg_config)]
     return out
 

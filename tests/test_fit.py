@@ -268,3 +268,20 @@ def test_build_with_automatic_landmarks(asset, tmp_path):
         assert (out / "registrations" / f"{sid}.ply").is_file()
     page = (out / "report" / "index.html").read_text()
     assert "Automatic landmarks" in page and "syn001, syn002" in page
+
+
+def test_use_landmarks_constrains_the_fit(asset, model, synthetic, tmp_path):
+    """With --use-landmarks a landmark file beside the scan gives the frame and joins the fit."""
+    from shapemodel.landmarks import csv_text
+
+    path, truth = synthetic
+    scan = tmp_path / "syn000.ply"
+    shutil.copy(path, scan)
+    names = [str(n) for n in asset.landmark_names]
+    (tmp_path / "syn000.csv").write_text(csv_text(names, truth["landmarks"]))
+    r = fit_scan(asset, scan, FitConfig(use_landmarks=True), model=model)
+    assert r.landmark_path == str(tmp_path / "syn000.csv") and r.quality == "ok", r.problems
+    assert r.frame.detected.get("up_axis_cos", 0) > 0.9  # the frame came from the landmarks (register's rule)
+    err = np.linalg.norm(r.landmarks - truth["landmarks"], axis=1)
+    assert np.median(err) < 3.0 and err.max() < 10.0, np.round(err, 1)
+    assert r.qa["refinement"]["warp"]["held_landmarks"] == names
