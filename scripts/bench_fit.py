@@ -25,6 +25,8 @@
    ``bad``: a cube, a sphere, two bodies side by side and a body cut at the waist must be flagged.
    ``synth``: ``statbody synth scans`` made from the model (other seed, larger posture changes) fitted
    and compared with their ground truth (landmarks, heading).
+   ``landmarks``: the test scans fitted with ``--use-landmarks`` (their true landmark files), and
+   ``register`` run with the landmark files ``fit`` wrote (how much of the gap to register is the landmarks).
 
 Prints the results and the issue's targets met or missed; ``--json`` writes everything.
 """
@@ -280,6 +282,39 @@ def evaluate(data: Path, model_dir: Path, test: list[str], work: Path, workers: 
     }
 
 
+def landmark_parts(data: Path, model_dir: Path, test: list[str], work: Path, workers: int) -> dict:
+    """``--use-landmarks`` fits of the labelled test scans, and ``register`` with the fit's landmark files."""
+    import trimesh
+
+    from shapemodel.batch import register_dir
+    from shapemodel.registration import RegistrationConfig
+    from shapemodel.scanfit import FitConfig
+    from statbody.jobs import make_mapper
+
+    asset = formats.load_asset(model_dir / "body.npz")
+    run = fit_set(work / "labelled", work / "fit_with_landmarks", asset, workers, FitConfig(use_landmarks=True))
+    errs = [np.linalg.norm(r.landmarks - truth(data, sid, ScanFrame("mm", "z"))["landmarks"], axis=1)
+            for sid, r in run.results.items()]
+    mixed = work / "fitted_landmarks"
+    if mixed.exists():
+        shutil.rmtree(mixed)
+    (mixed / "scans").mkdir(parents=True)
+    for sid in test:
+        (mixed / "scans" / f"{sid}.ply").symlink_to((data / "scans" / f"{sid}.ply").resolve())
+    (mixed / "landmarks").symlink_to((work / "fit" / "landmarks").resolve())
+    reg = register_dir(mixed, work / "register_fitted_landmarks", RegistrationConfig(), make_mapper(workers),
+                       template_mesh=model_dir / "template.ply", template_landmarks=model_dir / "template_landmarks.json",
+                       overwrite=True, progress=False)
+    reference = json.loads((model_dir / "metrics.json").read_text())["registration"]["template"]["chosen"]["id"]
+    regs = {s: np.asarray(trimesh.load(work / "register_fitted_landmarks" / "registrations" / f"{s}.ply",
+                                       process=False).vertices) for s in reg.results}
+    ce = correspondence(data, model_dir / "template.ply", reference, regs)
+    return {"use_landmarks": {"fitted": len(run.results), "flagged": run.flagged,
+                              "landmarks_mm": stats(np.concatenate(errs))},
+            "register_with_fitted_landmarks": {"registered": len(reg.results),
+                                               "correspondence_mm": stats(np.concatenate(list(ce.values())))}}
+
+
 def write_scan(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(mesh_bytes(vertices, faces))
@@ -460,6 +495,12 @@ def print_report(res: dict) -> None:
         print(f"\nsynthetic scans (seed {s['seed']}, posture +-{s['posture_deg']} deg, any heading): fitted {s['fitted']}/{s['scans']},"
               f" flagged {len(s['flagged'])}, landmarks median {s['landmarks_mm']['median']} / p95 {s['landmarks_mm']['p95']} mm,"
               f" heading swaps {s['heading_swaps']}, left/right swaps {s['left_right_swaps']}")
+    if "landmarks" in res:
+        u, g = res["landmarks"]["use_landmarks"], res["landmarks"]["register_with_fitted_landmarks"]
+        print(f"\n--use-landmarks (true landmark files): landmarks median {u['landmarks_mm']['median']} / p95 "
+              f"{u['landmarks_mm']['p95']} mm, flagged {len(u['flagged'])}")
+        print(f"register with the landmark files fit wrote: correspondence median {g['correspondence_mm']['median']}"
+              f" / p95 {g['correspondence_mm']['p95']} mm")
     print("\ntargets:")
     for k, v in res["targets"].items():
         print(f"  [{'x' if v else ' '}] {k}")
@@ -472,7 +513,7 @@ def main(argv=None) -> int:
     ap.add_argument("--train", default="0-19")
     ap.add_argument("--test", default="20-29")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--skip", nargs="*", default=[], choices=["invariance", "scaling", "bad", "synth"])
+    ap.add_argument("--skip", nargs="*", default=[], choices=["invariance", "scaling", "bad", "synth", "landmarks"])
     ap.add_argument("--synth", type=int, default=6, help="synthetic scans for the synth part")
     ap.add_argument("--json", type=Path, help="write the results here")
     args = ap.parse_args(argv)
@@ -490,6 +531,9 @@ def main(argv=None) -> int:
     if "synth" not in args.skip:
         log("synthetic scans ...")
         res["synth"] = synthetic(model_dir, args.work, args.synth, args.workers)
+    if "landmarks" not in args.skip:
+        log("landmark files ...")
+        res["landmarks"] = landmark_parts(args.data, model_dir, test, args.work, args.workers)
     if "scaling" not in args.skip:
         log("scaling ...")
         res["scaling"] = scaling(args.data, model_dir, test, args.work)

@@ -89,12 +89,14 @@ def main(argv=None) -> int:
         ax.plot([L["acromion_l"][i], L["acromion_r"][i]], [L["acromion_l"][j], L["acromion_r"][j]], "-o", color=colours[7], ms=3,
                 label=f"biacromial_breadth {1000 * values['biacromial_breadth']:.0f} mm" if i == 0 else None)
         floor = v[:, 2].min()
-        x0 = v[:, i].min() - 0.08
+        x0 = v[:, i].min() - 0.16
         for k, (name, z) in enumerate((("stature", v[:, 2].max()), ("crotch_height", crotch[2]),
                                        ("trochanterion_height", troch_z))):
-            ax.annotate("", (x0 - 0.04 * k, z), (x0 - 0.04 * k, floor), arrowprops={"arrowstyle": "<->", "color": colours[8 - k]})
-            ax.text(x0 - 0.04 * k - 0.01, z + 0.01, f"{name}\n{1000 * values[name]:.0f} mm" if i == 0 else "", fontsize=7,
-                    ha="right", color=colours[8 - k])
+            x = x0 + 0.05 * k
+            ax.plot([x, x], [floor, z], "-", marker="_", ms=8, color=colours[(8 - k) % 10])
+            if i == 0:
+                ax.text(x - 0.01, z + 0.01, f"{name}\n{1000 * values[name]:.0f} mm", fontsize=7, ha="right",
+                        color=colours[(8 - k) % 10])
         ax.plot(crotch[i], crotch[j], "kx", ms=8, label="crotch point" if i == 0 else None)
         ax.set_aspect("equal")
         ax.set_title(title)
