@@ -204,7 +204,7 @@ def evaluate(data: Path, model_dir: Path, test: list[str], work: Path, workers: 
     reference = json.loads((model_dir / "metrics.json").read_text())["registration"]["template"]["chosen"]["id"]
 
     sections_asset = MeshSections(asset.faces)
-    per_scan, lm_err, meas_fit, meas_reg, headings, swapped = {}, [], {}, {}, [], []
+    per_scan, lm_err, meas_fit, meas_reg, headings, swapped, reg_lm_err = {}, [], {}, {}, [], [], []
     fitted = {s: r for s, r in run.results.items()}
     for sid in test:
         r = fitted.get(sid)
@@ -220,6 +220,8 @@ def evaluate(data: Path, model_dir: Path, test: list[str], work: Path, workers: 
         true_m = measure.measurements(gt["canonical"] / 1.0, dict(zip(gt["names"], gt["landmarks_canonical"])),
                                       MeshSections(gt["faces"]))
         rr = reg.results.get(sid)
+        if rr is not None:
+            reg_lm_err.append(np.linalg.norm(asset.landmarks_of(rr.vertices) - gt["landmarks"], axis=1))
         reg_m = measure.measurements(rr.vertices_canonical, dict(zip(names, asset.landmarks_of(rr.vertices_canonical))),
                                      sections_asset) if rr is not None else None
         for name in measure.DEFINITIONS:
@@ -266,6 +268,7 @@ def evaluate(data: Path, model_dir: Path, test: list[str], work: Path, workers: 
         "heading_error_deg_max": round(max(headings), 2) if headings else None,
         "heading_swaps": int(sum(h > 90 for h in headings)), "left_right_swaps": int(sum(swapped)),
         "landmarks_mm": stats(lm_all) if len(lm_all) else None, "landmark_median_by_name_mm": by_landmark,
+        "register_landmarks_mm": stats(np.concatenate(reg_lm_err)) if reg_lm_err else None,
         "correspondence_fit_mm": stats(np.concatenate([ce_fit[s] for s in common])),
         "correspondence_register_mm": stats(np.concatenate([ce_reg[s] for s in common])),
         "scan_to_registration_mean_mm": round(float(np.mean([p["scan_to_registration_mm"] for p in per_scan.values()
@@ -465,7 +468,8 @@ def print_report(res: dict) -> None:
     print(f"\nout-of-sample fit: model from {res['train'][0]}..{res['train'][-1]}, test {e['test_scans'][0]}..{e['test_scans'][-1]}")
     print(f"fitted {e['fitted']}/{len(e['test_scans'])}, flagged {len(e['flagged'])} {list(e['flagged'])}, errors {len(e['errors'])}")
     print(f"heading error max {e['heading_error_deg_max']} deg; heading swaps {e['heading_swaps']}, left/right swaps {e['left_right_swaps']}")
-    print(f"landmarks vs true landmark vertices: median {e['landmarks_mm']['median']} mm, p95 {e['landmarks_mm']['p95']} mm")
+    print(f"landmarks vs true landmark vertices: median {e['landmarks_mm']['median']} mm, p95 {e['landmarks_mm']['p95']} mm"
+          f" (register with the true landmark files: {e['register_landmarks_mm']['median']} / {e['register_landmarks_mm']['p95']} mm)")
     print(f"correspondence error: fit median {e['correspondence_fit_mm']['median']} / p95 {e['correspondence_fit_mm']['p95']} mm;"
           f" register (true landmarks) median {e['correspondence_register_mm']['median']} / p95 {e['correspondence_register_mm']['p95']} mm")
     print(f"scan -> registration mean {e['scan_to_registration_mean_mm']} mm (register {e['register_scan_to_registration_mean_mm']} mm)")
