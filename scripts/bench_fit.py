@@ -235,6 +235,8 @@ def evaluate(data: Path, model_dir: Path, test: list[str], work: Path, workers: 
             "worst_landmark": names[int(np.argmax(err))],
             "scan_to_registration_mm": r.qa["registration"]["scan_to_registration_mm"]["mean"],
             "cpu_time_s": r.qa["cpu_time_s"],
+            "measurement_error": {n: round(e[-1], 2) for n, e in meas_fit.items()},
+            "landmark_error_mm": {n: round(float(x), 2) for n, x in zip(names, err)},
         }
     lm_all = np.concatenate(lm_err) if lm_err else np.zeros(0)
     by_landmark = {n: round(float(np.median([e[i] for e in lm_err])), 2) for i, n in enumerate(names)} if lm_err else {}
