@@ -38,23 +38,21 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import json
 import time
-import zipfile
-import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from formats.atomic import OutputError, atomic_path, make_dir, write_json
+from formats.atomic import write_json
 from formats.jobs import Mapper, serial_map
 
 from .groupwise import ShapePrior, build_prior
 from .io import MESH_SUFFIXES, ScanError, ScanFrame, write_ply
 from .landmarks import LandmarkError, landmark_array, read_landmarks, resolve_landmark_file
 from .registration import RegistrationConfig, ScanResult, register_scan
+from .runfolder import cache_key, check_run_folder, file_digest, read_cache, write_cache
 from .template import Template, choose_reference, prepare_template, template_from_mesh, write_template
 
 CACHE_VERSION = 2
@@ -85,28 +83,6 @@ def find_scans(scans_dir: str | Path) -> dict[str, Path]:
     return scans
 
 
-def file_digest(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def _code_version() -> str:
-    """The installed statbody distribution's version (cache entries of other versions are not reused)."""
-    from importlib import metadata
-
-    try:
-        return metadata.version("statbody")
-    except metadata.PackageNotFoundError:
-        return "unknown"
-
-
-def _key(*parts) -> str:
-    return hashlib.sha256(json.dumps([_code_version(), *parts], sort_keys=True, default=str).encode()).hexdigest()[:24]
-
-
 # ------------------------------------------------------------------ jobs
 @dataclass(frozen=True)
 class RegistrationJob:
@@ -131,37 +107,18 @@ def _prior_digest(prior: ShapePrior) -> str:
 
 
 # ------------------------------------------------------------------ cache
-def _write_cache(path: Path, key: str, meta: dict, **arrays: np.ndarray) -> None:
-    """Cache entry ``path``: ``arrays`` with the ``key`` they were made for and JSON ``meta`` (atomic)."""
-    with atomic_path(path, overwrite=True) as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, key=np.array(key), meta=np.array(json.dumps(meta)), **arrays)
-
-
-def _read_cache(path: Path, key: str) -> tuple[dict, dict[str, np.ndarray]] | None:
-    """(meta, arrays) of the cache entry at ``path`` if it was made with ``key``; None otherwise (missing,
-    stale, corrupt). No pickles are loaded."""
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            if str(z["key"]) != key:
-                return None
-            return json.loads(str(z["meta"])), {n: z[n] for n in z.files if n not in ("key", "meta")}
-    except (OSError, EOFError, KeyError, ValueError, zipfile.BadZipFile, zlib.error):  # JSONDecodeError is a ValueError
-        return None
-
-
 def _save_result(path: Path, result: ScanResult, key: str) -> None:
     meta = {"scan_id": result.scan_id, "scan_path": result.scan_path, "landmark_path": result.landmark_path,
             "units": result.frame.units, "up": result.frame.up, "detected": result.frame.detected,
             "qa": result.qa, "passed": result.passed, "problems": result.problems}
-    _write_cache(path, key, meta, vertices_canonical=result.vertices_canonical,
+    write_cache(path, key, meta, vertices_canonical=result.vertices_canonical,
                  landmarks_canonical=result.landmarks_canonical, vertex_distance_mm=result.vertex_distance_mm,
                  filled=result.filled)
 
 
 def _load_result(path: Path, key: str) -> ScanResult | None:
     """The cached result at ``path`` if it was made with ``key``; None otherwise."""
-    entry = _read_cache(path, key)
+    entry = read_cache(path, key)
     if entry is None:
         return None
     meta, z = entry
@@ -182,12 +139,12 @@ def _load_result(path: Path, key: str) -> ScanResult | None:
 def _save_template(path: Path, t: Template, key: str) -> None:
     meta = {"names": list(t.landmark_names), "units": t.source_frame.units, "up": t.source_frame.up,
             "detected": t.source_frame.detected, "source": t.source, "derived": t.derived_landmarks}
-    _write_cache(path, key, meta, vertices=t.vertices, faces=t.faces, landmark_faces=t.landmark_faces,
+    write_cache(path, key, meta, vertices=t.vertices, faces=t.faces, landmark_faces=t.landmark_faces,
                  landmark_barycentrics=t.landmark_barycentrics)
 
 
 def _load_template(path: Path, key: str) -> Template | None:
-    entry = _read_cache(path, key)
+    entry = read_cache(path, key)
     if entry is None:
         return None
     meta, z = entry
@@ -302,49 +259,15 @@ class RegistrationRun:
         }
 
 
-def _check_out_dir(out_dir: Path, run_key: str, overwrite: bool) -> str | None:
-    """Create ``out_dir`` or check that this run may write into it (module docstring); returns a note when
-    it replaces an unfinished run with other inputs or options."""
-    make_dir(out_dir)
-    if not any(out_dir.iterdir()) or overwrite:
-        return None
-    previous = _previous_run(out_dir)
-    if previous is None:
-        raise OutputError(f"{out_dir} exists, is not empty and is not a statbody registration folder; "
-                          "choose another --out or pass --overwrite")
-    if previous.get("run_key") == run_key:
-        return None
-    finished = previous.get("state", "finished" if (out_dir / "metrics.json").is_file() else "running") == "finished"
-    if finished:
-        raise OutputError(f"{out_dir} holds a finished registration run with other scans, template or options; "
-                          "choose another --out or pass --overwrite to replace it")
-    return (f"{out_dir} held an unfinished registration run with other scans, template or options; "
-            "this run replaces it (its cached registrations stay reusable)")
-
-
-def _previous_run(out_dir: Path) -> dict | None:
-    """The content of ``out_dir/run.json`` (None when absent or unreadable)."""
-    try:
-        data = json.loads((out_dir / "run.json").read_text())
-    except (OSError, ValueError):
-        return None
-    return data if isinstance(data, dict) else None
-
-
-def _forget_previous_run(out_dir: Path, run_key: str) -> None:
-    """Before replacing a different run: drop its report so it never describes our files."""
-    if (_previous_run(out_dir) or {}).get("run_key") != run_key:
-        (out_dir / "metrics.json").unlink(missing_ok=True)
-
-
 def _landmark_sets(scans: dict[str, Path], config: RegistrationConfig, errors: dict[str, str],
-                   say: Callable[[str], None]) -> dict[str, Path]:
-    """{id: landmark file} for scans whose landmark file exists and is valid; problems go to ``errors``.
-    Scans with several agreeing landmark files (e.g. ``.pp`` and ``.csv``) are summed up in one ``say`` line."""
+                   say: Callable[[str], None], given: dict[str, Path] | None = None) -> dict[str, Path]:
+    """{id: landmark file} for scans whose landmark file (``given``, else the one beside the scan) exists and is
+    valid; problems go to ``errors``. Scans with several agreeing landmark files (e.g. ``.pp`` and ``.csv``)
+    are summed up in one ``say`` line."""
     found, agreeing = {}, {}
     for sid, path in scans.items():
         try:
-            lm_path, others = resolve_landmark_file(path)
+            lm_path, others = (Path(given[sid]), []) if given and sid in given else resolve_landmark_file(path)
             landmark_array(read_landmarks(lm_path), config.scheme, lm_path)
             found[sid] = lm_path
             if others:
@@ -361,7 +284,8 @@ def _landmark_sets(scans: dict[str, Path], config: RegistrationConfig, errors: d
 def register_dir(scans_dir: str | Path, out_dir: str | Path, config: RegistrationConfig = RegistrationConfig(),
                  mapper: Mapper = serial_map, *, template_choice: TemplateChoice = TemplateChoice(),
                  exclude: Sequence[str] = (), qa_strict: bool = False, overwrite: bool = False,
-                 progress: bool = True, log: Callable[[str], None] | None = None) -> RegistrationRun:
+                 progress: bool = True, log: Callable[[str], None] | None = None,
+                 landmark_files: dict[str, Path] | None = None) -> RegistrationRun:
     """Register every scan in ``scans_dir`` onto one template and write the outputs to ``out_dir``.
 
     Args:
@@ -373,6 +297,8 @@ def register_dir(scans_dir: str | Path, out_dir: str | Path, config: Registratio
         qa_strict: leave out every scan that misses a QA limit (otherwise it is written and flagged).
         overwrite: replace the outputs of a different earlier run in ``out_dir``.
         progress: show a progress bar over scans (stderr). log: where status lines go (default: none).
+        landmark_files: {id: landmark file} used instead of the file beside those scans (``build --landmarks
+            auto`` passes the ones ``statbody fit`` made).
     Returns a :class:`RegistrationRun`. Scans with unusable input are reported in ``errors`` while the
     rest registers; no usable scan at all, or an unusable reference/template, raises.
     """
@@ -389,7 +315,8 @@ def register_dir(scans_dir: str | Path, out_dir: str | Path, config: Registratio
 
     errors: dict[str, str] = {}
     excluded: dict[str, str] = {sid: "excluded by the user" for sid in exclude}
-    landmark_files = _landmark_sets({s: p for s, p in scans.items() if s not in excluded}, config, errors, say)
+    landmark_files = _landmark_sets({s: p for s, p in scans.items() if s not in excluded}, config, errors, say,
+                                    given=landmark_files)
     if not landmark_files:
         raise LandmarkError(f"no scan in {scans_dir} has a usable landmark file: " + "; ".join(errors.values())[:2000])
     if reference is not None and reference not in landmark_files:
@@ -402,12 +329,11 @@ def register_dir(scans_dir: str | Path, out_dir: str | Path, config: Registratio
         template_inputs = {"reference": reference}  # None: chosen from the scans, whose digests are below
     digests = {s: file_digest(p) for s, p in scans.items()}
     config_dict = config.to_dict()
-    run_key = _key(CACHE_VERSION, template_inputs, config_dict, qa_strict, digests,
+    run_key = cache_key(CACHE_VERSION, template_inputs, config_dict, qa_strict, digests,
                    {s: file_digest(p) for s, p in landmark_files.items()})
-    replaced = _check_out_dir(out_dir, run_key, overwrite)
+    replaced = check_run_folder(out_dir, run_key, overwrite, "registration", "other scans, template or options")
     if replaced:
         say(replaced)
-    _forget_previous_run(out_dir, run_key)
     run_info = {"run_key": run_key, "state": "running", "scans_dir": str(scans_dir), "config": config_dict}
     write_json(out_dir / "run.json", run_info, overwrite=True)
     cache = out_dir / "cache"
@@ -469,7 +395,7 @@ def _make_template(scans: dict[str, Path], landmark_files: dict[str, Path], conf
     ``chosen["rejected"]`` and the next is tried. A reference scan given by the user must work.
     """
     def key(inputs: dict) -> str:
-        return _key(CACHE_VERSION, inputs, config.template_vertices, config.units, config.up,
+        return cache_key(CACHE_VERSION, inputs, config.template_vertices, config.units, config.up,
                     config.min_component_fraction, config.scheme.to_dict())
 
     if choice.mesh is not None:
@@ -555,7 +481,7 @@ def _register_pass(inputs: _PassInputs, template: Template, prior: ShapePrior | 
     for sid, lm_path in landmark_files.items():
         if sid in errors:  # unusable in an earlier pass: unusable now
             continue
-        key = _key(CACHE_VERSION, template.digest, inputs.config_dict, digests[sid], file_digest(lm_path), prior_key)
+        key = cache_key(CACHE_VERSION, template.digest, inputs.config_dict, digests[sid], file_digest(lm_path), prior_key)
         job_keys[sid] = key
         cached = _load_result(cache / f"{sid}{suffix}.npz", key)
         if cached is not None:

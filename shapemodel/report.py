@@ -278,6 +278,16 @@ def _table(header: list[str], rows: list[list], cls: str = "") -> str:
     return f'<table class="{cls}"><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>'
 
 
+def _auto_landmarks_html(summary) -> str:
+    """The scans ``build --landmarks auto`` landmarked with ``statbody fit`` (a ``BuildSummary``; empty when none)."""
+    auto = summary.auto_landmarked
+    if not auto:
+        return ""
+    return (f"<h2>Automatic landmarks</h2><p>{len(auto)} scan(s) had no landmark file and were landmarked by "
+            f"<code>statbody fit</code> (files in <code>autofit/landmarks/</code>, QA in <code>autofit/metrics.json</code>): "
+            f"{html.escape(', '.join(auto))}.</p>")
+
+
 def _fmt(x, digits: int = 2) -> str:
     return "–" if x is None else f"{x:.{digits}f}"
 
@@ -350,7 +360,7 @@ def _html(build) -> str:
         tr, sm = m["training"][name], m["model_samples"][name]
         pc1 = m["per_component_minus3_plus3"][name][0]
         meas_rows.append([name, unit, _fmt(tr["min"], 3), _fmt(tr["max"], 3), _fmt(sm["p2.5"], 3), _fmt(sm["p97.5"], 3),
-                          f"{pc1[0]:.3f} → {pc1[1]:.3f}"])
+                          f"{_fmt(pc1[0], 3)} → {_fmt(pc1[1], 3)}", m["definitions"].get(name, "")])
     inv = ev["skinning"]["pose_inversions"]
     inv_rows = [[label, v["side_l"]["limb"], v["side_r"]["limb"], v["side_l"]["all"], v["side_r"]["all"]] for label, v in inv.items()]
     left_out = "".join(f"<li><b>{html.escape(k)}</b>: {html.escape(v)}</li>" for k, v in sorted(s.left_out.items()))
@@ -362,7 +372,7 @@ def _html(build) -> str:
 explaining {100 * q.explained_variance:.2f}% of the shape variance, {asset.n_joints} joints, up to
 {asset.skin_joint_indices.shape[1]} skin influences per vertex. Created {html.escape(meta.get('created', ''))} by
 {html.escape(meta.get('creator', ''))}. Stage times: {html.escape(timing)}.</p>
-{'<h2>Left out</h2><ul>' + left_out + '</ul>' if left_out else ''}
+{'<h2>Left out</h2><ul>' + left_out + '</ul>' if left_out else ''}{_auto_landmarks_html(s)}
 <h2>Targets</h2>{_table(['measure', 'target', 'this build'], targets)}
 <h2>Compactness</h2><img src="variance.png" alt="cumulative variance against the number of components">
 <h2>Generalisation and specificity</h2><img src="curves.png" alt="generalisation and specificity in mm against t">
@@ -375,7 +385,8 @@ explaining {100 * q.explained_variance:.2f}% of the shape variance, {asset.n_joi
 <h2>Posture drift per component</h2><p class="note">Largest change of any bone direction between b = −3 and b = +3.</p>
 {_table(['component', 'max change (°)', 'bone'], drift_rows)}
 <h2>Joint regressor vs anatomical rules</h2>{_table(['joint', 'mean (mm)', 'max (mm)'], joint_rows)}
-<h2>Measurements</h2>{_table(['measure', 'unit', 'training min', 'training max', 'model 2.5%', 'model 97.5%', 'PC1 −3 → +3 sd'], meas_rows)}
+<h2>Measurements</h2><p class="note">The definitions of <code>shapemodel.measure</code> (docs/measurements.md), the same as in <code>statbody fit</code>'s measurements.csv and the viewer.</p>
+{_table(['measure', 'unit', 'training min', 'training max', 'model 2.5%', 'model 97.5%', 'PC1 −3 → +3 sd', 'definition'], meas_rows)}
 <h2>QA per scan</h2>{_table(['scan', 'status', 'reg→scan mean (mm)', 'reg→scan p95 (mm)', 'scan→reg mean (mm)', 'landmark max (mm)', 'filled (%)', 'flipped', 'time (s)', 'posture fix (°)', 'largest at', 'b1', 'b2', 'b3', 'problems'], qa_rows)}
 </body></html>
 """

@@ -212,6 +212,55 @@ def run_register(args) -> int:
     return 0 if not run.errors and not run.qa_failures else 1
 
 
+# ----------------------------------------------------------------------- fit
+def add_fit(sub) -> None:
+    p = sub.add_parser(
+        "fit",
+        help="fit the body model to scans without landmarks: registrations, landmarks, measurements",
+        description="Fit a statbody asset to raw body scans (PLY/OBJ/STL; no landmark files needed): up axis and units "
+        "from the surface, heading searched (any direction about the vertical, backwards too), similarity + pose + "
+        "shape by robust two-way closest-point terms, then refined like `register`. Writes OUT_DIR/registrations/<id>.ply "
+        "(the asset's topology, each in its scan's frame and units), landmarks/<id>.csv and .pp (the asset's landmarks "
+        "read from the fit: open them in MeshLab, or feed them to register/build), measurements.csv and metrics.json "
+        "(shape in sigma, pose, frame, heading, QA, a quality flag with reasons). A rerun resumes from OUT_DIR/cache. "
+        "Exit status 0 when every scan fitted well, 1 when some were flagged or could not be fitted (they are named), "
+        "2 on unusable input.",
+    )
+    p.add_argument("scans", metavar="SCANS", help="a scan file, or a folder of scans (or a folder with scans/)")
+    p.add_argument("--out", required=True, metavar="OUT_DIR", help="output folder")
+    p.add_argument("--asset", default="default", help="body asset (.npz/.usda/.usdc) or 'default' (default: %(default)s)")
+    p.add_argument("--use-landmarks", action="store_true",
+                   help="use the landmark files that exist (same discovery as register) as extra constraints, and their "
+                   "heels -> head top for the up axis")
+    p.add_argument("--units", choices=["auto", "mm", "cm", "m"], default="auto", help="scan units (default: detected from the stature)")
+    p.add_argument("--up", choices=["auto", "x", "y", "z", "-x", "-y", "-z"], default="auto",
+                   help="scan up axis (default: the longest axis, the sign chosen by the fit)")
+    _jobs_args(p, "per-scan jobs")
+    p.add_argument("--overwrite", action="store_true", help="replace the outputs of a different earlier run in OUT_DIR")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run_fit)
+
+
+def run_fit(args) -> int:
+    from shapemodel.autofit import fit_scans
+    from shapemodel.scanfit import FitConfig
+
+    config = FitConfig(units=args.units, up=args.up, use_landmarks=args.use_landmarks)
+    with _mapper(args) as mapper:
+        run = fit_scans(args.scans, args.out, args.asset, config, mapper, overwrite=args.overwrite,
+                        progress=not args.no_progress, log=lambda msg: print(msg, file=sys.stderr))
+    s = run.summary
+    print(f"fitted {s.fitted} of {s.scans} scans with {run.asset.metadata.get('name', args.asset)}; {s.ok} fitted "
+          f"well; outputs in {run.out_dir} (registrations/, landmarks/, measurements.csv)")
+    for sid, r in sorted(run.results.items()):
+        if r.quality != "ok":
+            print(f"FLAGGED  {sid}: {'; '.join(r.problems)}")
+    for sid, reason in sorted(run.errors.items()):
+        print(f"ERROR    {sid}: {reason}")
+    print(f"metrics: {run.files['metrics']}")
+    return run.exit_code
+
+
 # --------------------------------------------------------------------- track
 def add_track(sub) -> None:
     p = sub.add_parser(
@@ -467,6 +516,10 @@ def add_build(sub) -> None:
     p.add_argument("--max-influences", type=int, default=4, metavar="N", help="skin influences per vertex, 1-8 (default: %(default)s)")
     p.add_argument("--usd", choices=["usda", "usdc", "none"], default="usda", help="USD file written beside body.npz (default: %(default)s)")
     p.add_argument("--no-report", action="store_true", help="skip report/ (the figures take a few seconds)")
+    p.add_argument("--landmarks", choices=["files", "auto"], default="files",
+                   help="files: every scan needs a landmark file; auto: scans without one are landmarked by `statbody fit` "
+                   "with --asset (OUT_DIR/autofit/), flagged fits are left out (default: %(default)s)")
+    p.add_argument("--asset", default="default", help="with --landmarks auto: the body asset that fits the bare scans (default: %(default)s)")
     _jobs_args(p, "per-scan jobs")
     p.add_argument("--overwrite", action="store_true", help="replace an existing OUT_DIR (its registration cache is reused)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -478,14 +531,17 @@ def run_build(args) -> int:
 
     config = BuildConfig(registration=_registration_config(args), components=args.components, variance=args.variance,
                          name=args.name, asset_version=args.asset_version, license=args.license,
-                         template=_template_choice(args), exclude=tuple(args.exclude), pca_method=args.pca, max_influences=args.max_influences,
-                         usd=args.usd, report=not args.no_report)
+                         template=_template_choice(args), exclude=tuple(args.exclude), pca_method=args.pca,
+                         max_influences=args.max_influences, usd=args.usd, report=not args.no_report,
+                         landmarks=args.landmarks, fit_asset=args.asset)
     with _mapper(args) as mapper:
         result = build_model(args.scans_dir, args.out, config, mapper, overwrite=args.overwrite,
                              progress=not args.no_progress, log=lambda msg: print(msg, file=sys.stderr))
     q = result.quality
     print(f"built {result.files['npz']}: {result.summary.scans_used} scans, {q.components} components "
           f"({100 * q.explained_variance:.2f}% of the variance), max posture drift {q.max_bone_direction_drift_deg:.2f} deg")
+    if result.summary.auto_landmarked:
+        print(f"auto-landmarked by statbody fit: {', '.join(result.summary.auto_landmarked)}")
     for sid, reason in sorted(result.excluded.items()):
         print(f"LEFT OUT {sid}: {reason}")
     for key in ("usd", "report", "metrics"):
@@ -562,7 +618,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"statbody {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for add in (add_validate, add_info, add_export, add_register, add_build, add_track, add_synth, add_view, add_demo, add_blender_addon):
+    for add in (add_validate, add_info, add_export, add_register, add_fit, add_build, add_track, add_synth, add_view, add_demo,
+                add_blender_addon):
         add(sub)
     return parser
 

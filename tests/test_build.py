@@ -20,7 +20,7 @@ from conftest import shared_path
 from formats import load_asset
 from formats.atomic import OutputError
 from shapemodel import build as build_mod
-from shapemodel.batch import file_digest
+from shapemodel.runfolder import file_digest
 from shapemodel.build import BuildConfig, build_model, staging_dir
 from shapemodel.landmarks import LandmarkError
 from shapemodel.io import ScanError
