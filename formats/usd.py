@@ -103,7 +103,7 @@ def build_stage(asset: BodyAsset, bind_shape: np.ndarray | None = None):
     if problems:
         raise AssetError("asset to write", problems)
     meta = asset.metadata
-    t, k, J = asset.n_components, asset.n_vertices, asset.n_joints
+    t, k = asset.n_components, asset.n_vertices
     names = [str(x) for x in asset.joint_names]
     pcs = component_names(t)
     bshape = np.zeros(t) if bind_shape is None else np.asarray(bind_shape, dtype=np.float64)

@@ -14,7 +14,7 @@
    predicted landmarks vs the true landmark vertices (median, p95); correspondence error as
    ``scripts/eval_correspondence.py`` measures it (the template's points mapped onto the reference scan's
    truth), for the fit and for the baseline; scan -> registration mean; the measurements of
-   ``shapemodel.measure`` on the fit vs the same definitions on the ground-truth mesh with its landmark
+   ``formats.measure`` on the fit vs the same definitions on the ground-truth mesh with its landmark
    vertices: mean error and the 95 % confidence interval of the mean (t distribution) against the
    ISO 20685-1 maximum allowable errors, beside the baseline's and a perfect registration's (the truth
    resampled at the asset's vertices: what the asset's resolution alone costs); CPU seconds per scan
@@ -47,10 +47,10 @@ sys.path.insert(0, str(REPO))
 
 import formats  # noqa: E402
 from formats.atomic import write_json  # noqa: E402
-from shapemodel import measure  # noqa: E402
+from formats import measure  # noqa: E402
 from shapemodel.geometry import SurfaceQuery, points_on_faces  # noqa: E402
 from shapemodel.io import ScanFrame, load_mesh, mesh_bytes  # noqa: E402
-from shapemodel.joints import MeshSections  # noqa: E402
+from formats.sections import MeshSections  # noqa: E402
 
 TARGETS = {"landmark_median_mm": 8.0, "landmark_p95_mm": 20.0, "scan_to_registration_mm": 1.0, "cpu_s": 5.0,
            "invariance_mm": 2.0}

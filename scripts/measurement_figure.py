@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Draw the measurement definitions of ``shapemodel.measure`` on the shipped default body (docs/measurements.png).
+"""Draw the measurement definitions of ``formats.measure`` on the shipped default body (docs/measurements.png).
 
     python scripts/measurement_figure.py [--asset default] [--out docs/measurements.png]
 
@@ -20,9 +20,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 import formats  # noqa: E402
-from shapemodel import measure  # noqa: E402
-from shapemodel.joints import MeshSections  # noqa: E402
-from shapemodel.posture import heading_transform  # noqa: E402
+from formats import measure  # noqa: E402
+from formats.measure import heading_transform  # noqa: E402
+from formats.sections import MeshSections  # noqa: E402
 
 
 def section_points(sections, v, origin, normal, hint, keep_x=None):

@@ -14,7 +14,7 @@ Output folder (scan frame and units, like ``register``)::
 
     OUT_DIR/registrations/<id>.ply       the registration in the asset's topology
     OUT_DIR/landmarks/<id>.csv, <id>.pp  the asset's landmarks read from it (name,x,y,z / MeshLab PickedPoints)
-    OUT_DIR/measurements.csv             id, <name>_mm for every shapemodel.measure measurement, volume_l, quality
+    OUT_DIR/measurements.csv             id, <name>_mm for every formats.measure measurement, volume_l, quality
     OUT_DIR/metrics.json                 per scan: b (sigma), pose, frame, heading, QA, quality and problems
     OUT_DIR/run.json, cache/<id>.npz     the run's identity and state, finished scans: a rerun resumes
 
@@ -38,11 +38,11 @@ import numpy as np
 from formats.asset import BodyAsset
 from formats.atomic import write_bytes, write_json
 from formats.jobs import Mapper, serial_map
+from formats.measure import DEFINITIONS, measurements_mm
 
 from .batch import find_scans
 from .io import MESH_SUFFIXES, ScanError, ScanFrame, write_ply
 from .landmarks import LandmarkError, csv_text, find_landmark_file, pp_text
-from .measure import DEFINITIONS, measurements_mm
 from .runfolder import cache_key, check_run_folder, file_digest, read_cache, write_cache
 from .scanfit import FitConfig, FitResult, _Model, fit_scan
 
@@ -300,7 +300,7 @@ def _write_outputs(run: FitRun, asset: BodyAsset) -> dict[str, Path]:
 
 
 def measurements_csv(results: dict[str, FitResult]) -> str:
-    """One row per fitted scan: ``id``, ``<name>_mm`` per measurement (``shapemodel.measure``), ``volume_l``,
+    """One row per fitted scan: ``id``, ``<name>_mm`` per measurement (``formats.measure``), ``volume_l``,
     ``quality`` (``ok`` / ``flagged``; why is in metrics.json). Lengths to 0.1 mm, empty where undefined."""
     columns = list(measurements_mm(dict.fromkeys(DEFINITIONS, 0.0)))
     buf = io.StringIO()

@@ -44,7 +44,9 @@ import numpy as np
 from formats.asset import BodyAsset
 from formats.atomic import OutputError, make_dir, write_json
 from formats.jobs import Mapper, serial_map
+from formats.measure import heading_transform
 from formats.outdir import publish
+from formats.sections import MeshSections
 
 from . import evaluation, joints as jr, posture as ps, skeleton as sk
 from .batch import RegistrationRun, TemplateChoice, find_scans, register_dir
@@ -344,13 +346,13 @@ def _build(scans_dir: Path, out_dir: Path, stage: Path, config: BuildConfig, map
     faces = np.asarray(template.faces, np.int64)
     marks = ps.SurfacePoints(tuple(template.landmark_names), faces, np.asarray(template.landmark_faces, np.int64),
                              np.asarray(template.landmark_barycentrics, np.float64))
-    sections = jr.MeshSections(faces)
+    sections = MeshSections(faces)
 
     # ---- 2. heading, 3. posture normalisation
     shapes = []
     for sid in ids:
         v = run.results[sid].vertices_canonical
-        rot, shift = ps.heading_transform(marks.as_dict(v))
+        rot, shift = heading_transform(marks.as_dict(v))
         v = v @ rot.T + shift
         shapes.append(v - np.array([0.0, 0.0, v[:, 2].min()]))
     shapes = np.stack(shapes)
@@ -516,7 +518,7 @@ def _metadata(config: BuildConfig, sources: list[dict], created: str, quality: M
 
 
 def _evaluate(asset: BodyAsset, pca, pset: ps.PostureSet, ids: list[str], marks: ps.SurfacePoints,
-              sections: jr.MeshSections, config: BuildConfig, say: BuildLog) -> tuple[ModelQuality, dict]:
+              sections: MeshSections, config: BuildConfig, say: BuildLog) -> tuple[ModelQuality, dict]:
     """The model's quality record and its evaluation curves and tables, over the training set ``pset``."""
     train, fits, rest, reg_fn, rule_fn = pset.shapes, pset.fits, pset.rest, pset.regressor_fn, pset.rule_fn
     N, t = len(train), pca.components.shape[0]

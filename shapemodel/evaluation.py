@@ -9,7 +9,7 @@ Shape model (Styner et al. 2003; Davies et al. 2008), all errors as the mean Euc
   (``FOLDS`` folds) replaces leave-one-out.
 - ``specificity``: random shapes b ~ N(0, I_t) from the model, each compared with its nearest training
   shape; averaged over ``n_samples`` samples, for t = 1 ... t_max.
-- ``measurement_ranges``: the body measurements of ``shapemodel.measure`` (heights, breadths, lengths,
+- ``measurement_ranges``: the body measurements of ``formats.measure`` (heights, breadths, lengths,
   convex "tape measure" girths, volume) of the training shapes and of the shapes the model spans (each
   component at -3 / +3 sd, and random samples).
 
@@ -21,8 +21,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .joints import MeshSections
-from .measure import MEASUREMENTS, measurements  # noqa: F401 - the one definition (shapemodel.measure)
+from formats.measure import MEASUREMENTS, measurements
+from formats.sections import MeshSections
+
 from .pca import fit_pca, project
 
 LOO_MAX = 200

@@ -389,18 +389,6 @@ def normalise_posture(vertices: np.ndarray, joint_fn, rest: RestPosture, config:
     return PostureFit(vertices=x, rotations=total, residual_deg=residual, initial_deg=initial, iterations=it, joints=joints)
 
 
-def heading_transform(landmarks: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """Rotation about +Z (3, 3) and translation (3,) putting a body (canonical metres, +Z up) so that its
-    left (the sum of the left-minus-right landmark pairs acromion, ASIS, trochanterion) is +X, the ASIS
-    midpoint at x = y = 0 (z untouched): apply as ``x @ R.T + t``."""
-    left = sum(landmarks[f"{n}_l"] - landmarks[f"{n}_r"] for n in ("acromion", "asis", "trochanterion"))
-    a = np.arctan2(left[1], left[0])
-    c, s = np.cos(-a), np.sin(-a)
-    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    mid = rot @ ((landmarks["asis_l"] + landmarks["asis_r"]) / 2.0)
-    return rot, np.array([-mid[0], -mid[1], 0.0])
-
-
 def _posture_job(args):
     """Worker entry point: :func:`normalise_posture` on one registration (picklable)."""
     vertices, joint_fn, rest, config, coupling = args

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from formats.atomic import write_bytes
+from formats.measure import heading_transform
 
 from . import posture as ps
 from . import skeleton as sk
@@ -185,7 +186,7 @@ def figure_heatmaps(run, ids: list[str], marks: ps.SurfacePoints, faces: np.ndar
     pl = _plotter(pv, (rows, cols), (cols * tile[0], rows * tile[1]))
     for k, sid in enumerate(ids):
         r = run.results[sid]
-        rot, shift = ps.heading_transform(marks.as_dict(r.vertices_canonical))
+        rot, shift = heading_transform(marks.as_dict(r.vertices_canonical))
         v = r.vertices_canonical @ rot.T + shift
         mesh = _polydata(pv, v, faces)
         mesh.point_data["error (mm)"] = np.asarray(r.vertex_distance_mm, np.float64)
@@ -385,7 +386,7 @@ explaining {100 * q.explained_variance:.2f}% of the shape variance, {asset.n_joi
 <h2>Posture drift per component</h2><p class="note">Largest change of any bone direction between b = −3 and b = +3.</p>
 {_table(['component', 'max change (°)', 'bone'], drift_rows)}
 <h2>Joint regressor vs anatomical rules</h2>{_table(['joint', 'mean (mm)', 'max (mm)'], joint_rows)}
-<h2>Measurements</h2><p class="note">The definitions of <code>shapemodel.measure</code> (docs/measurements.md), the same as in <code>statbody fit</code>'s measurements.csv and the viewer.</p>
+<h2>Measurements</h2><p class="note">The definitions of <code>formats.measure</code> (docs/measurements.md), the same as in <code>statbody fit</code>'s measurements.csv and the viewer.</p>
 {_table(['measure', 'unit', 'training min', 'training max', 'model 2.5%', 'model 97.5%', 'PC1 −3 → +3 sd', 'definition'], meas_rows)}
 <h2>QA per scan</h2>{_table(['scan', 'status', 'reg→scan mean (mm)', 'reg→scan p95 (mm)', 'scan→reg mean (mm)', 'landmark max (mm)', 'filled (%)', 'flipped', 'time (s)', 'posture fix (°)', 'largest at', 'b1', 'b2', 'b3', 'problems'], qa_rows)}
 </body></html>

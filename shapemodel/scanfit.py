@@ -47,11 +47,11 @@ from scipy.spatial import cKDTree
 
 from formats.asset import BodyAsset, rodrigues
 from formats.jacobian import PosedJacobians
+from formats.measure import measurements
+from formats.sections import MeshSections
 
 from . import geometry
 from .io import ScanFrame, clean_mesh, load_mesh, surface_frames
-from .joints import MeshSections
-from .measure import measurements
 from .registration import MM, RegistrationConfig, Scan, fit_surface, fit_warp, project_onto_scan, qa_metrics, qa_problems
 from .template import Template
 
@@ -143,7 +143,7 @@ class FitResult:
     ``x = scale * rotation @ lbs(shape, pose) + translation``); heading_deg: the subject's left
     (asset +X) turned this far about +Z in the canonical frame.
     qa: metrics (docs/fit.md); quality: "ok" or "flagged"; problems: why it is flagged.
-    measurements: ``shapemodel.measure`` of the registration (metres, volume in litres).
+    measurements: ``formats.measure`` of the registration (metres, volume in litres).
     """
 
     scan_id: str

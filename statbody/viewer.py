@@ -142,9 +142,9 @@ def viewer_data(asset: BodyAsset) -> dict:
 
 
 def measure_data() -> dict:
-    """The measurement definitions the page implements (``shapemodel.measure``): parameters, and per
+    """The measurement definitions the page implements (``formats.measure``): parameters, and per
     measurement [name, label, unit] in the order of ``measurements.csv``."""
-    from shapemodel import measure
+    from formats import measure
 
     names = [[n, n.replace("_", " ").capitalize(), "L" if measure.GROUPS[n] == "volume" else "m"]
              for n in measure.DEFINITIONS]

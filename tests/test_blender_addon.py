@@ -68,7 +68,7 @@ def test_zip_is_a_blender_extension_with_the_statbody_version(addon_zip):
     assert manifest["schema_version"] == "1.0.0" and manifest["type"] == "add-on"
     assert manifest["id"] == "statbody_blender" and manifest["version"] == statbody.__version__
     assert manifest["blender_version_min"] == "4.2.0"
-    assert {"__init__.py", "rig.py", "ui.py", "motion.py", "measure.py"} <= set(names)
+    assert {"__init__.py", "rig.py", "ui.py", "motion.py", "vendor/formats/measure.py"} <= set(names)
     assert not [n for n in names if "__pycache__" in n or n.endswith(".pyc")]
 
 
@@ -113,22 +113,6 @@ np.savez({str(tmp_path / 'out.npz')!r}, v=v, j=j)
 
 
 # ----------------------------------------------------------------------------- numpy-only add-on parts
-def test_measurements_are_those_of_shapemodel(addon, asset):
-    from shapemodel.evaluation import MEASUREMENTS, measurements
-    from shapemodel.joints import MeshSections
-
-    measure = importlib.import_module("statbody_blender.measure")
-    assert list(measure.MEASUREMENTS) == list(MEASUREMENTS)
-    ours, theirs = measure.Sections(asset.faces), MeshSections(asset.faces)
-    rng = np.random.default_rng(1)
-    for b in rng.uniform(-3, 3, (20, asset.n_components)):
-        v = asset.shaped_vertices(b)
-        lm = dict(zip((str(n) for n in asset.landmark_names), asset.landmarks_of(v)))
-        expected, got = measurements(v, lm, theirs), measure.measurements(v, lm, ours)
-        for name in MEASUREMENTS:
-            assert got[name] == pytest.approx(expected[name], abs=1e-9), name
-
-
 def blender_pose(asset, locations, quaternions, bind_shape, shapes):
     """Vertices (F, k, 3) as Blender's armature deforms them (pose matrices from the bone channels, rest
     matrices at the bind shape, linear blend skinning of the shaped rest mesh)."""

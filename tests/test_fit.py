@@ -17,12 +17,12 @@ import trimesh
 
 import formats
 from conftest import shared_path
+from formats import measure
 from formats.jacobian import PosedJacobians
-from shapemodel import measure
+from formats.sections import MeshSections
 from shapemodel import synthetic_scans as ss
 from shapemodel.autofit import fit_scans
 from shapemodel.io import ScanFrame, load_mesh, write_ply
-from shapemodel.joints import MeshSections
 from shapemodel.landmarks import read_landmarks
 from shapemodel.scanfit import FitConfig, _Model, fit_scan
 from statbody.cli import main

@@ -10,8 +10,9 @@ import pytest
 import trimesh
 
 from formats import load_asset
+from formats.sections import MeshSections
 from shapemodel import evaluation, posture as ps, skeleton as sk
-from shapemodel.joints import MeshSections, fit_regressor, regressor_matrix, rule_joints
+from shapemodel.joints import fit_regressor, regressor_matrix, rule_joints
 from shapemodel.pca import fit_pca
 from shapemodel.skinning import heat_weights
 

@@ -178,12 +178,12 @@ def test_viewer_skinning_matches_the_python_model(browser_page, asset):
 
 
 def test_viewer_measurements_are_the_python_definitions(browser_page, asset):
-    """One definition (shapemodel.measure): the page's numbers equal the Python ones for several shapes, and
+    """One definition (formats.measure): the page's numbers equal the Python ones for several shapes, and
     the sections themselves check out against trimesh's plane section (an independent implementation)."""
     import trimesh
 
-    from shapemodel import measure
-    from shapemodel.joints import MeshSections
+    from formats import measure
+    from formats.sections import MeshSections
 
     page, problems = browser_page
     sections = MeshSections(asset.faces)

@@ -21,7 +21,8 @@ ADDON_DIR = Path(__file__).with_name("addon")
 FORMATS_DIR = Path(formats.__file__).parent
 # formats modules the add-on imports (directly or through formats/__init__.py and io.py); the others
 # (gltf, bvh, summary) need pygltflib/scipy, which Blender does not have
-VENDORED = ("__init__.py", "asset.py", "atomic.py", "io.py", "motion.py", "npz.py", "usd.py", "validate.py", "data/default_body.npz")
+VENDORED = ("__init__.py", "asset.py", "atomic.py", "io.py", "measure.py", "mesh.py", "motion.py", "npz.py", "sections.py", "usd.py",
+            "validate.py", "data/default_body.npz")
 ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)
 
 

@@ -164,7 +164,7 @@
   }
 
   // ------------------------------------------------------------------ measurements (rest posture)
-  // The definitions of shapemodel.measure (docs/measurements.md), with its parameters from DATA.measure;
+  // The definitions of formats.measure (docs/measurements.md), with its parameters from DATA.measure;
   // tests/test_viewer.py checks that these numbers equal the Python ones.
   const MP = DATA.measure.parameters;
   const sub = (a, b) => [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
@@ -197,7 +197,7 @@
     return [out, LL];
   }
 
-  // In-plane axes as joints.MeshSections.loop: e1 = unit(n x (x or y axis)), e2 = n x e1.
+  // In-plane axes as formats.sections.MeshSections.loop: e1 = unit(n x (x or y axis)), e2 = n x e1.
   function planeBasis(n) {
     const e1 = unit(crossV(n, Math.abs(n[0]) < 0.9 ? [1, 0, 0] : [0, 1, 0]));
     return [e1, crossV(n, e1)];
@@ -263,7 +263,7 @@
   }
 
   // Convex girth of the section loop the hint selects: the largest loop containing it, else the nearest
-  // (joints.MeshSections.loop); keepX = [sign, x0] keeps the points with sign * (x - x0) >= 0.
+  // (formats.sections.MeshSections.loop); keepX = [sign, x0] keeps the points with sign * (x - x0) >= 0.
   function girth(v, origin, normal, hint, keepX) {
     const n = unit(normal), [e1, e2] = planeBasis(n);
     const h = sub(hint, origin), hx = dot(h, e1), hy = dot(h, e2);

@@ -32,10 +32,11 @@ import numpy as np
 from bpy.app.handlers import persistent
 from mathutils import Matrix
 
-from . import measure
 from .motion import Motion, bone_channels, rest_matrices, scene_rate
+from .vendor.formats import measure
 from .vendor.formats.asset import BodyAsset
 from .vendor.formats.npz import read_npz, write_npz
+from .vendor.formats.sections import MeshSections
 
 PROP = "statbody"
 MODIFIER = "statbody"
@@ -43,7 +44,7 @@ SLIDER_RANGE = (-5.0, 5.0)
 LINEAR = 1  # FCurve keyframe interpolation enum value of 'LINEAR'
 
 _assets: dict[str, BodyAsset] = {}  # content checksum -> asset decoded from a body
-_sections: dict[str, measure.Sections] = {}
+_sections: dict[str, MeshSections] = {}
 _measured: dict[str, tuple[bytes, dict]] = {}  # body name -> (shape bytes, measurements)
 status: dict[str, str] = {}  # body name -> what the rest joints are doing, for the panel
 _busy = False
@@ -90,10 +91,10 @@ def asset_of(body) -> BodyAsset:
     return _assets[checksum]
 
 
-def sections_of(body, asset: BodyAsset) -> measure.Sections:
+def sections_of(body, asset: BodyAsset) -> MeshSections:
     checksum = str(body[PROP]["checksum"])
     if checksum not in _sections:
-        _sections[checksum] = measure.Sections(asset.faces)
+        _sections[checksum] = MeshSections(asset.faces)
     return _sections[checksum]
 
 
@@ -118,7 +119,8 @@ def shape_is_animated(body) -> bool:
 
 
 def measurements(body) -> dict:
-    """Measurements (``measure.MEASUREMENTS``) of the body's current shape, cached per shape."""
+    """Measurements (``formats.measure``, the one definition) of the body's current shape, cached per shape;
+    empty when the asset lacks the landmarks they need."""
     b = current_shape(body)
     cached = _measured.get(body.name)
     if cached is not None and cached[0] == b.tobytes():
@@ -126,9 +128,9 @@ def measurements(body) -> dict:
     asset = asset_of(body)
     v = asset.shaped_vertices(b)
     landmarks = dict(zip((str(n) for n in asset.landmark_names), asset.landmarks_of(v)))
-    try:
+    if all(n in landmarks for n in measure.REQUIRED_LANDMARKS):
         values = measure.measurements(v, landmarks, sections_of(body, asset))
-    except ValueError:  # an asset without the landmarks the measurements use
+    else:
         values = {}
     _measured[body.name] = (b.tobytes(), values)
     return values

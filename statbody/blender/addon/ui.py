@@ -11,9 +11,9 @@ from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, Po
 from bpy_extras.io_utils import ImportHelper
 
 from . import rig
-from .measure import MEASUREMENTS
 from .motion import read_bvh, read_track
 from .vendor.formats.io import load_asset
+from .vendor.formats.measure import DEFINITIONS
 from .vendor.formats.validate import AssetError
 
 DEFAULT_ASSET = Path(__file__).parent / "vendor" / "formats" / "data" / "default_body.npz"
@@ -185,11 +185,11 @@ class STATBODY_PT_measurements(_Panel, bpy.types.Panel):
             self.layout.label(text=f"{type(exc).__name__}: {exc}", icon="ERROR")
             return
         col = self.layout.column(align=True)
-        for name, (label, unit) in MEASUREMENTS.items():
-            if name in values:
+        for name, (group, _) in DEFINITIONS.items():
+            if name in values and values[name] == values[name]:  # NaN: the section missed the body
                 row = col.row()
-                row.label(text=label)
-                row.label(text=f"{values[name]:.1f} L" if unit == "L" else f"{1000 * values[name]:.0f} mm")
+                row.label(text=name.replace("_", " ").capitalize())
+                row.label(text=f"{values[name]:.1f} L" if group == "volume" else f"{1000 * values[name]:.0f} mm")
 
 
 class STATBODY_PT_motion(_Panel, bpy.types.Panel):

@@ -1,15 +1,16 @@
 """Body measurements: one definition of each, used everywhere statbody measures a body.
 
-``measurements.csv`` of ``statbody fit``, the build report (``evaluation.measurement_ranges``), the viewer
-(``statbody view``: ``statbody/viewer/viewer.js`` implements the same definitions with the parameters of
-:data:`PARAMETERS`, tested to agree) and ``scripts/bench_fit.py`` all call :func:`measurements`. Each
-definition is written out in ``docs/measurements.md`` (with a figure, ``scripts/measurement_figure.py``).
+``measurements.csv`` of ``statbody fit``, the build report (``shapemodel.evaluation.measurement_ranges``),
+the Blender add-on's live panel (this module is bundled with it: numpy only), the viewer (``statbody view``:
+``statbody/viewer/viewer.js`` implements the same definitions with the parameters of :data:`PARAMETERS`,
+tested to agree) and ``scripts/bench_fit.py`` all call :func:`measurements`. Each definition is written out
+in ``docs/measurements.md`` (with a figure, ``scripts/measurement_figure.py``).
 
 Input: a closed mesh (vertices (k, 3), metres, +Z up; any heading and placement) and its landmarks by
 name. The body is first turned about +Z so that its left (the sum of the left-minus-right acromion, ASIS
-and trochanterion vectors) is +X, facing -Y (``posture.heading_transform``); the floor is its lowest
-vertex. Girths are convex ("tape measure") perimeters of a plane section of the mesh: the loop that a
-hint point selects (``joints.MeshSections.loop``: the largest loop containing the hint, else the nearest).
+and trochanterion vectors) is +X, facing -Y (:func:`heading_transform`); the floor is its lowest vertex.
+Girths are convex ("tape measure") perimeters of a plane section of the mesh: the loop that a hint point
+selects (``sections.MeshSections.loop``: the largest loop containing the hint, else the nearest).
 
 Measurement groups and the ISO 20685-1 maximum allowable errors of each (``ISO_20685_MAX_ERROR_MM``):
 heights and breadths 4 mm, segment lengths 5 mm, girths 9 mm.
@@ -18,10 +19,8 @@ heights and breadths 4 mm, segment lengths 5 mm, girths 9 mm.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import ConvexHull
 
-from .joints import MeshSections, _unit
-from .posture import heading_transform
+from .sections import MeshSections, hull_perimeter, plane_basis, unit
 
 # name -> (group, definition); metres except volume (litres). The order is the column order of measurements.csv.
 DEFINITIONS: dict[str, tuple[str, str]] = {
@@ -74,34 +73,33 @@ def crotch_point(vertices: np.ndarray, faces: np.ndarray, xy: np.ndarray) -> np.
     return np.array([xy[0], xy[1], float(z.min())])
 
 
-def _plane_basis(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The in-plane axes ``MeshSections.loop`` uses for a unit normal."""
-    e1 = _unit(np.cross(normal, [1.0, 0.0, 0.0] if abs(normal[0]) < 0.9 else [0.0, 1.0, 0.0]))
-    return e1, np.cross(normal, e1)
-
-
-def _hull_perimeter(points_2d: np.ndarray) -> float:
-    if len(points_2d) < 3:
-        return float("nan")
-    hull = points_2d[ConvexHull(points_2d).vertices]
-    return float(np.linalg.norm(hull - np.roll(hull, 1, axis=0), axis=1).sum())
+def heading_transform(landmarks: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation about +Z (3, 3) and translation (3,) putting a body (canonical metres, +Z up) so that its
+    left (the sum of the left-minus-right landmark pairs acromion, ASIS, trochanterion) is +X, the ASIS
+    midpoint at x = y = 0 (z untouched): apply as ``x @ R.T + t``."""
+    left = sum(landmarks[f"{n}_l"] - landmarks[f"{n}_r"] for n in ("acromion", "asis", "trochanterion"))
+    a = np.arctan2(left[1], left[0])
+    c, s = np.cos(-a), np.sin(-a)
+    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    mid = rot @ ((landmarks["asis_l"] + landmarks["asis_r"]) / 2.0)
+    return rot, np.array([-mid[0], -mid[1], 0.0])
 
 
 def _girth(sections: MeshSections, v: np.ndarray, origin: np.ndarray, normal: np.ndarray, hint: np.ndarray,
            keep_x: tuple[float, float] | None = None) -> float:
     """Convex girth (m) of the section loop ``hint`` selects; ``keep_x`` (sign, x0): only its points with
     ``sign * (x - x0) >= 0`` (one thigh of two that touch)."""
-    normal = _unit(np.asarray(normal, np.float64))
+    normal = unit(np.asarray(normal, np.float64))
     try:
         loop = sections.loop(v, origin, normal, hint)
     except ValueError:
         return float("nan")
     pts = loop.points_2d
     if keep_x is not None:
-        e1, e2 = _plane_basis(normal)
+        e1, e2 = plane_basis(normal)
         x = origin[0] + pts[:, 0] * e1[0] + pts[:, 1] * e2[0]
         pts = pts[keep_x[0] * (x - keep_x[1]) >= 0]
-    return _hull_perimeter(pts)
+    return hull_perimeter(pts)
 
 
 def measurements(vertices: np.ndarray, landmarks: dict[str, np.ndarray], sections: MeshSections) -> dict[str, float]:
