@@ -1,5 +1,5 @@
-"""Compiled (numba) inner loops of the tracker: projection, field sampling, skeleton, skinning, Jacobian
-rows, triangle coverage.
+"""Compiled (numba) inner loops of the tracker: background difference and shadows, projection, field
+sampling, skeleton, skinning, Jacobian rows, triangle coverage.
 
 Each function here is the one implementation of its computation; the modules that own the concepts
 (``cameras``, ``distance``, ``body``, ``contour``) call them with plain float64 / intp arrays and keep the
@@ -16,6 +16,117 @@ import numpy as np
 from numba import njit
 
 _JIT = dict(cache=True, nogil=True, error_model="numpy")
+
+
+# ------------------------------------------------------------------ silhouettes
+@njit(**_JIT)
+def _binned_median(values, lo, hi, bins):
+    """Median of ``values`` (n,) to within (hi - lo) / bins, from a histogram over [lo, hi] (values outside
+    are counted in the end bins): O(n) whatever the values, where a selection degrades on the many equal
+    values that pixel arithmetic produces."""
+    counts = np.zeros(bins, np.int64)
+    scale = bins / (hi - lo)
+    for v in values:
+        counts[min(bins - 1, max(0, int((v - lo) * scale)))] += 1
+    half = 0.5 * values.size
+    total = 0
+    for i in range(bins):
+        if total + counts[i] >= half:
+            return lo + (i + (half - total) / max(counts[i], 1)) / scale
+        total += counts[i]
+    return hi
+
+
+@njit(**_JIT)
+def background_statistics(img, bg, step, fit_gain, inliers):
+    """Gain (3,) and noise of ``img`` against ``bg`` (H, W, 3) uint8 from every ``step``-th pixel of every
+    ``step``-th row (from ``step // 2``). Gain (when ``fit_gain``, else ones): per channel the median ratio
+    img / bg over samples neither dark (bg >= 16) nor saturated (< 250), then the least-squares ratio over
+    those within ``inliers`` x the median largest-channel difference (the person and its shadow left out),
+    clipped to [0.25, 4]. Noise: the median largest-channel |img - gain * bg| of all samples (medians
+    binned: ratios to 0.0015, differences to 1/16)."""
+    H, W = img.shape[0], img.shape[1]
+    o = step // 2
+    n = ((H - o + step - 1) // step) * ((W - o + step - 1) // step)
+    si = np.empty((n, 3))
+    sb = np.empty((n, 3))
+    ok = np.empty(n, np.bool_)
+    k = 0
+    m = 0
+    for y in range(o, H, step):
+        for x in range(o, W, step):
+            good = True
+            for c in range(3):
+                si[k, c] = img[y, x, c]
+                sb[k, c] = bg[y, x, c]
+                if sb[k, c] < 16.0 or sb[k, c] >= 250.0 or si[k, c] >= 250.0:
+                    good = False
+            ok[k] = good
+            m += good
+            k += 1
+    gain = np.ones(3)
+    if fit_gain and m >= 50:
+        idx = np.flatnonzero(ok)
+        ratio = np.empty(m)
+        for c in range(3):
+            for j in range(m):
+                ratio[j] = si[idx[j], c] / sb[idx[j], c]
+            gain[c] = _binned_median(ratio, 0.25, 4.0, 2500)
+        res = np.empty(m)
+        for j in range(m):
+            k = idx[j]
+            res[j] = max(abs(si[k, 0] - gain[0] * sb[k, 0]), abs(si[k, 1] - gain[1] * sb[k, 1]), abs(si[k, 2] - gain[2] * sb[k, 2]))
+        limit = inliers * max(_binned_median(res, 0.0, 256.0, 4096), 1.0)
+        num = np.zeros(3)
+        den = np.zeros(3)
+        for j in range(m):
+            if res[j] <= limit:
+                k = idx[j]
+                for c in range(3):
+                    num[c] += si[k, c] * sb[k, c]
+                    den[c] += sb[k, c] * sb[k, c]
+        for c in range(3):
+            gain[c] = min(4.0, max(0.25, num[c] / max(den[c], 1e-6)))
+    d = np.empty(n)
+    for k in range(n):
+        d[k] = max(abs(si[k, 0] - gain[0] * sb[k, 0]), abs(si[k, 1] - gain[1] * sb[k, 1]), abs(si[k, 2] - gain[2] * sb[k, 2]))
+    return gain, _binned_median(d, 0.0, 256.0, 4096)
+
+
+@njit(**_JIT)
+def background_difference(img, bg, gain, threshold, shadow, min_brightness, max_brightness, chroma2, noise2):
+    """Per pixel of ``img``, ``bg`` (H, W, 3) uint8 against the gained background ``E = gain * bg``
+    (gain (3,) float; E rounded to integers and saturated at 255): ``diff`` (H, W) uint8, the largest
+    per-channel |img - E|; ``raw`` (H, W) uint8, 255 where diff > ``threshold`` (an
+    int); ``shade`` (H, W) uint8, 255 where the pixel would be foreground but is a shadow (when
+    ``shadow``): brightness ratio ``a = I.E / E.E`` in [min_brightness, max_brightness] and
+    ``|I - a E|^2 <= chroma2 * a * I.E + noise2``."""
+    H, W = img.shape[0], img.shape[1]
+    diff = np.zeros((H, W), np.uint8)
+    raw = np.zeros((H, W), np.uint8)
+    shade = np.zeros((H, W), np.uint8)
+    lut = np.empty((3, 256), np.int32)
+    for c in range(3):
+        for v in range(256):
+            lut[c, v] = min(255, int(gain[c] * v + 0.5))
+    for y in range(H):
+        for x in range(W):
+            i0, i1, i2 = np.int32(img[y, x, 0]), np.int32(img[y, x, 1]), np.int32(img[y, x, 2])
+            e0, e1, e2 = lut[0, bg[y, x, 0]], lut[1, bg[y, x, 1]], lut[2, bg[y, x, 2]]
+            d = max(abs(i0 - e0), abs(i1 - e1), abs(i2 - e2))
+            if d <= threshold:
+                diff[y, x] = d
+                continue
+            if shadow:
+                ie = float(i0 * e0 + i1 * e1 + i2 * e2)
+                a = ie / max(float(e0 * e0 + e1 * e1 + e2 * e2), 1.0)
+                if min_brightness <= a <= max_brightness and float(i0 * i0 + i1 * i1 + i2 * i2) - a * ie <= chroma2 * a * ie + noise2:
+                    shade[y, x] = 255
+                    diff[y, x] = d
+                    continue
+            diff[y, x] = d
+            raw[y, x] = 255
+    return diff, raw, shade
 
 
 # ------------------------------------------------------------------ cameras

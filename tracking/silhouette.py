@@ -1,5 +1,11 @@
-"""Person silhouettes by background subtraction: colour difference, morphology, largest blobs.
+"""Person silhouettes by background subtraction: colour difference, shadows, morphology, largest blobs.
 
+Each frame is compared with the background as the camera sees it now: a per-channel gain (exposure and
+white-balance drift, a plate shot at another exposure) is fitted robustly on sampled pixels of the whole
+image (``background_gain``), and a pixel that is a darker copy of the background with its chromaticity is a
+cast shadow, not the person (``shadow_mask``: the brightness/chromaticity distortion test of Horprasert,
+Harwood and Davis, "A statistical approach for real-time robust background subtraction and shadow
+detection", ICCV FRAME-RATE workshop 1999, as in OpenCV's MOG2 ``detectShadows``).
 Without a background image the background is estimated from the sequence itself (temporal median of
 sampled frames, or OpenCV's MOG2 model). An optional level-set refinement (scikit-image morphological
 Chan-Vese on the colour-difference image) moves the outline onto the strongest difference boundary.
@@ -13,6 +19,8 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
+from . import kernels
 
 
 @dataclass(frozen=True)
@@ -29,6 +37,18 @@ class SilhouetteConfig:
         (5x5 maximum) are dropped: a pixel counts as the person when it is mostly covered, which removes
         the outward bias (~0.4 px) of a low threshold on blurred edges; None keeps the thresholded edge.
     levelset_iterations: iterations of the optional Chan-Vese refinement (``refine=True``).
+    gain: compare each frame with the background times a per-channel gain fitted on the frame
+        (``background_gain``: exposure and white-balance drift, a plate shot at another exposure);
+        gain_inliers: samples whose difference to the gained background is within this multiple of the
+        median difference refine the gain (the person and its shadow are left out).
+    shadow: drop pixels that are a darker copy of the background (``shadow_mask``): brightness ratio
+        ``alpha = I.E / E.E`` within [shadow_min_brightness, shadow_max_brightness] and chromaticity
+        distortion ``|I - alpha E|`` within ``shadow_max_chroma * alpha |E|`` (added in quadrature to
+        ``shadow_noise`` x the image's median difference: the sensor noise on dark floors).
+    hole_fraction: a hole in the person whose median colour difference is at least this fraction of the
+        threshold is filled (clothing close to the background's colour, shading taken for a shadow); a gap
+        that shows the background (e.g. between arm and body) has the difference of the noise. None keeps
+        every hole of at least ``min_hole``.
     """
 
     threshold: float | None = None
@@ -42,6 +62,14 @@ class SilhouetteConfig:
     edge_fraction: float | None = 0.5
     refine: bool = False
     levelset_iterations: int = 4
+    gain: bool = True
+    gain_inliers: float = 3.0
+    shadow: bool = True
+    shadow_min_brightness: float = 0.4
+    shadow_max_brightness: float = 0.95
+    shadow_max_chroma: float = 0.08
+    shadow_noise: float = 1.0
+    hole_fraction: float | None = 0.75
 
 
 @dataclass
@@ -50,7 +78,8 @@ class Silhouette:
 
     mask: (H, W) uint8, 255 = person; contours: outer boundaries and kept holes, each (n, 2) int32 pixel
     coordinates (x, y); bbox: (x0, y0, x1, y1) inclusive-exclusive pixel box of the person, None when
-    empty; area: pixels; threshold: the colour-difference threshold used.
+    empty; area: pixels; threshold: the colour-difference threshold used; gain: (3,) B, G, R gain applied
+    to the background (ones without ``SilhouetteConfig.gain``).
     """
 
     mask: np.ndarray
@@ -58,6 +87,7 @@ class Silhouette:
     bbox: tuple[int, int, int, int] | None
     area: int
     threshold: float
+    gain: tuple[float, float, float] = (1.0, 1.0, 1.0)
 
     @property
     def empty(self) -> bool:
@@ -72,49 +102,69 @@ class Silhouette:
         return x0 <= 0 or y0 <= 0 or x1 >= w or y1 >= h
 
 
-def colour_difference(image: np.ndarray, background: np.ndarray) -> np.ndarray:
-    """(H, W) uint8 colour difference: the largest per-channel |image - background|."""
+SAMPLE_STEP = 8  # the image statistics (gain, noise) use every 8th pixel of every 8th row: 4800 at 640 x 480
+
+
+@dataclass(frozen=True)
+class FrameStatistics:
+    """What the whole image says about its background: gain (3,) float64 B, G, R to apply to the background;
+    noise: median colour difference (0-255) of the sampled pixels to the gained background;
+    threshold: the colour-difference threshold for this frame."""
+
+    gain: np.ndarray
+    noise: float
+    threshold: float
+
+
+def frame_statistics(image: np.ndarray, background: np.ndarray, config: SilhouetteConfig) -> FrameStatistics:
+    """Gain, noise and threshold of one frame (H, W, 3) uint8 against its background from every
+    ``SAMPLE_STEP``-th pixel of every ``SAMPLE_STEP``-th row of the whole image, most of which are
+    background (``kernels.background_statistics``: a robust per-channel gain, then the median colour
+    difference); the threshold is ``max(min_threshold, noise_factor * noise)`` unless ``config.threshold``
+    fixes it."""
+    image, background = _three_channels(image), _three_channels(background)
+    gain, noise = kernels.background_statistics(image, background, SAMPLE_STEP, config.gain, config.gain_inliers)
+    thr = float(config.threshold) if config.threshold is not None else max(config.min_threshold, config.noise_factor * noise)
+    return FrameStatistics(gain, float(noise), thr)
+
+
+def _three_channels(image: np.ndarray) -> np.ndarray:
+    return cv2.merge([image] * 3) if image.ndim == 2 else image
+
+
+def background_difference(image: np.ndarray, background: np.ndarray, stats: FrameStatistics,
+                          config: SilhouetteConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(diff, raw, shadow), each (H, W) uint8, of ``image`` against ``background`` (H, W, 3) uint8 gained by
+    ``stats.gain``: the largest per-channel colour difference, the foreground above
+    ``stats.threshold`` (255) and the shadow pixels taken out of it (255; none without ``config.shadow``).
+
+    A shadow pixel darkens the background without changing its colour (Horprasert et al. 1999): brightness
+    distortion ``alpha = I.E / E.E`` in [shadow_min_brightness, shadow_max_brightness] and chromaticity
+    distortion ``|I - alpha E|`` within ``shadow_max_chroma * alpha |E|`` in quadrature with
+    ``shadow_noise * stats.noise``. One compiled pass (``kernels.background_difference``).
+    """
     if image.shape != background.shape:
         raise ValueError(f"image {image.shape} and background {background.shape} differ in size")
-    d = cv2.absdiff(image, background)
-    if d.ndim == 2:
-        return d
-    channels = cv2.split(d)
-    out = channels[0]
-    for c in channels[1:]:
-        out = cv2.max(out, c)
-    return out
-
-
-def auto_threshold(image: np.ndarray, background: np.ndarray, config: SilhouetteConfig) -> float:
-    """Threshold from the image's own noise: ``noise_factor`` x the median channel difference over every
-    8th pixel of every 8th row of the whole image (most pixels are background; 4800 samples at 640 x 480)."""
-    if config.threshold is not None:
-        return float(config.threshold)
-    h, w = image.shape[:2]
-    size = (max(1, w // 8), max(1, h // 8))
-    small = cv2.absdiff(cv2.resize(image, size, interpolation=cv2.INTER_NEAREST),
-                        cv2.resize(background, size, interpolation=cv2.INTER_NEAREST))
-    hist = cv2.calcHist([small.reshape(size[1], -1)], [0], None, [256], [0, 256]).ravel()
-    median = float(np.searchsorted(np.cumsum(hist), 0.5 * small.size))
-    return max(config.min_threshold, config.noise_factor * median)
-
-
-def foreground(diff: np.ndarray, threshold: float) -> np.ndarray:
-    """(H, W) uint8 mask, 255 where the colour difference ``diff`` (H, W) exceeds ``threshold``."""
-    t = int(np.clip(np.floor(threshold), 0, 254))
-    return cv2.threshold(diff, t, 255, cv2.THRESH_BINARY)[1]
+    shadow = config.shadow and image.ndim == 3  # a grey image cannot tell a shadow from a dark person
+    image, background = _three_channels(image), _three_channels(background)
+    t = int(np.clip(np.floor(stats.threshold), 0, 254))
+    return kernels.background_difference(image, background, stats.gain, t, shadow,
+                                         config.shadow_min_brightness, config.shadow_max_brightness,
+                                         config.shadow_max_chroma ** 2, (config.shadow_noise * stats.noise) ** 2)
 
 
 def _kernel(px: int) -> np.ndarray | None:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (px, px)) if px > 1 else None
 
 
-def clean_mask(raw: np.ndarray, config: SilhouetteConfig, image_area: int | None = None) -> tuple[np.ndarray, list, tuple | None, int]:
+def clean_mask(raw: np.ndarray, config: SilhouetteConfig, image_area: int | None = None,
+               diff: np.ndarray | None = None, threshold: float = 0.0) -> tuple[np.ndarray, list, tuple | None, int]:
     """Morphology, then keep the largest blob(s) with their large holes; (mask, contours, bbox, area).
 
     ``image_area``: pixels of the whole image when ``raw`` is a part of it (``min_area``, ``min_hole``
-    are fractions of it; default ``raw.size``).
+    are fractions of it; default ``raw.size``). With the colour difference ``diff`` (H, W), a hole whose
+    median difference is at least ``config.hole_fraction`` x ``threshold`` is filled: the background does
+    not show there, the person's clothing is close to its colour (or its own shading looked like a shadow).
     """
     area_ref = raw.size if image_area is None else image_area
     k = _kernel(config.open_px)
@@ -135,12 +185,22 @@ def clean_mask(raw: np.ndarray, config: SilhouetteConfig, image_area: int | None
         return out, [], None, 0
     keep_set = set(keep)
     holes = [i for i in range(len(contours)) if hierarchy[i, 3] in keep_set and areas[i] >= config.min_hole * area_ref]
+    if diff is not None and config.hole_fraction is not None:
+        holes = [i for i in holes if _median_inside(diff, contours[i]) < config.hole_fraction * threshold]
     cv2.drawContours(out, [contours[i] for i in keep], -1, 255, thickness=cv2.FILLED)
     if holes:
         cv2.drawContours(out, [contours[i] for i in holes], -1, 0, thickness=cv2.FILLED)
     x, y, bw, bh = cv2.boundingRect(np.concatenate([contours[i] for i in keep]))
     area = int(cv2.countNonZero(out))
     return out, [contours[i].reshape(-1, 2) for i in keep + holes], (int(x), int(y), int(x + bw), int(y + bh)), area
+
+
+def _median_inside(image: np.ndarray, contour: np.ndarray) -> float:
+    """Median of ``image`` (H, W) over the pixels inside ``contour`` (an OpenCV contour)."""
+    x, y, w, h = cv2.boundingRect(contour)
+    inside = np.zeros((h, w), np.uint8)
+    cv2.drawContours(inside, [contour], -1, 255, thickness=cv2.FILLED, offset=(-x, -y))
+    return float(np.median(image[y:y + h, x:x + w][inside > 0]))
 
 
 def outline(mask: np.ndarray) -> tuple[list, tuple | None, int]:
@@ -156,31 +216,40 @@ def segment(image: np.ndarray, background: np.ndarray, config: SilhouetteConfig 
             roi: tuple[int, int, int, int] | None = None) -> Silhouette:
     """Silhouette of the person in ``image`` (H, W, 3) against ``background`` (H, W, 3), both uint8.
 
-    ``roi`` (x0, y0, x1, y1): where to look first (e.g. the previous frame's box grown by the motion to
-    expect). When the person found there comes within a few pixels of a side of the box that is not the
-    image border, or nothing is found, the whole image is segmented instead, so the guess changes the
-    cost, not the result.
+    The background's gain and the threshold come from the whole image (``frame_statistics``); ``roi``
+    (x0, y0, x1, y1): where to look first (e.g. the previous frame's box grown by the motion to expect).
+    When the person found there comes within a few pixels of a side of the box that is not the image
+    border, or nothing is found, the whole image is segmented instead, so the guess changes the cost,
+    not the result.
     """
     if image.shape != background.shape:
         raise ValueError(f"image {image.shape} and background {background.shape} differ in size")
-    thr = auto_threshold(image, background, config)
+    stats = frame_statistics(image, background, config)
     h, w = image.shape[:2]
     if roi is not None:
         x0, y0, x1, y1 = max(0, roi[0]), max(0, roi[1]), min(w, roi[2]), min(h, roi[3])
         if x1 > x0 and y1 > y0 and (x1 - x0) * (y1 - y0) < h * w:
-            sil = _segment_box(image, background, thr, config, (x0, y0, x1, y1))
+            sil = _segment_box(image, background, stats, config, (x0, y0, x1, y1))
             if sil is not None:
                 return sil
-    return _segment_box(image, background, thr, config, (0, 0, w, h))
+    return _segment_box(image, background, stats, config, (0, 0, w, h))
 
 
-def _segment_box(image, background, thr: float, config: SilhouetteConfig, box) -> Silhouette | None:
+def _segment_box(image, background, stats: FrameStatistics, config: SilhouetteConfig, box) -> Silhouette | None:
     """``segment`` inside ``box`` (x0, y0, x1, y1); None when the box is a part of the image and the
     person is not found well inside it."""
     h, w = image.shape[:2]
     x0, y0, x1, y1 = box
-    diff = colour_difference(image[y0:y1, x0:x1], background[y0:y1, x0:x1])
-    mask, contours, bbox, area = clean_mask(foreground(diff, thr), config, h * w)
+    thr = stats.threshold
+    diff, raw, shadow = background_difference(image[y0:y1, x0:x1], background[y0:y1, x0:x1], stats, config)
+    shadows = config.shadow and cv2.countNonZero(shadow) > 0
+    mask, contours, bbox, area = clean_mask(raw, config, h * w, diff, thr)
+    if shadows and bbox is not None:
+        # the person's blurred rim over the background looks like a shadow (a darker background): shadow-like
+        # pixels next to the person go back to it, and the edge rule below decides them by their difference
+        mask = cv2.bitwise_or(mask, cv2.bitwise_and(cv2.dilate(mask, _SQUARE3), shadow))
+        if not config.edge_fraction:
+            contours, bbox, area = outline(mask)
     if config.edge_fraction and bbox is not None:
         mask = sharpen_edges(diff, mask, bbox, config.edge_fraction)
         contours, bbox, area = outline(mask)
@@ -197,12 +266,13 @@ def _segment_box(image, background, thr: float, config: SilhouetteConfig, box) -
         mask = full
         contours = [c + np.array([x0, y0], dtype=c.dtype) for c in contours]
         bbox = (bbox[0] + x0, bbox[1] + y0, bbox[2] + x0, bbox[3] + y0)
-    return Silhouette(mask, contours, bbox, area, thr)
+    return Silhouette(mask, contours, bbox, area, thr, tuple(float(v) for v in stats.gain))
 
 
 def sharpen_edges(diff: np.ndarray, mask: np.ndarray, bbox, fraction: float, margin: int = 4) -> np.ndarray:
     """``mask`` without the boundary pixels whose colour difference ``diff`` (H, W) is below ``fraction``
-    of the largest difference of the interior pixels around them (5x5), inside ``bbox`` grown by
+    of the interior's around them (the largest 3x3 mean difference of the pixels at least 2 px inside,
+    within 5x5; the mean keeps the sensor noise from raising the reference), inside ``bbox`` grown by
     ``margin``."""
     h, w = mask.shape
     x0, y0, x1, y1 = bbox
@@ -211,7 +281,7 @@ def sharpen_edges(diff: np.ndarray, mask: np.ndarray, bbox, fraction: float, mar
     d = diff[y0:y1, x0:x1]
     inner = cv2.erode(m, _SQUARE3)
     band = cv2.subtract(m, inner)
-    local = cv2.dilate(cv2.bitwise_and(d, inner), _SQUARE5)
+    local = cv2.dilate(cv2.bitwise_and(cv2.blur(d, (3, 3)), cv2.erode(inner, _SQUARE3)), _SQUARE5)
     weak = cv2.compare(d.astype(np.float32), cv2.multiply(local, fraction, dtype=cv2.CV_32F), cv2.CMP_LT)
     out = mask.copy()
     out[y0:y1, x0:x1] = cv2.subtract(m, cv2.bitwise_and(band, weak))
