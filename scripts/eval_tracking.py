@@ -7,7 +7,15 @@ with the sequence's evaluation-only files:
   metric (model outline -> observed silhouette);
 - surface error (mm): mean distance from the true body surface (gt.npz vertices) to the fitted mesh;
 - stature error (mm): final estimated stature vs gt.npz stature_m;
-- lost: frames whose symmetric contour error exceeds 5 px after the shape has converged.
+- lost: frames whose symmetric contour error exceeds 5 px after the shape has converged;
+- joint error (mm; mean over frames, 95th percentile, worst) and swapped frames (``tracking.accuracy``):
+  exactly for sequences rendered from the tracked asset by ``statbody synth sequence`` (gt.npz has the
+  asset's joints: meta.json names the same asset checksum), else after removing each joint's mean offset
+  in the true body frame (``../shared/sequences/README.md``); a frame is swapped when the shoulder or hip
+  left -> right vector points against the truth's;
+- silhouette IoU: the observed silhouettes (background subtraction as the tracker does it,
+  ``scripts/eval_silhouettes.py``) and the fitted model's (rasterised mesh) against the true masks;
+- re-initialisations: frames after the first that the tracker initialised again.
 
 Usage:
     python scripts/eval_tracking.py [SEQ_DIR ...] [--out DIR] [--asset default] [--frames N] [--json FILE]
@@ -31,11 +39,15 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from formats import load_asset  # noqa: E402
+from tracking.accuracy import joint_accuracy  # noqa: E402
 from tracking.cameras import load_calibration  # noqa: E402
 from tracking.contour import rasterise  # noqa: E402
 from tracking.fit import FitConfig  # noqa: E402
 from tracking.config import TrackConfig  # noqa: E402
 from tracking.sequence import track_sequence  # noqa: E402
+from tracking.silhouette import SilhouetteConfig  # noqa: E402
+
+sys.path.insert(0, str(REPO / "scripts"))
 
 
 def surface_error_mm(true_vertices: np.ndarray, verts: np.ndarray, faces: np.ndarray) -> float:
@@ -60,7 +72,25 @@ def outline_distance(mask_a: np.ndarray, mask_b: np.ndarray) -> float:
     return float(0.5 * (db[ea > 0].mean() + da[eb > 0].mean()))
 
 
-def evaluate_run(seq: Path, run_dir: Path) -> dict:
+def joint_mode(seq: Path, metrics: dict, gt) -> str:
+    """``exact`` when the sequence was rendered from the tracked asset (meta.json's asset checksum is the
+    track's and gt.npz has the asset's pose), else ``offset`` (module doc)."""
+    meta_path = seq / "meta.json"
+    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+    same = (meta.get("asset") or {}).get("checksum") not in (None, "") and \
+        (meta.get("asset") or {}).get("checksum") == (metrics.get("asset") or {}).get("checksum")
+    return "exact" if same and "poses" in gt.files else "offset"
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection over union of two boolean masks (1.0 when both are empty)."""
+    union = np.count_nonzero(a | b)
+    return 1.0 if union == 0 else np.count_nonzero(a & b) / union
+
+
+def evaluate_run(seq: Path, run_dir: Path, silhouettes: bool = True) -> dict:
+    """Every measure of the module doc for the track in ``run_dir`` of sequence ``seq``; with
+    ``silhouettes`` the observed silhouettes are segmented again (with the run's silhouette settings)."""
     gt = np.load(seq / "gt.npz", allow_pickle=False)
     tr = np.load(run_dir / "track.npz", allow_pickle=False)
     metrics = json.loads((run_dir / "metrics.json").read_text())
@@ -68,26 +98,34 @@ def evaluate_run(seq: Path, run_dir: Path) -> dict:
     names = [str(n) for n in tr["camera_names"]]
     F = tr["vertices"].shape[0]
     faces = tr["faces"]
-    surf, cont = [], []
+    surf, cont, model_iou = [], [], []
     for f in range(F):
         surf.append(surface_error_mm(gt["vertices"][f], tr["vertices"][f], faces))
-        row = []
+        row, row_iou = [], []
         for n in names:
             m = cv2.imread(str(seq / "masks" / n / f"{f:06d}.png"), cv2.IMREAD_GRAYSCALE)
             cam = cams[n]
             if m is None:
                 row.append(np.nan)
+                row_iou.append(np.nan)
                 continue
             uv, front = cam.with_size(m.shape[1], m.shape[0]).project(tr["vertices"][f].astype(np.float64))
             model = rasterise(uv, faces, m.shape) if front.all() else np.zeros_like(m)
-            row.append(outline_distance((m > 127).astype(np.uint8) * 255, model))
+            truth = (m > 127).astype(np.uint8) * 255
+            row.append(outline_distance(truth, model))
+            row_iou.append(iou(truth > 0, model > 0))
         cont.append(row)
+        model_iou.append(row_iou)
     cont = np.array(cont)
+    model_iou = np.array(model_iou)
     frame_c = np.nanmean(cont, axis=1)
     conv = metrics.get("shape_converged_frame") or 0
     true_stature = float(gt["stature_m"])
     est = metrics["stature_m"]
-    return {
+    mode = joint_mode(seq, metrics, gt)
+    acc = joint_accuracy(tr["joints"], tr["joint_names"], gt["joints"][:F], gt["joint_names"], mode)
+    statuses = [p.get("status") for p in metrics.get("per_frame", [])]
+    out = {
         "frames": F,
         "contour_error_px": float(np.nanmean(frame_c)),
         "contour_error_px_per_camera": {n: float(np.nanmean(cont[:, i])) for i, n in enumerate(names)},
@@ -101,10 +139,48 @@ def evaluate_run(seq: Path, run_dir: Path) -> dict:
         "stature_error_mm": None if est is None else 1000.0 * (est - true_stature),
         "shape_converged_frame": conv,
         "lost_frames_after_convergence": int(np.sum(frame_c[conv:] > 5.0)),
+        "joint_error_mode": acc.mode,
+        "joint_error_mm": acc.mean_mm,
+        "joint_error_mm_p95": acc.p95_mm,
+        "joint_error_mm_max": acc.max_mm,
+        "joint_error_mm_per_joint": acc.per_joint_mm,
+        "swapped_frames": acc.swapped_frames,
+        "shoulder_swapped_frames": int(acc.shoulders_swapped.sum()),
+        "hip_swapped_frames": int(acc.hips_swapped.sum()),
+        "model_iou_mean": float(np.nanmean(model_iou)),
+        "model_iou_min": float(np.nanmin(model_iou)),
+        "reinitialisations": int(sum(s == "initialised" for s in statuses[1:])),
+        "lost_frames": int(sum(s == "lost" for s in statuses)),
         "fps": metrics["fps"],
         "per_frame_contour_px": [float(v) for v in frame_c],
         "per_frame_surface_mm": [float(v) for v in surf],
+        "per_frame_joint_mm": [float(v) for v in acc.per_frame_mm],
+        "swapped": [int(f) for f in np.flatnonzero(acc.swapped)],
     }
+    if silhouettes:
+        from eval_silhouettes import evaluate_sequence
+
+        config = TrackConfig(silhouette=SilhouetteConfig(**metrics["config"]["silhouette"]),
+                             background=metrics["config"].get("background", "auto"),
+                             roi_margin_px=metrics["config"].get("roi_margin_px", TrackConfig.roi_margin_px))
+        seg = evaluate_sequence(seq, config, F)
+        out.update(silhouette_iou_median=seg["iou_median"], silhouette_iou_min=seg["iou_min"],
+                   silhouette_iou_mean=seg["iou_mean"])
+    return out
+
+
+def summary_line(name: str, label: str, r: dict) -> str:
+    """One printed line of ``evaluate_run``'s results."""
+    seg = (f" | silhouette IoU {r['silhouette_iou_median']:.3f} (worst {r['silhouette_iou_min']:.3f})"
+           if "silhouette_iou_median" in r else "")
+    return (f"{name:10s} {label:8s} contour {r['contour_error_px']:.2f} px (after conv. {r['contour_error_px_after_convergence']:.2f}, "
+            f"max {r['contour_error_px_max_after_convergence']:.2f}; tracker's own {r['tracker_contour_error_px']:.2f}) | "
+            f"surface {r['surface_error_mm']:.1f} mm (after conv. {r['surface_error_mm_after_convergence']:.1f}) | "
+            f"stature {r['stature_est_m']:.3f} m vs {r['stature_true_m']:.3f} ({r['stature_error_mm']:+.0f} mm) | "
+            f"joints ({r['joint_error_mode']}) {r['joint_error_mm']:.1f} mm, p95 {r['joint_error_mm_p95']:.1f} | "
+            f"swapped frames {r['swapped_frames']} | model IoU {r['model_iou_mean']:.3f}{seg} | "
+            f"lost after conv. {r['lost_frames_after_convergence']} | re-inits {r['reinitialisations']} | "
+            f"converged frame {r['shape_converged_frame']} | {r['fps']:.1f} fps")
 
 
 def parse_overrides(items: list[str]) -> tuple[dict, dict]:
@@ -145,14 +221,9 @@ def main(argv=None) -> int:
             fit = dataclasses.replace(FitConfig(solver=args.solver), **fit_over)
             config = dataclasses.replace(TrackConfig(dof=args.dof, shape=shape, max_frames=args.frames, fit=fit), **track_over)
             track_sequence(seq, run, asset, config, overwrite=True, progress=False)
-            r = evaluate_run(seq, run)
+            r = evaluate_run(seq, run, silhouettes=label == "shape")
             results[seq.name][label] = r
-            print(f"{seq.name:10s} {label:8s} contour {r['contour_error_px']:.2f} px (after conv. {r['contour_error_px_after_convergence']:.2f}, "
-                  f"max {r['contour_error_px_max_after_convergence']:.2f}; tracker's own {r['tracker_contour_error_px']:.2f}) | "
-                  f"surface {r['surface_error_mm']:.1f} mm (after conv. {r['surface_error_mm_after_convergence']:.1f}) | "
-                  f"stature {r['stature_est_m']:.3f} m vs {r['stature_true_m']:.3f} ({r['stature_error_mm']:+.0f} mm) | "
-                  f"lost after conv. {r['lost_frames_after_convergence']} | converged frame {r['shape_converged_frame']} | {r['fps']:.1f} fps",
-                  flush=True)
+            print(summary_line(seq.name, label, r), flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))
     return 0

@@ -302,10 +302,12 @@ def add_synth_sequence(what) -> None:
     p = what.add_parser(
         "sequence",
         help="render a calibrated multi-camera sequence of the body with known motion and shape",
-        description="Render a statbody asset with a random shape (b ~ N(0, I)) and a motion (walk, wave, squat or "
-        "a BVH file retargeted onto the asset's skeleton) into calibrated cameras around it: ray-cast images "
-        "over a cluttered background with lens distortion, sensor noise and JPEG, empty-scene backgrounds, "
-        "true masks, EasyMocap intri.yml/extri.yml, gt.npz and meta.json. Deterministic for a seed.",
+        description="Render a statbody asset with a random shape (b ~ N(0, I)) and a motion (walk, wave, squat, turn, "
+        "circle, hop, kick, cross or a BVH file retargeted onto the asset's skeleton) into calibrated cameras around "
+        "it: ray-cast images over a cluttered background with lens distortion, sensor noise and JPEG, empty-scene "
+        "backgrounds, true masks, EasyMocap intri.yml/extri.yml, gt.npz and meta.json. --studio adds a placed light "
+        "with the body's soft shadow on the floor, exposure and colour drift per camera and frame, a background plate "
+        "at another exposure and stronger noise. Deterministic for a seed.",
     )
     p.add_argument("--asset", default="default", help="body asset or 'default' (default: %(default)s)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (new or empty)")
@@ -313,9 +315,17 @@ def add_synth_sequence(what) -> None:
     p.add_argument("--frames", type=int, default=60, help="number of frames (default: %(default)s)")
     p.add_argument("--res", default="640x480", help="image size WxH (default: %(default)s)")
     p.add_argument("--fps", type=float, default=30.0, help="frame rate (default: %(default)s)")
-    p.add_argument("--motion", default="walk", help="walk, wave, squat or a .bvh file (default: %(default)s)")
+    p.add_argument("--motion", default="walk", help="walk, wave, squat, turn, circle, hop, kick, cross or a .bvh file "
+                   "(default: %(default)s)")
+    p.add_argument("--heading", default=None, metavar="DEG|away|towards",
+                   help="where the first frame faces: degrees about +Z (0 = -Y), away (the back to the cameras) or towards "
+                   "(default: the motion's own)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
     p.add_argument("--no-distortion", action="store_true", help="ideal lenses (no distortion)")
+    p.add_argument("--studio", action="store_true", help="studio light: a placed light casting the body's shadow on the "
+                   "floor, exposure/colour drift per camera and frame, a plate at another exposure, stronger noise")
+    p.add_argument("--light", default=None, metavar="X,Y,Z", help="with --studio: the light's position in metres "
+                   "(default: random, 2.4-3.2 m up)")
     p.add_argument("--overwrite", action="store_true", help="write into a non-empty DIR, replacing files")
     p.set_defaults(synth_func=run_synth_sequence)
 
@@ -328,8 +338,25 @@ def run_synth_sequence(args) -> int:
         w, h = (int(v) for v in args.res.lower().split("x"))
     except ValueError:
         raise ValueError(f"--res must look like 640x480, got {args.res!r}") from None
+    heading = args.heading
+    if heading is not None and heading not in ("away", "towards"):
+        try:
+            heading = float(heading)
+        except ValueError:
+            raise ValueError(f"--heading must be degrees, away or towards, got {args.heading!r}") from None
+    studio = None
+    if args.studio or args.light:
+        from tracking.studio import StudioConfig
+
+        light = None
+        if args.light:
+            try:
+                light = tuple(float(v) for v in args.light.split(","))
+            except ValueError:
+                raise ValueError(f"--light must look like 1.5,-2,2.8 (metres), got {args.light!r}") from None
+        studio = StudioConfig(light=light)
     config = SynthConfig(cams=args.cams, frames=args.frames, res=(w, h), fps=args.fps, motion=args.motion,
-                         seed=args.seed, distortion=not args.no_distortion)
+                         seed=args.seed, distortion=not args.no_distortion, heading=heading, studio=studio)
     out = synth_sequence(load_asset(args.asset), args.out, config, overwrite=args.overwrite, progress=True)
     print(f"wrote {out} ({args.cams} cameras, {args.frames} frames)")
     return 0

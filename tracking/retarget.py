@@ -1,8 +1,14 @@
 """Retarget a BVH motion onto a statbody asset's skeleton (for ``statbody synth sequence``); the file is
 read by ``formats.bvh.read_bvh``, whose rotation channels are intrinsic Euler angles in the listed order.
 
-Axes and units: BVH is +Y up with the subject facing +Z (asset (x, y, z) = BVH (x, -z, y)); the skeleton
-is scaled so that its leg length matches the asset's.
+Axes and units: the BVH's up axis is the one along which its pelvis -> neck points in the first frame:
++Y (the usual convention, the subject facing +Z: asset (x, y, z) = BVH (x, -z, y)) or another axis
+(MakeHuman writes +Z up), turned onto +Z; the skeleton is scaled so that its leg length matches the
+asset's. Where the subject faces is the file's own (``synth sequence --heading`` turns it).
+
+Time: the file's frames are interpolated linearly to the sequence's rate; a clip whose last frame is
+close to its first (a walk-cycle loop, such as MakeHuman's) is looped for longer sequences. A cycle
+recorded in place stays in place, as authored.
 
 Retargeting: BVH joints are matched to the asset's roles (root, spine, arm and leg chains from
 ``skeleton_roles``) by common names (Hips/pelvis, LeftUpLeg/thigh/hip_l, LeftLeg/shin/knee_l,
@@ -28,7 +34,7 @@ from .body import skeleton_roles
 
 ROLE_PATTERNS = {
     "shoulder": ("upperarm", "uparm", "humerus", "shldr", r"(^|[^e])arm$", "shoulder"),
-    "elbow": ("forearm", "lowerarm", "elbow", "radius"),
+    "elbow": ("forearm", "lowerarm", "loarm", "elbow", "radius"),
     "wrist": ("hand", "wrist"),
     "hip": ("upleg", "upperleg", "thigh", "femur", r"hip(?!s)"),
     "knee": ("lowerleg", "shin", "knee", "calf", "tibia", r"(^|[^p])leg$"),
@@ -37,27 +43,39 @@ ROLE_PATTERNS = {
 
 
 def _side(name: str) -> str | None:
+    """'l', 'r' or None: a ``_L`` / ``.l`` suffix, else "left"/"right" in the name, else an ``l_`` / ``lShldr``
+    prefix (a lower-case word such as "lowerarm" is no side)."""
     n = name.lower()
-    if "left" in n or re.search(r"(^l[_.]?[a-z])|([_.]l$)|(^l(?=[A-Z]))", name) or re.match(r"^l[A-Z]", name):
+    m = re.search(r"[_.]([lr])$", n)
+    if m:
+        return m.group(1)
+    if "left" in n:
         return "l"
-    if "right" in n or re.search(r"(^r[_.]?[a-z])|([_.]r$)", name) or re.match(r"^r[A-Z]", name):
+    if "right" in n:
         return "r"
-    return None
+    m = re.match(r"^([lr])([_.]|[A-Z])", name)
+    return m.group(1) if m else None
 
 
 def _strip_side(name: str) -> str:
     n = name.lower()
     if "left" in n or "right" in n:
         return n.replace("left", "").replace("right", "").strip("_.")
-    return re.sub(r"(^[lr][_.]?)|([_.][lr]$)", "", n)
+    if re.search(r"[_.][lr]$", n):  # UpArm_L, upperarm.l
+        return n[:-2]
+    if re.match(r"^[lr]([_.]|[A-Z])", name):  # l_shoulder, lShldr (not "LoArm")
+        return re.sub(r"^[lr][_.]?", "", n)
+    return n
 
 
 def match_joints(names: list[str]) -> dict[str, int]:
     """BVH joint index for each role key ('root', 'spine_top', 'shoulder_l', 'elbow_l', ... )."""
     found: dict[str, int] = {}
+    order = sorted(range(len(names)), key=lambda j: names[j].startswith("_"))  # helper joints (MakeHuman's "__UpLeg_L") last
     for role, pats in ROLE_PATTERNS.items():
         for pat in pats:  # patterns in priority order
-            for j, nm in enumerate(names):
+            for j in order:
+                nm = names[j]
                 side = _side(nm)
                 if side is None:
                     continue
@@ -81,18 +99,16 @@ def match_joints(names: list[str]) -> dict[str, int]:
 
 def retarget_bvh(asset: BodyAsset, path: str | Path, frames: int, fps: float, shape: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Poses (F, J, 3) and translations (F, 3) of the asset following the BVH motion in ``path``,
-    resampled to ``fps`` and cut to ``frames`` (fewer when the file is shorter); feet on the floor."""
+    resampled to ``fps`` and cut to ``frames`` (fewer when the file is shorter and not a cycle); feet on
+    the floor."""
     bvh = read_bvh(path)
     found = match_joints(bvh.names)
     needed = [f"{r}_{s}" for r in ("hip", "knee", "shoulder", "elbow") for s in "lr"] + ["spine_top"]
     missing = [k for k in needed if k not in found]
     if missing:
-        raise ValueError(f"{path}: cannot match BVH joints for {', '.join(missing)} (joints: {', '.join(bvh['names'])})")
-    src = bvh_positions(bvh) @ Y_UP_FROM_ASSET  # BVH (x, y, z) -> asset (x, -z, y), the inverse rotation
-    n_src = src.shape[0]
-    idx = np.minimum(np.round(np.arange(frames) / fps / bvh.frame_time).astype(int), n_src - 1)
-    idx = idx[: int(np.searchsorted(idx, n_src - 1, side="right"))] if idx[-1] >= n_src - 1 else idx
-    src = src[idx]
+        raise ValueError(f"{path}: cannot match BVH joints for {', '.join(missing)} (joints: {', '.join(bvh.names)})")
+    raw = bvh_positions(bvh)
+    src = resample(raw @ up_to_z(raw[0, found["spine_top"]] - raw[0, found["root"]]).T, found, bvh.frame_time, frames, fps)
     F = src.shape[0]
     roles = skeleton_roles(asset)
     v_rest = asset.shaped_vertices(shape)
@@ -146,6 +162,42 @@ def retarget_bvh(asset: BodyAsset, path: str | Path, frames: int, fps: float, sh
     verts, _ = asset.evaluate(np.broadcast_to(shape, (F, shape.size)), poses, trans)
     trans[:, 2] -= verts[..., 2].min()  # the lowest foot point of the clip on the floor
     return poses, trans
+
+
+def up_to_z(up: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation of BVH coordinates onto the asset's, given the BVH's pelvis -> neck vector ``up``:
+    for +Y up the usual (x, y, z) -> (x, -z, y), otherwise the smallest rotation taking the dominant axis
+    of ``up`` (with its sign) onto +Z (the identity for +Z up)."""
+    axis = int(np.argmax(np.abs(up)))
+    a = np.zeros(3)
+    a[axis] = np.sign(up[axis])
+    if axis == 1 and a[1] > 0:
+        return Y_UP_FROM_ASSET.T
+    return _swing(a, np.array([0.0, 0.0, 1.0])) if a[2] < 0.5 else np.eye(3)
+
+
+def resample(src: np.ndarray, found: dict, frame_time: float, frames: int, fps: float) -> np.ndarray:
+    """BVH joint positions (n, B, 3) at ``frames`` frames of ``fps``, linearly interpolated between the
+    file's frames. A cycle (the last frame's pose within a quarter of the thigh length of the first's,
+    relative to the root) is looped, its root carried on by one lap per cycle; any other clip ends with
+    the file (fewer frames)."""
+    n = src.shape[0]
+    leg = np.linalg.norm(src[0, found["knee_l"]] - src[0, found["hip_l"]])
+    rel = src - src[:, found["root"]][:, None]
+    cyclic = n > 2 and np.abs(rel[-1] - rel[0]).max() < 0.25 * leg
+    t = np.arange(frames) / fps / frame_time  # in file frames
+    if not cyclic:
+        t = np.minimum(t[t <= n - 1 + 0.01], n - 1)  # the file's frame time is rounded
+        i = np.minimum(np.floor(t).astype(int), n - 2) if n > 1 else np.zeros(len(t), int)
+        w = (t - i)[:, None, None] if n > 1 else np.zeros((len(t), 1, 1))
+        return src[i] * (1 - w) + src[np.minimum(i + 1, n - 1)] * w
+    lap = (src[-1, found["root"]] - src[0, found["root"]]) * n / (n - 1)
+    lap[2] = 0.0
+    k = np.floor(t).astype(int)
+    w = (t - k)[:, None, None]
+    a = src[k % n] + (k // n)[:, None, None] * lap
+    b = src[(k + 1) % n] + ((k + 1) // n)[:, None, None] * lap
+    return a * (1 - w) + b * w
 
 
 def _frame(up: np.ndarray, lateral: np.ndarray) -> np.ndarray:

@@ -1,13 +1,18 @@
 """Synthetic calibrated multi-camera sequences of a statbody body with known parameters.
 
-``synth_sequence`` poses an asset with a motion (procedural ``walk``, ``wave``, ``squat`` or a BVH file
-retargeted onto the asset's skeleton), places 2+ cameras around it with realistic intrinsics and lens
-distortion, ray-casts the body (open3d / embree, distortion exact per pixel) over a cluttered
-background with sensor noise, and writes the layout of ``../shared/sequences/dev-*``:
-``images/<cam>/NNNNNN.jpg``, ``background/<cam>.jpg`` (empty scene, own noise), ``masks/<cam>/NNNNNN.png``
-(true silhouettes), ``intri.yml`` / ``extri.yml`` (EasyMocap), ``gt.npz`` (vertices, joints, pose,
-translation, shape, stature) and ``meta.json``. World frame = asset frame: metres, +Z up, floor at Z = 0.
-Deterministic for a seed.
+``synth_sequence`` poses an asset with a motion (``tracking.motions``: walk, wave, squat, turn, circle,
+hop, kick, cross; or a BVH file retargeted onto the asset's skeleton), optionally turned to face a given
+heading or with its back to the cameras, places 2+ cameras around it with realistic intrinsics and lens
+distortion (pushed back until the whole motion stays in view), ray-casts the body (open3d / embree,
+distortion exact per pixel) over a cluttered background with sensor noise, and writes the layout of
+``../shared/sequences/dev-*``: ``images/<cam>/NNNNNN.jpg``, ``background/<cam>.jpg`` (empty scene, own
+noise), ``masks/<cam>/NNNNNN.png`` (true silhouettes), ``intri.yml`` / ``extri.yml`` (EasyMocap),
+``gt.npz`` (vertices, joints, pose, translation, shape, stature) and ``meta.json``. With a
+``StudioConfig`` (``--studio``, ``tracking.studio``) a placed light casts the body's soft shadow on the
+floor, exposure and colour drift per camera and frame, the plate is shot at another exposure and the
+noise is stronger (``shadows/<cam>/*.png`` and the gains in ``gt.npz`` record it). World frame = asset
+frame: metres, +Z up, floor at Z = 0. Deterministic for a seed; the studio's own draws come from a
+second stream, so a studio sequence is its plain twin (same body, motion, cameras, room) plus the studio.
 """
 
 from __future__ import annotations
@@ -19,23 +24,31 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from formats import BodyAsset, rodrigues
+from formats import BodyAsset
 from formats.atomic import OutputError, atomic_path, write_bytes, write_json
 
 from .body import BodyModel, skeleton_roles, stature
 from .cameras import Camera, look_at, write_easymocap
+from .motions import face, procedural_motion
+from .studio import FloorShadows, StudioConfig, exposure_curves, place_light, plate_gains
 
-MOTIONS = ("walk", "wave", "squat")
+
+
+HEADINGS = ("away", "towards")
 
 
 @dataclass(frozen=True)
 class SynthConfig:
     """Settings of a synthetic sequence.
 
-    cams / frames / res (width, height) / fps; motion: walk | wave | squat | path to a .bvh file;
-    seed: random seed (shape, cameras, background, noise); shape_sigma: spread of the sampled shape
-    (b ~ N(0, shape_sigma^2), clipped to +-2.5); distortion: realistic lens distortion (else none);
-    noise: sensor noise standard deviation (0-255); jpeg_quality: image compression.
+    cams / frames / res (width, height) / fps; motion: one of ``tracking.motions.MOTIONS`` or a path to a
+    .bvh file; seed: random seed (shape, cameras, background, noise); shape_sigma: spread of the sampled
+    shape (b ~ N(0, shape_sigma^2), clipped to +-2.5); distortion: realistic lens distortion (else none);
+    noise: sensor noise standard deviation (0-255; the studio's replaces it); jpeg_quality: image
+    compression; heading: where the first frame faces: degrees about +Z (0 = -Y), ``away`` (the back
+    to the cameras: away from their mean direction, or from cam0 when they surround the subject),
+    ``towards``, or None (the motion's own, random for the procedural ones); studio: the studio's light,
+    shadow, drift and noise (``tracking.studio.StudioConfig``), None = plain.
     """
 
     cams: int = 2
@@ -48,111 +61,12 @@ class SynthConfig:
     distortion: bool = True
     noise: float = 2.0
     jpeg_quality: int = 92
+    heading: float | str | None = None
+    studio: StudioConfig | None = None
 
-
-# ------------------------------------------------------------------ motions
-def _limb_signs(asset: BodyAsset, roles, shape) -> dict:
-    """Sign of the local-z rotation that lowers each arm (the rest pose may be an A or T pose)."""
-    signs = {}
-    for chain in roles.arms:
-        s, e = chain[0], chain[1]
-        pose = np.zeros((asset.n_joints, 3))
-        pose[s, 2] = 0.2
-        _, jp = asset.evaluate(shape, pose)
-        _, j0 = asset.evaluate(shape)
-        signs[s] = 1.0 if jp[e, 2] < j0[e, 2] else -1.0
-    return signs
-
-
-def _arm_drop(asset: BodyAsset, chain, shape, target_deg: float = 8.0) -> float:
-    """Angle (rad) bringing the upper arm of ``chain`` from its rest direction to ``target_deg`` from vertical."""
-    _, j = asset.evaluate(shape)
-    d = j[chain[1]] - j[chain[0]]
-    ang = np.degrees(np.arccos(np.clip(-d[2] / np.linalg.norm(d), -1, 1)))
-    return np.radians(max(0.0, ang - target_deg))
-
-
-def procedural_motion(asset: BodyAsset, name: str, frames: int, fps: float, shape: np.ndarray, rng: np.random.Generator):
-    """Poses (F, J, 3) and root translations (F, 3) of a built-in motion, feet on the floor (Z = 0)."""
-    if name not in MOTIONS:
-        raise ValueError(f"unknown motion {name!r}; expected one of {', '.join(MOTIONS)} or a .bvh file")
-    roles = skeleton_roles(asset)
-    J = asset.n_joints
-    t = np.arange(frames) / fps
-    poses = np.zeros((frames, J, 3))
-    signs = _limb_signs(asset, roles, shape)
-    heading0 = rng.uniform(-np.pi, np.pi)
-    phase = rng.uniform(0, 2 * np.pi)
-    limits = asset.joint_dof_limits.astype(np.float64)
-    root = roles.spine[0]
-    path = np.zeros((frames, 2))
-    heading = np.full(frames, heading0)
-    tilt = np.zeros(frames)
-    if name == "walk":
-        w = 2 * np.pi * rng.uniform(0.8, 1.0) * t + phase  # strides per second
-        for k, chain in enumerate(roles.legs):
-            ph = w + np.pi * k
-            poses[:, chain[0], 0] = 0.35 * np.sin(ph)
-            poses[:, chain[1], 0] = -0.55 * np.clip(np.sin(ph + 1.2), 0, None) - 0.08
-        for k, chain in enumerate(roles.arms):
-            ph = w + np.pi * (1 - k)  # each arm swings against the leg of its side
-            poses[:, chain[0], 2] = signs[chain[0]] * _arm_drop(asset, chain, shape, 12.0)
-            poses[:, chain[0], 0] = 0.35 * np.sin(ph)
-            poses[:, chain[1], 0] = 0.35 + 0.2 * np.sin(ph)
-        turn = rng.choice([-1.0, 1.0]) * rng.uniform(0.3, 0.6)  # rad/s
-        heading = heading0 + turn * t
-        speed = rng.uniform(0.5, 0.8)
-        fwd = np.stack([np.sin(heading), -np.cos(heading)], axis=1)  # the subject faces -Y at heading 0
-        path = np.cumsum(fwd * speed / fps, axis=0)
-        path -= path.mean(axis=0)
-    elif name == "wave":
-        w = 2 * np.pi * rng.uniform(0.8, 1.2) * t + phase
-        raise_amt = np.clip(t / 0.6, 0, 1)
-        for k, chain in enumerate(roles.arms):
-            sh, el = chain[0], chain[1]
-            if k == 0:
-                poses[:, sh, 2] = -signs[sh] * 1.1 * raise_amt
-                poses[:, sh, 0] = 0.3 * raise_amt
-                poses[:, el, 0] = raise_amt * (1.0 + 0.45 * np.sin(w))
-                if len(chain) > 2:
-                    poses[:, chain[2], 0] = 0.3 * raise_amt * np.sin(w)
-            else:
-                poses[:, sh, 2] = signs[sh] * _arm_drop(asset, chain, shape, 10.0)
-                poses[:, el, 0] = 0.25
-        for k, chain in enumerate(roles.legs):
-            poses[:, chain[0], 2] = 0.08 if k == 0 else -0.08
-        heading = heading0 + 0.35 * np.sin(2 * np.pi * 0.3 * t)
-    else:  # squat: hips and knees bend, arms reach forward, the trunk tilts forward
-        depth = 0.5 - 0.5 * np.cos(2 * np.pi * rng.uniform(0.4, 0.6) * t)
-        for chain in roles.legs:
-            poses[:, chain[0], 0] = 1.3 * depth
-            poses[:, chain[1], 0] = -1.9 * depth
-            if len(chain) > 2:
-                poses[:, chain[2], 0] = 0.45 * depth
-        for chain in roles.arms:
-            poses[:, chain[0], 0] = 1.2 * depth
-            poses[:, chain[0], 2] = signs[chain[0]] * _arm_drop(asset, chain, shape, 15.0) * (1 - depth)
-            poses[:, chain[1], 0] = 0.2
-        if len(roles.spine) > 2:
-            poses[:, roles.spine[1], 0] = 0.25 * depth
-        heading = heading0 + 0.2 * t
-        tilt = 0.45 * depth
-    poses = np.clip(poses, limits[None, :, :, 0], limits[None, :, :, 1])
-    # world rotation: heading about +Z, then the forward tilt about the subject's left-right (+X) axis
-    rz = rodrigues(np.stack([np.zeros(frames), np.zeros(frames), heading], axis=1))
-    rx = rodrigues(np.stack([-tilt, np.zeros(frames), np.zeros(frames)], axis=1))
-    rot = np.stack([cv2.Rodrigues(a @ b)[0].ravel() for a, b in zip(rz, rx)])
-    poses[:, root] = rot @ _orthonormal(asset.joint_orientations[root])  # pose[root] = O^T w (rows)
-    trans = np.zeros((frames, 3))
-    trans[:, :2] = path
-    verts, _ = asset.evaluate(np.broadcast_to(shape, (frames, shape.size)), poses, trans)
-    trans[:, 2] -= verts[..., 2].min(axis=1)  # feet on the floor
-    return poses, trans
-
-
-def _orthonormal(m: np.ndarray) -> np.ndarray:
-    u, _, vt = np.linalg.svd(np.asarray(m, dtype=np.float64))
-    return u @ vt
+    def __post_init__(self):
+        if isinstance(self.heading, str) and self.heading not in HEADINGS:
+            raise ValueError(f"heading must be degrees, {' or '.join(HEADINGS)}, not {self.heading!r}")
 
 
 # ------------------------------------------------------------------ cameras and scene
@@ -174,6 +88,25 @@ def make_rig(n: int, res: tuple[int, int], rng: np.random.Generator, distortion:
         dist = np.array([rng.uniform(-0.2, -0.05), rng.uniform(0.0, 0.08), rng.uniform(-1e-3, 1e-3), rng.uniform(-1e-3, 1e-3), 0.0]) if distortion else np.zeros(5)
         cams.append(Camera(f"cam{i}", K, dist, R, T, w, h))
     return cams
+
+
+def keep_in_view(cams: list[Camera], points: np.ndarray, margin: float = 0.01, step: float = 0.08) -> list[Camera]:
+    """The cameras, each moved back along its optical axis (in steps of ``step`` x its distance to the
+    points' centre, at most 20) until every point (N, 3) is in front of it and projects at least
+    ``margin`` x the image size inside its borders (a walk through the area stays in view)."""
+    out = []
+    centre = points.mean(axis=0)
+    for c in cams:
+        for _ in range(20):
+            uv, front = c.project(points)
+            mx, my = margin * c.width, margin * c.height
+            if front.all() and (uv[:, 0] >= mx).all() and (uv[:, 0] <= c.width - 1 - mx).all() and \
+                    (uv[:, 1] >= my).all() and (uv[:, 1] <= c.height - 1 - my).all():
+                break
+            pos = c.centre - step * np.linalg.norm(c.centre - centre) * c.R[2]
+            c = Camera(c.name, c.K, c.dist, c.R, -c.R @ pos, c.width, c.height)
+        out.append(c)
+    return out
 
 
 def cluttered_background(res: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
@@ -241,11 +174,17 @@ class Renderer:
             d = c.pixel_rays(np.stack([uu.ravel(), vv.ravel()], axis=1)).astype(np.float32)
             self.rays.append(d.reshape(c.height, c.width, 3))
 
-    def render(self, vertices: np.ndarray, colours: np.ndarray, light: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, tuple]]:
-        """Per camera: (shaded BGR float32 patch, bool mask patch, (x0, y0, x1, y1) box) of the body."""
+    def scene(self, vertices: np.ndarray):
+        """The open3d ray-casting scene of the body posed as ``vertices`` (k, 3)."""
         o3d = self.o3d
         scene = o3d.t.geometry.RaycastingScene()
         scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(self.faces))
+        return scene
+
+    def render(self, scene, vertices: np.ndarray, colours: np.ndarray, light: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, tuple]]:
+        """Per camera: (shaded BGR float32 patch, bool mask patch, (x0, y0, x1, y1) box) of the body posed
+        as ``vertices`` (k, 3) in ``scene`` (``Renderer.scene``), lit from the unit direction ``light`` (3,)."""
+        o3d = self.o3d
         out = []
         for c, rays in zip(self.cameras, self.rays):
             uv, front = c.project(vertices)
@@ -281,6 +220,27 @@ def sample_shape(asset: BodyAsset, rng: np.random.Generator, sigma: float = 1.0)
 
 
 # ------------------------------------------------------------------ the sequence
+def synth_motion(asset: BodyAsset, config: SynthConfig, shape: np.ndarray, rng: np.random.Generator
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Poses (F, J, 3) and translations (F, 3) of ``config.motion`` (procedural or a BVH file)."""
+    if str(config.motion).lower().endswith(".bvh"):
+        from .retarget import retarget_bvh
+
+        return retarget_bvh(asset, config.motion, config.frames, config.fps, shape)
+    return procedural_motion(asset, config.motion, config.frames, config.fps, shape, rng)
+
+
+def heading_towards_cameras(cams: list[Camera], position: np.ndarray) -> float:
+    """Heading (rad, 0 = -Y) that faces the cameras from floor ``position`` (2,): their mean direction,
+    or cam0's when they surround the position (the mean direction is short)."""
+    d = np.array([c.centre[:2] - position for c in cams])
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    m = d.mean(axis=0)
+    if np.linalg.norm(m) < 0.3:
+        m = d[0]
+    return float(np.arctan2(m[0], -m[1]))  # forward (sin h, -cos h) = m
+
+
 def synth_sequence(asset: BodyAsset, out_dir: str | Path, config: SynthConfig = SynthConfig(), shape: np.ndarray | None = None,
                    overwrite: bool = False, progress: bool = False) -> Path:
     """Render a synthetic sequence into ``out_dir`` (created; must be empty unless ``overwrite``)."""
@@ -294,30 +254,44 @@ def synth_sequence(asset: BodyAsset, out_dir: str | Path, config: SynthConfig = 
         raise OutputError(f"{out} exists and is not empty; refusing to overwrite it (pass overwrite / --overwrite)")
     rng = np.random.default_rng(config.seed)
     b = sample_shape(asset, rng, config.shape_sigma) if shape is None else np.asarray(shape, dtype=np.float64)
-    if str(config.motion).lower().endswith(".bvh"):
-        from .retarget import retarget_bvh
-
-        poses, trans = retarget_bvh(asset, config.motion, config.frames, config.fps, b)
-        frames = poses.shape[0]
-    else:
-        poses, trans = procedural_motion(asset, config.motion, config.frames, config.fps, b, rng)
-        frames = config.frames
+    poses, trans = synth_motion(asset, config, b, rng)
+    frames = poses.shape[0]
     cams = make_rig(config.cams, config.res, rng, config.distortion, target=np.array([*trans[:, :2].mean(axis=0), 0.95]))
+    if config.heading is not None:
+        if isinstance(config.heading, str):
+            toward = heading_towards_cameras(cams, trans[0, :2] + asset.joints_of(asset.shaped_vertices(b))[0, :2])
+            target = toward + (np.pi if config.heading == "away" else 0.0)
+        else:
+            target = np.radians(float(config.heading))
+        poses, trans = face(asset, poses, trans, b, target)
     colours = part_colours(asset, rng)
     light = np.array([rng.uniform(-0.4, 0.4), rng.uniform(-0.6, -0.2), 1.0])
     light /= np.linalg.norm(light)
     backgrounds = [cluttered_background(config.res, rng) for _ in cams]
-    renderer = Renderer(cams, asset.faces)
     verts, joints = asset.evaluate(np.broadcast_to(b, (frames, b.size)), poses, trans)
+    cams = keep_in_view(cams, verts[::2, ::20].reshape(-1, 3))
+    renderer = Renderer(cams, asset.faces)
+    studio = config.studio
+    noise = config.noise
+    if studio is not None:
+        srng = np.random.default_rng([config.seed, 1])  # the plain twin's draws stay as they are
+        light_pos = place_light(studio, trans[:, :2].mean(axis=0), srng)
+        darkness = srng.uniform(0.5, 1.0) * studio.shadow_darkness
+        shadows = FloorShadows(cams, light_pos, darkness, studio)
+        gains = exposure_curves(frames, len(cams), studio, srng)
+        plates = plate_gains(len(cams), studio, srng)
+        noise = studio.noise
+        rng = srng
 
     out.mkdir(parents=True, exist_ok=True)
-    for sub in ("images", "masks"):
+    for sub in ("images", "masks") + (("shadows",) if studio is not None else ()):
         for c in cams:
             (out / sub / c.name).mkdir(parents=True, exist_ok=True)
     (out / "background").mkdir(exist_ok=True)
     enc = [int(cv2.IMWRITE_JPEG_QUALITY), int(config.jpeg_quality)]
-    for c, bg in zip(cams, backgrounds):
-        noisy = np.clip(bg + rng.normal(0, config.noise, bg.shape), 0, 255).astype(np.uint8)
+    for k, (c, bg) in enumerate(zip(cams, backgrounds)):
+        plate = bg.astype(np.float32) * (plates[k].astype(np.float32) if studio is not None else 1.0)
+        noisy = np.clip(plate + rng.normal(0, noise, bg.shape), 0, 255).astype(np.uint8)
         write_bytes(out / "background" / f"{c.name}.jpg", cv2.imencode(".jpg", noisy, enc)[1].tobytes(), overwrite)
     iterator = range(frames)
     if progress:
@@ -325,30 +299,44 @@ def synth_sequence(asset: BodyAsset, out_dir: str | Path, config: SynthConfig = 
 
         iterator = tqdm(iterator, desc="render", unit="frame")
     for i in iterator:
-        for c, bg, (shade, hit, box) in zip(cams, backgrounds, renderer.render(verts[i], colours, light)):
+        scene = renderer.scene(verts[i])
+        if studio is not None:
+            d = light_pos - verts[i].mean(axis=0)
+            light = d / np.linalg.norm(d)
+            floor = shadows.factors(scene, verts[i], cams)
+        for k, (c, bg, (shade, hit, box)) in enumerate(zip(cams, backgrounds, renderer.render(scene, verts[i], colours, light))):
             img = bg.astype(np.float32)
+            if studio is not None:
+                img *= floor[k][..., None]
             mask = np.zeros((h, w), np.uint8)
             x0, y0, x1, y1 = box
             if hit.size:
                 patch = img[y0:y1, x0:x1]
                 patch[hit] = shade[hit]
                 mask[y0:y1, x0:x1][hit] = 255
-            # slight optical blur and sensor noise, then JPEG
+            # slight optical blur, the studio's exposure, sensor noise, then JPEG
             img = cv2.GaussianBlur(img, (0, 0), 0.6)
-            img = np.clip(img + rng.normal(0, config.noise, img.shape), 0, 255).astype(np.uint8)
+            if studio is not None:
+                img *= gains[i, k].astype(np.float32)
+                dark = (floor[k] < 1.0 - 0.05 * darkness) & (mask == 0)
+                write_bytes(out / "shadows" / c.name / f"{i:06d}.png", cv2.imencode(".png", dark.astype(np.uint8) * 255)[1].tobytes(), overwrite)
+            img = np.clip(img + rng.normal(0, noise, img.shape), 0, 255).astype(np.uint8)
             write_bytes(out / "images" / c.name / f"{i:06d}.jpg", cv2.imencode(".jpg", img, enc)[1].tobytes(), overwrite)
             write_bytes(out / "masks" / c.name / f"{i:06d}.png", cv2.imencode(".png", mask)[1].tobytes(), overwrite)
     write_easymocap(cams, out, overwrite)
+    extra = {}
+    if studio is not None:
+        extra = {"light_position": light_pos, "shadow_darkness": np.float64(darkness), "exposure_gain": gains, "plate_gain": plates}
     with atomic_path(out / "gt.npz", overwrite) as tmp:
         np.savez_compressed(
             tmp, vertices=verts.astype(np.float32), faces=asset.faces.astype(np.int32), joints=joints.astype(np.float32),
             joint_names=np.asarray(asset.joint_names, dtype=str), poses=poses, translations=trans, shape=b,
-            stature_m=np.float64(stature(asset, b)),
+            stature_m=np.float64(stature(asset, b)), **extra,
         )
     meta = {"cams": [c.name for c in cams], "frames": int(frames), "fps": float(config.fps), "res": [w, h],
-            "motion": str(config.motion), "seed": int(config.seed), "stature_m": stature(asset, b),
+            "motion": str(config.motion), "seed": int(config.seed), "stature_m": stature(asset, b), "studio": studio is not None,
             "asset": {"name": asset.metadata.get("name"), "checksum": asset.metadata.get("checksum")},
-            "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(config).items()}}
+            "config": asdict(config)}
     write_json(out / "meta.json", json.loads(json.dumps(meta)), overwrite)
     return out
 
