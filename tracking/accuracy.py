@@ -97,7 +97,8 @@ def joint_accuracy(est: np.ndarray, est_names, true: np.ndarray, true_names, mod
         d = local
     err = np.linalg.norm(d, axis=2) * 1000.0  # (F, J) mm
     err[~ok] = np.nan
-    per_frame = np.nanmean(err, axis=1) if ok.any() else np.full(len(ok), np.nan)
+    per_frame = np.full(len(ok), np.nan)
+    per_frame[ok] = err[ok].mean(axis=1)
     good = per_frame[ok]
     sh = _reversed(np.asarray(est, float), np.asarray(true, float), ie, it, "shoulder_l", "shoulder_r") & ok
     hp = _reversed(np.asarray(est, float), np.asarray(true, float), ie, it, "hip_l", "hip_r") & ok
@@ -107,5 +108,5 @@ def joint_accuracy(est: np.ndarray, est_names, true: np.ndarray, true_names, mod
         mean_mm=float(good.mean()) if good.size else float("nan"),
         p95_mm=float(np.percentile(good, 95)) if good.size else float("nan"),
         max_mm=float(good.max()) if good.size else float("nan"),
-        per_joint_mm={n: float(np.nanmean(err[:, j])) if ok.any() else float("nan") for j, n in enumerate(common)},
+        per_joint_mm={n: float(err[ok, j].mean()) if ok.any() else float("nan") for j, n in enumerate(common)},
         shoulders_swapped=sh, hips_swapped=hp, swapped=swapped, swapped_frames=int(swapped.sum()))
