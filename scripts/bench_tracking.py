@@ -5,7 +5,8 @@ code `statbody track` runs, with its defaults: 5 iterations) over the decoded fr
 run, the bare distance transforms of each frame's silhouettes: the signed exact EDT (OpenCV,
 ``DIST_MASK_PRECISE``) of the full frame per camera (the reference of the speed target), one plain
 unsigned OpenCV ``distanceTransform`` per full frame, and on the tracker's crops the exact EDT, the 5x5
-chamfer EDT and the Fast Marching Method (scikit-fmm).
+chamfer EDT and the Fast Marching Method (scikit-fmm); and the segmentation of the same frames in the
+same boxes without the studio model (no gain, no shadow test: plain subtraction), beside the tracker's.
 
 The frames are tracked ``--repeat`` times (a fresh tracker each time) and the repeat with the lowest
 median total is reported, with every repeat's median beside it. Everything runs on one core (OpenCV and BLAS limited to one thread). Both wall-clock and CPU time
@@ -42,6 +43,7 @@ from tracking.fit import FitConfig  # noqa: E402
 from tracking.config import TrackConfig  # noqa: E402
 from tracking.rig import open_rig  # noqa: E402
 from tracking.sequence import Tracker  # noqa: E402
+from tracking.silhouette import segment  # noqa: E402
 
 sys.path.insert(0, str(REPO / "scripts"))
 from eval_tracking import parse_overrides  # noqa: E402
@@ -89,14 +91,25 @@ def bare_transforms(sils, margin: int, fmm: bool) -> dict:
     return out
 
 
+def plain_segmentation_ms(tracker: Tracker, images: dict, rois: dict) -> float:
+    """CPU ms of segmenting one frame's images without gain and shadow test, in the tracker's boxes."""
+    cfg = dataclasses.replace(tracker.config.silhouette, gain=False, shadow=False)
+    with Clock() as c:
+        for cam in tracker.cams:
+            if images.get(cam.name) is not None:
+                segment(images[cam.name], tracker.rig.backgrounds[cam.name], cfg, rois.get(cam.name))
+    return c.cpu
+
+
 def run_once(tracker: Tracker, decoded: list, margin: int, fmm_frames: int) -> tuple[dict, dict, dict]:
     """Track the decoded frames once: per stage the wall and CPU ms of every tracked frame, and the bare
-    distance transforms of the same frames."""
+    distance transforms and plain segmentation of the same frames."""
     wall = {s: [] for s in STAGES}
     cpu = {s: [] for s in STAGES}
     bare = {}
     with threadpool_limits(limits=1):
         for images in decoded:
+            rois = dict(tracker.rois)
             fr = tracker.process(images)
             if fr.status != "tracked":  # initialisation and lost frames are not steady-state tracking
                 continue
@@ -106,6 +119,7 @@ def run_once(tracker: Tracker, decoded: list, margin: int, fmm_frames: int) -> t
             sils = [s for s in fr.silhouettes if s is not None and not s.empty]
             for k, v in bare_transforms(sils, margin, len(cpu["total"]) <= fmm_frames).items():
                 bare.setdefault(k, []).append(v)
+            bare.setdefault("plain_segmentation", []).append(plain_segmentation_ms(tracker, images, rois))
     return wall, cpu, bare
 
 
@@ -154,6 +168,7 @@ def main(argv=None) -> int:
         "ratio_total_to_bare_edt_full_frame_cpu": med_cpu["total"] / med_bare["edt_full"],
         "ratio_total_to_raw_distance_transform_full_frame_cpu": med_cpu["total"] / med_bare["raw_dt_full"],
         "ratio_total_to_bare_edt_crop_cpu": med_cpu["total"] / med_bare["edt_crop"],
+        "ratio_silhouette_to_plain_segmentation_cpu": med_cpu["silhouette"] / med_bare["plain_segmentation"],
         "repeat_total_ms_median_cpu": totals,
         "load_average": os.getloadavg(),
     }
@@ -167,6 +182,8 @@ def main(argv=None) -> int:
     print(f"  median total CPU ms of each repeat: {', '.join(f'{t:.2f}' for t in totals)} (the lowest reported)")
     print(f"  total CPU ms per frame: mean {out['total_ms_cpu_mean']:.2f}, 95th percentile {out['total_ms_cpu_p95']:.2f}, "
           f"max {out['total_ms_cpu_max']:.2f} (frames with an arm re-search cost more)")
+    print(f"  plain subtraction (no gain, no shadow test) of the same frames in the same boxes {med_bare['plain_segmentation']:7.2f}"
+          f"   silhouettes / this = {med_cpu['silhouette'] / med_bare['plain_segmentation']:.2f}")
     print("  bare distance transforms of the same silhouettes (CPU ms per frame, all cameras):")
     print(f"    signed exact EDT, full frames  {med_bare['edt_full']:7.2f}   total / this = {out['ratio_total_to_bare_edt_full_frame_cpu']:.2f}")
     print(f"    raw cv2.distanceTransform, full frames (unsigned) {med_bare['raw_dt_full']:7.2f}   total / this = "

@@ -1,16 +1,20 @@
 """Silhouette accuracy of background subtraction against the true masks, and its per-frame cost.
 
 For each sequence (``images/``, ``masks/``, a background plate or none) every frame of every camera is
-segmented as ``statbody track`` does it (``tracking.observe``'s call of ``tracking.silhouette.segment``
-with the previous frame's box grown by ``roi_margin_px`` as the region to look in first), and compared with ``masks/<cam>/NNNNNN.png``:
+segmented as ``statbody track`` does it (``tracking.observe.silhouettes``: every camera's gain and
+threshold, the cross-view floor test of shadow-like pixels, the previous frame's box grown by
+``roi_margin_px`` as the region to look in first), and compared with ``masks/<cam>/NNNNNN.png``:
 intersection over union per camera and frame; the median, mean and worst per sequence; and the CPU time
 of the segmentation per frame (all cameras, one core, decoding excluded).
 
 Usage:
     python scripts/eval_silhouettes.py [SEQ_DIR ...] [--background auto|median|mog2] [--frames N]
-                                       [--json FILE] [KEY=VALUE ...]
-Default sequences: ../shared/sequences/dev-2cam, dev-4cam and dev-studio-2cam. ``KEY=VALUE`` overrides a
-``SilhouetteConfig`` field (``shadow=false``, ``shadow_alpha_min=0.4``, ``gain=false``).
+                                       [--json FILE] [--quiet] [--set KEY=VALUE ...]
+Default sequences: ../shared/sequences/dev-2cam, dev-4cam and dev-studio-2cam. A SEQ_DIR that is a folder of
+sequences (e.g. ``scripts/eval_tracking_suite.py``'s ``OUT/sequences``) stands for all of them; then the
+results are also aggregated per set (camera count, studio or plain by meta.json): median of the
+sequences' medians, the worst frame, the share of camera frames below 0.9. ``--set KEY=VALUE`` overrides
+a ``SilhouetteConfig`` field (``shadow=false``, ``shadow_min_brightness=0.5``, ``gain=false``).
 """
 
 from __future__ import annotations
@@ -30,7 +34,8 @@ sys.path.insert(0, str(REPO))
 
 from tracking.config import TrackConfig  # noqa: E402
 from tracking.rig import open_rig  # noqa: E402
-from tracking.silhouette import SilhouetteConfig, segment  # noqa: E402
+from tracking.observe import silhouettes  # noqa: E402
+from tracking.silhouette import SilhouetteConfig  # noqa: E402
 
 DEFAULT_SEQUENCES = ("dev-2cam", "dev-4cam", "dev-studio-2cam")
 
@@ -51,23 +56,21 @@ def evaluate_sequence(seq: Path, config: TrackConfig, frames: int | None = None)
     m = config.roi_margin_px
     for f in range(n):
         images, _ = rig.frames.read(f)
-        row, t = [], 0.0
-        for cam in rig.cameras:
-            img = images.get(cam.name)
+        t0 = time.thread_time()
+        sils = silhouettes(images, rig, config.silhouette, rois)
+        cpu_ms.append(1e3 * (time.thread_time() - t0))
+        row = []
+        for cam, sil in zip(rig.cameras, sils):
             truth = cv2.imread(str(seq / "masks" / cam.name / f"{f:06d}.png"), cv2.IMREAD_GRAYSCALE)
-            if img is None or truth is None:
+            if sil is None or truth is None:
                 row.append(np.nan)
                 continue
-            t0 = time.thread_time()
-            sil = segment(img, rig.backgrounds[cam.name], config.silhouette, rois.get(cam.name))
-            t += time.thread_time() - t0
             if not sil.empty and m > 0:
                 rois[cam.name] = (sil.bbox[0] - m, sil.bbox[1] - m, sil.bbox[2] + m, sil.bbox[3] + m)
             else:
                 rois.pop(cam.name, None)
             row.append(iou(sil.mask > 0, truth > 127))
         ious.append(row)
-        cpu_ms.append(1e3 * t)
     rig.frames.close()
     ious = np.array(ious)
     per_frame = np.nanmean(ious, axis=1)
@@ -78,7 +81,26 @@ def evaluate_sequence(seq: Path, config: TrackConfig, frames: int | None = None)
         "worst": {"frame": int(np.nanargmin(ious) // ious.shape[1]), "camera": rig.cameras[int(np.nanargmin(ious) % ious.shape[1])].name},
         "segment_cpu_ms_median": float(np.median(cpu_ms)), "segment_cpu_ms_mean": float(np.mean(cpu_ms)),
         "per_frame_iou": [float(v) for v in per_frame],
+        "iou_all": [float(v) for v in ious[np.isfinite(ious)]],
     }
+
+
+def aggregate(results: dict) -> dict:
+    """Per set (camera count, plain/studio): the sequences' IoU medians, the worst frame, the share of
+    camera frames below 0.9 and the median segmentation cost."""
+    sets: dict = {}
+    for name, r in results.items():
+        sets.setdefault(r["set"], []).append((name, r))
+    out = {}
+    for key, items in sorted(sets.items()):
+        worst = min(items, key=lambda it: it[1]["iou_min"])
+        below = np.concatenate([np.asarray(r["iou_all"]) < 0.9 for _, r in items])
+        out[key] = {"sequences": len(items), "iou_median": float(np.median([r["iou_median"] for _, r in items])),
+                    "iou_median_lowest": float(min(r["iou_median"] for _, r in items)),
+                    "iou_min": float(worst[1]["iou_min"]), "worst": f"{worst[0]} frame {worst[1]['worst']['frame']} {worst[1]['worst']['camera']}",
+                    "below_0.9": float(below.mean()),
+                    "segment_cpu_ms_median": float(np.median([r["segment_cpu_ms_median"] for _, r in items]))}
+    return out
 
 
 def silhouette_overrides(items: list[str]) -> dict:
@@ -99,22 +121,34 @@ def main(argv=None) -> int:
     ap.add_argument("--background", default="auto", choices=("auto", "median", "mog2"))
     ap.add_argument("--frames", type=int, default=None, help="only the first N frames")
     ap.add_argument("--json", help="write the results here")
+    ap.add_argument("--quiet", action="store_true", help="print the aggregates only")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="SilhouetteConfig override")
     args = ap.parse_args(argv)
-    seqs = [Path(s) for s in args.sequences] or [REPO.parent / "shared" / "sequences" / n for n in DEFAULT_SEQUENCES]
+    seqs = []
+    for s in [Path(s) for s in args.sequences] or [REPO.parent / "shared" / "sequences" / n for n in DEFAULT_SEQUENCES]:
+        seqs += [s] if (s / "masks").is_dir() else sorted(p for p in s.iterdir() if (p / "masks").is_dir() and ".tmp" not in p.name)
     config = TrackConfig(background=args.background,
                          silhouette=dataclasses.replace(SilhouetteConfig(), **silhouette_overrides(args.set)))
     results = {}
     for seq in seqs:
         r = evaluate_sequence(seq, config, args.frames)
         results[seq.name] = r
+        meta = json.loads((seq / "meta.json").read_text()) if (seq / "meta.json").exists() else {}
+        r["set"] = f"{len(r['cameras'])}cam-{'studio' if meta.get('studio') else 'plain'}"
+        if args.quiet:
+            continue
         print(f"{seq.name:24s} IoU median {r['iou_median']:.4f} mean {r['iou_mean']:.4f} p5 {r['iou_p05']:.4f} "
               f"worst {r['iou_min']:.4f} (frame {r['worst']['frame']}, {r['worst']['camera']}) | segmentation "
               f"{r['segment_cpu_ms_median']:.2f} ms CPU per frame (median, {len(r['cameras'])} cameras; mean "
               f"{r['segment_cpu_ms_mean']:.2f})", flush=True)
+    sets = aggregate(results) if len(results) > 3 else {}
+    for key, a in sets.items():
+        print(f"{key:14s} {a['sequences']:3d} sequences: IoU median {a['iou_median']:.4f} (of the sequences' medians; "
+              f"lowest {a['iou_median_lowest']:.4f}), worst frame {a['iou_min']:.4f} ({a['worst']}), camera frames below "
+              f"0.9: {a['below_0.9']:.1%} | {a['segment_cpu_ms_median']:.2f} ms CPU per frame", flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps({"background": args.background, "silhouette": dataclasses.asdict(config.silhouette),
-                                               "sequences": results}, indent=1))
+                                               "sets": sets, "sequences": results}, indent=1))
     return 0
 
 

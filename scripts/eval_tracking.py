@@ -20,7 +20,7 @@ with the sequence's evaluation-only files:
 Usage:
     python scripts/eval_tracking.py [SEQ_DIR ...] [--out DIR] [--asset default] [--frames N] [--json FILE]
                                     [--modes shape,no_shape] [--set KEY=VALUE ...]
-Default sequences: ../shared/sequences/dev-2cam and dev-4cam. ``--set`` overrides a TrackConfig field
+Default sequences: ../shared/sequences/dev-2cam, dev-4cam and dev-studio-2cam. ``--set`` overrides a TrackConfig field
 (``recheck_every=0``, ``distance=chamfer``) or, prefixed ``fit.``, a FitConfig field (``fit.refresh=0``).
 """
 
@@ -209,7 +209,7 @@ def main(argv=None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="TrackConfig / fit.FitConfig override")
     args = ap.parse_args(argv)
     track_over, fit_over = parse_overrides(args.set)
-    seqs = [Path(s) for s in args.sequences] or [REPO.parent / "shared" / "sequences" / n for n in ("dev-2cam", "dev-4cam")]
+    seqs = [Path(s) for s in args.sequences] or [REPO.parent / "shared" / "sequences" / n for n in ("dev-2cam", "dev-4cam", "dev-studio-2cam")]
     asset = load_asset(args.asset)
     results = {}
     for seq in seqs:

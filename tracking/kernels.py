@@ -129,6 +129,34 @@ def background_difference(img, bg, gain, threshold, shadow, min_brightness, max_
     return diff, raw, shade
 
 
+@njit(**_JIT)
+def background_at(img, bg, gain, uv, valid, limit, radius):
+    """(N,) bool: pixel ``uv[i]`` (N, 2) of ``img``, ``bg`` (H, W, 3) uint8 and its four neighbours at
+    +-``radius`` px all lie in the image and differ from the gained background (gain (3,)) by less than
+    ``limit`` in every channel (rows with ``valid[i]`` False are False)."""
+    H, W = img.shape[0], img.shape[1]
+    out = np.zeros(uv.shape[0], np.bool_)
+    for i in range(uv.shape[0]):
+        if not valid[i]:
+            continue
+        x0 = int(np.floor(uv[i, 0] + 0.5))
+        y0 = int(np.floor(uv[i, 1] + 0.5))
+        ok = True
+        for k in range(5):
+            x = x0 + (radius if k == 1 else -radius if k == 2 else 0)
+            y = y0 + (radius if k == 3 else -radius if k == 4 else 0)
+            if x < 0 or y < 0 or x >= W or y >= H:
+                ok = False
+                break
+            for c in range(3):
+                if abs(img[y, x, c] - gain[c] * bg[y, x, c]) >= limit:
+                    ok = False
+            if not ok:
+                break
+        out[i] = ok
+    return out
+
+
 # ------------------------------------------------------------------ cameras
 @njit(**_JIT)
 def project_rows(X, cam, focal, centre, radial, tangential, R, T, jacobian):

@@ -1,5 +1,6 @@
-"""One frame's observation: per camera the silhouette (background subtraction), its sampled contour and its
-signed distance field, with the time each stage took."""
+"""One frame's observation: per camera the silhouette (background subtraction, shadow-like pixels checked
+against the other cameras on the floor), its sampled contour and its signed distance field, with the time
+each stage took."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from .config import TrackConfig
 from .distance import distance_field
 from .fit import View
 from .rig import Rig
-from .silhouette import Silhouette, segment
+from .silhouette import Silhouette, SilhouetteConfig, frame_statistics, segment
 
 
 def contour_samples(sil: Silhouette, cam: Camera, border: float = 2.0) -> np.ndarray:
@@ -25,40 +26,58 @@ def contour_samples(sil: Silhouette, cam: Camera, border: float = 2.0) -> np.nda
     return q[ok]
 
 
-def observe(images: dict, rig: Rig, config: TrackConfig, timings: dict, rois: dict | None = None
-            ) -> tuple[list[View], list[Silhouette | None], list[str]]:
-    """Silhouettes and distance fields of one frame (per camera); flags for skipped cameras.
+def silhouettes(images: dict, rig: Rig, config: SilhouetteConfig, rois: dict | None = None) -> list[Silhouette | None]:
+    """One frame's silhouette per camera of ``rig`` (None where the camera has no frame or one of the
+    wrong size): the gain and threshold of every camera first, then each camera's segmentation with the
+    cross-view floor test of its shadow-like pixels (``rig.floor``) against the other cameras' frames.
 
     ``rois``: camera name -> box (x0, y0, x1, y1) where the person is expected (``segment``'s ``roi``).
     """
-    views, sils, flags = [], [], []
-    scfg = config.silhouette if config.contour == "silhouette" else dataclasses.replace(config.silhouette, refine=True)
-    t_sil = np.zeros(2)  # wall, CPU seconds
-    t_dist = np.zeros(2)
-    for cam in rig.cameras:
-        img = images.get(cam.name)
+    cams = rig.cameras
+    frames = [images.get(c.name) if images.get(c.name) is not None and images[c.name].shape[:2] == (c.height, c.width)
+              else None for c in cams]
+    bgs = [rig.backgrounds[c.name] for c in cams]
+    stats = [frame_statistics(img, bg, config) if img is not None else None for img, bg in zip(frames, bgs)]
+    check = rig.floor if rig.floor is not None and config.shadow and config.floor_check else None
+    gains = [s.gain if s is not None else None for s in stats]
+    limits = [0.5 * s.threshold if s is not None else 0.0 for s in stats]
+    out = []
+    for k, (cam, img) in enumerate(zip(cams, frames)):
         if img is None:
-            views.append(View(cam, None))
-            sils.append(None)
+            out.append(None)
             continue
-        if img.shape[:2] != (cam.height, cam.width):
-            flags.append(f"{cam.name}: image is {img.shape[1]}x{img.shape[0]}, calibration is {cam.width}x{cam.height}; camera skipped")
+        not_shadow = (lambda xy, k=k: check.not_floor_shadow(k, xy, frames, bgs, gains, limits)) if check is not None else None
+        out.append(segment(img, bgs[k], config, (rois or {}).get(cam.name), stats[k], not_shadow))
+    return out
+
+
+def observe(images: dict, rig: Rig, config: TrackConfig, timings: dict, rois: dict | None = None
+            ) -> tuple[list[View], list[Silhouette | None], list[str]]:
+    """Silhouettes (``silhouettes``) and distance fields of one frame (per camera); flags for skipped cameras.
+
+    ``rois``: camera name -> box (x0, y0, x1, y1) where the person is expected (``segment``'s ``roi``).
+    """
+    views, flags = [], []
+    scfg = config.silhouette if config.contour == "silhouette" else dataclasses.replace(config.silhouette, refine=True)
+    t0 = clocks()
+    sils = silhouettes(images, rig, scfg, rois)
+    t_sil = clocks() - t0
+    t_dist = np.zeros(2)  # wall, CPU seconds
+    for cam, sil in zip(rig.cameras, sils):
+        img = images.get(cam.name)
+        if sil is None:
+            if img is not None:
+                flags.append(f"{cam.name}: image is {img.shape[1]}x{img.shape[0]}, calibration is {cam.width}x{cam.height}; camera skipped")
             views.append(View(cam, None))
-            sils.append(None)
             continue
-        t0 = clocks()
-        sil = segment(img, rig.backgrounds[cam.name], scfg, (rois or {}).get(cam.name))
         t1 = clocks()
         fld = distance_field(sil.mask, sil.bbox, config.distance, config.margin_px) if not sil.empty else None
-        t2 = clocks()
-        t_sil += t1 - t0
-        t_dist += t2 - t1
+        t_dist += clocks() - t1
         if sil.empty:
             flags.append(f"{cam.name}: no person in view (empty silhouette)")
         elif sil.touches_border():
             flags.append(f"{cam.name}: the person is partly out of view")
         views.append(View(cam, fld, contour_samples(sil, cam) if not sil.empty else None))
-        sils.append(sil)
     record_time(timings, "silhouette", t_sil)
     record_time(timings, "distance", t_dist)
     return views, sils, flags

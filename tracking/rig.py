@@ -10,18 +10,21 @@ import numpy as np
 
 from .cameras import Camera, load_calibration
 from .config import TrackConfig
+from .floorcheck import FloorCheck
 from .frames import SequenceFrames, find_background, list_camera_sources, read_image
 from .silhouette import median_background, mog2_background
 
 
 @dataclass
 class Rig:
-    """Cameras to track with, their frames and backgrounds, and the problems found while matching them."""
+    """Cameras to track with, their frames and backgrounds, the problems found while matching them, and
+    the cameras' floor geometry for the cross-view shadow test (``FloorCheck``; None without one)."""
 
     cameras: list[Camera]
     frames: SequenceFrames
     backgrounds: dict[str, np.ndarray | None]
     warnings: list[str]
+    floor: FloorCheck | None = None
 
 
 def open_rig(seq_dir: Path, config: TrackConfig, rig_file: str | Path | None = None) -> Rig:
@@ -84,7 +87,8 @@ def open_rig(seq_dir: Path, config: TrackConfig, rig_file: str | Path | None = N
         if backgrounds[c.name] is None:
             backgrounds[c.name] = estimate_background(frames.cameras[c.name], c, config)
             warnings.append(f"camera {c.name}: no background image; estimated one ({'mog2' if config.background == 'mog2' else 'temporal median'})")
-    return Rig(cams, frames, backgrounds, warnings)
+    floor = FloorCheck(cams) if len(cams) > 1 else None
+    return Rig(cams, frames, backgrounds, warnings, floor if floor is not None and floor.usable else None)
 
 
 def estimate_background(source, cam: Camera, config: TrackConfig) -> np.ndarray:

@@ -45,6 +45,9 @@ class SilhouetteConfig:
         ``alpha = I.E / E.E`` within [shadow_min_brightness, shadow_max_brightness] and chromaticity
         distortion ``|I - alpha E|`` within ``shadow_max_chroma * alpha |E|`` (added in quadrature to
         ``shadow_noise`` x the image's median difference: the sensor noise on dark floors).
+    floor_check: with the cameras' geometry (``observe``), a shadow-like pixel whose ray misses the floor
+        of the capture area, or whose floor point another camera sees as plain background, is the person,
+        not a shadow (``tracking.floorcheck``; shadows on walls are then not suppressed).
     hole_fraction: a hole in the person whose median colour difference is at least this fraction of the
         threshold is filled (clothing close to the background's colour, shading taken for a shadow); a gap
         that shows the background (e.g. between arm and body) has the difference of the noise. None keeps
@@ -69,6 +72,7 @@ class SilhouetteConfig:
     shadow_max_brightness: float = 0.95
     shadow_max_chroma: float = 0.08
     shadow_noise: float = 1.0
+    floor_check: bool = True
     hole_fraction: float | None = 0.75
 
 
@@ -213,29 +217,32 @@ def outline(mask: np.ndarray) -> tuple[list, tuple | None, int]:
 
 
 def segment(image: np.ndarray, background: np.ndarray, config: SilhouetteConfig = SilhouetteConfig(),
-            roi: tuple[int, int, int, int] | None = None) -> Silhouette:
+            roi: tuple[int, int, int, int] | None = None, stats: FrameStatistics | None = None,
+            not_shadow=None) -> Silhouette:
     """Silhouette of the person in ``image`` (H, W, 3) against ``background`` (H, W, 3), both uint8.
 
-    The background's gain and the threshold come from the whole image (``frame_statistics``); ``roi``
-    (x0, y0, x1, y1): where to look first (e.g. the previous frame's box grown by the motion to expect).
-    When the person found there comes within a few pixels of a side of the box that is not the image
-    border, or nothing is found, the whole image is segmented instead, so the guess changes the cost,
-    not the result.
+    The background's gain and the threshold come from the whole image (``frame_statistics``, or
+    ``stats`` when given); ``roi`` (x0, y0, x1, y1): where to look first (e.g. the previous frame's box
+    grown by the motion to expect). When the person found there comes within a few pixels of a side of
+    the box that is not the image border, or nothing is found, the whole image is segmented instead, so
+    the guess changes the cost, not the result. ``not_shadow``: a test of shadow-like pixels, (n, 2) int
+    (x, y) -> (n,) bool True where the pixel is the person after all (``FloorCheck``, via ``observe``).
     """
     if image.shape != background.shape:
         raise ValueError(f"image {image.shape} and background {background.shape} differ in size")
-    stats = frame_statistics(image, background, config)
+    stats = frame_statistics(image, background, config) if stats is None else stats
     h, w = image.shape[:2]
     if roi is not None:
         x0, y0, x1, y1 = max(0, roi[0]), max(0, roi[1]), min(w, roi[2]), min(h, roi[3])
         if x1 > x0 and y1 > y0 and (x1 - x0) * (y1 - y0) < h * w:
-            sil = _segment_box(image, background, stats, config, (x0, y0, x1, y1))
+            sil = _segment_box(image, background, stats, config, (x0, y0, x1, y1), not_shadow)
             if sil is not None:
                 return sil
-    return _segment_box(image, background, stats, config, (0, 0, w, h))
+    return _segment_box(image, background, stats, config, (0, 0, w, h), not_shadow)
 
 
-def _segment_box(image, background, stats: FrameStatistics, config: SilhouetteConfig, box) -> Silhouette | None:
+def _segment_box(image, background, stats: FrameStatistics, config: SilhouetteConfig, box, not_shadow=None
+                 ) -> Silhouette | None:
     """``segment`` inside ``box`` (x0, y0, x1, y1); None when the box is a part of the image and the
     person is not found well inside it."""
     h, w = image.shape[:2]
@@ -243,6 +250,13 @@ def _segment_box(image, background, stats: FrameStatistics, config: SilhouetteCo
     thr = stats.threshold
     diff, raw, shadow = background_difference(image[y0:y1, x0:x1], background[y0:y1, x0:x1], stats, config)
     shadows = config.shadow and cv2.countNonZero(shadow) > 0
+    if shadows and not_shadow is not None:
+        ys, xs = np.nonzero(shadow)
+        person = not_shadow(np.stack([xs + x0, ys + y0], axis=1))
+        if person.any():
+            shadow[ys[person], xs[person]] = 0
+            raw[ys[person], xs[person]] = 255
+            shadows = not person.all()
     mask, contours, bbox, area = clean_mask(raw, config, h * w, diff, thr)
     if shadows and bbox is not None:
         # the person's blurred rim over the background looks like a shadow (a darker background): shadow-like
