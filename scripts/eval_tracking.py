@@ -48,6 +48,7 @@ from tracking.sequence import track_sequence  # noqa: E402
 from tracking.silhouette import SilhouetteConfig  # noqa: E402
 
 sys.path.insert(0, str(REPO / "scripts"))
+from eval_silhouettes import evaluate_sequence, iou  # noqa: E402
 
 
 def surface_error_mm(true_vertices: np.ndarray, verts: np.ndarray, faces: np.ndarray) -> float:
@@ -80,12 +81,6 @@ def joint_mode(seq: Path, metrics: dict, gt) -> str:
     same = (meta.get("asset") or {}).get("checksum") not in (None, "") and \
         (meta.get("asset") or {}).get("checksum") == (metrics.get("asset") or {}).get("checksum")
     return "exact" if same and "poses" in gt.files else "offset"
-
-
-def iou(a: np.ndarray, b: np.ndarray) -> float:
-    """Intersection over union of two boolean masks (1.0 when both are empty)."""
-    union = np.count_nonzero(a | b)
-    return 1.0 if union == 0 else np.count_nonzero(a & b) / union
 
 
 def evaluate_run(seq: Path, run_dir: Path, silhouettes: bool = True) -> dict:
@@ -158,8 +153,6 @@ def evaluate_run(seq: Path, run_dir: Path, silhouettes: bool = True) -> dict:
         "swapped": [int(f) for f in np.flatnonzero(acc.swapped)],
     }
     if silhouettes:
-        from eval_silhouettes import evaluate_sequence
-
         config = TrackConfig(silhouette=SilhouetteConfig(**metrics["config"]["silhouette"]),
                              background=metrics["config"].get("background", "auto"),
                              roi_margin_px=metrics["config"].get("roi_margin_px", TrackConfig.roi_margin_px))

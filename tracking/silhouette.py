@@ -251,11 +251,12 @@ def _segment_box(image, background, stats: FrameStatistics, config: SilhouetteCo
     diff, raw, shadow = background_difference(image[y0:y1, x0:x1], background[y0:y1, x0:x1], stats, config)
     shadows = config.shadow and cv2.countNonZero(shadow) > 0
     if shadows and not_shadow is not None:
-        ys, xs = np.nonzero(shadow)
-        person = not_shadow(np.stack([xs + x0, ys + y0], axis=1))
+        xy = cv2.findNonZero(shadow).reshape(-1, 2)  # (x, y) in the box
+        person = not_shadow(xy + np.array([x0, y0], dtype=xy.dtype))
         if person.any():
-            shadow[ys[person], xs[person]] = 0
-            raw[ys[person], xs[person]] = 255
+            xs, ys = xy[person, 0], xy[person, 1]
+            shadow[ys, xs] = 0
+            raw[ys, xs] = 255
             shadows = not person.all()
     mask, contours, bbox, area = clean_mask(raw, config, h * w, diff, thr)
     if shadows and bbox is not None:
