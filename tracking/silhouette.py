@@ -2,10 +2,12 @@
 
 Each frame is compared with the background as the camera sees it now: a per-channel gain (exposure and
 white-balance drift, a plate shot at another exposure) is fitted robustly on sampled pixels of the whole
-image (``background_gain``), and a pixel that is a darker copy of the background with its chromaticity is a
-cast shadow, not the person (``shadow_mask``: the brightness/chromaticity distortion test of Horprasert,
-Harwood and Davis, "A statistical approach for real-time robust background subtraction and shadow
-detection", ICCV FRAME-RATE workshop 1999, as in OpenCV's MOG2 ``detectShadows``).
+image (``frame_statistics``), and a pixel that is a darker copy of the background with its chromaticity is
+a cast shadow, not the person (``background_difference``: the brightness/chromaticity distortion test of
+Horprasert, Harwood and Davis, "A statistical approach for real-time robust background subtraction and
+shadow detection", ICCV FRAME-RATE workshop 1999, as in OpenCV's MOG2 ``detectShadows``), unless the
+cameras' geometry says it cannot be a shadow on the floor (``segment``'s ``not_shadow``,
+``tracking.floorcheck``).
 Without a background image the background is estimated from the sequence itself (temporal median of
 sampled frames, or OpenCV's MOG2 model). An optional level-set refinement (scikit-image morphological
 Chan-Vese on the colour-difference image) moves the outline onto the strongest difference boundary.
@@ -34,15 +36,15 @@ class SilhouetteConfig:
         occluder); min_area: smallest blob kept, as a fraction of the image area.
     min_hole: holes (e.g. between arm and body) smaller than this fraction of the image are filled.
     edge_fraction: boundary pixels whose colour difference is below this fraction of the nearby interior's
-        (5x5 maximum) are dropped: a pixel counts as the person when it is mostly covered, which removes
+        (the largest 3x3 mean difference 2 px or more inside, within 5x5) are dropped: a pixel counts as the person when it is mostly covered, which removes
         the outward bias (~0.4 px) of a low threshold on blurred edges; None keeps the thresholded edge.
     levelset_iterations: iterations of the optional Chan-Vese refinement (``refine=True``).
     gain: compare each frame with the background times a per-channel gain fitted on the frame
-        (``background_gain``: exposure and white-balance drift, a plate shot at another exposure);
+        (``frame_statistics``: exposure and white-balance drift, a plate shot at another exposure);
         gain_inliers: samples whose difference to the gained background is within this multiple of the
         median difference refine the gain (the person and its shadow are left out).
-    shadow: drop pixels that are a darker copy of the background (``shadow_mask``): brightness ratio
-        ``alpha = I.E / E.E`` within [shadow_min_brightness, shadow_max_brightness] and chromaticity
+    shadow: drop pixels that are a darker copy of the background (``background_difference``): brightness
+        ratio ``alpha = I.E / E.E`` within [shadow_min_brightness, shadow_max_brightness] and chromaticity
         distortion ``|I - alpha E|`` within ``shadow_max_chroma * alpha |E|`` (added in quadrature to
         ``shadow_noise`` x the image's median difference: the sensor noise on dark floors).
     floor_check: with the cameras' geometry (``observe``), a shadow-like pixel whose ray misses the floor
