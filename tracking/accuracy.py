@@ -7,7 +7,7 @@ never reads ground truth).
   simulator's sequences) the distances are exact; with ``remove_offset`` (the ``../shared/sequences``
   truth, another skeleton's joint definitions) each joint's mean offset, expressed in the true body
   frame, is removed first, as ``../shared/sequences/README.md`` prescribes (body frame per frame:
-  lateral = hip_l - hip_r, up = pelvis -> neck, forward = up x lateral);
+  lateral = hip_r - hip_l (the subject's right), up = pelvis -> neck, forward = up x right);
 - front/back or left/right swap per frame: the estimated shoulder_l -> shoulder_r or hip_l -> hip_r
   vector points against the truth's (negative dot product);
 - limb swap per frame: for a left/right pair of limb joints (elbows, wrists, knees, ankles) the crossed
@@ -50,8 +50,9 @@ class JointAccuracy:
 
 
 def body_frames(joints: np.ndarray, index: dict[str, int]) -> np.ndarray:
-    """(F, 3, 3) orthonormal body frames (columns lateral, forward, up) of joints (F, J, 3)."""
-    lat = joints[:, index["hip_l"]] - joints[:, index["hip_r"]]
+    """(F, 3, 3) right-handed orthonormal body frames of joints (F, J, 3): columns the subject's right,
+    forward and up."""
+    lat = joints[:, index["hip_r"]] - joints[:, index["hip_l"]]
     up = joints[:, index["neck"]] - joints[:, index["pelvis"]]
     z = up / np.linalg.norm(up, axis=1, keepdims=True)
     x = lat - z * (lat * z).sum(axis=1, keepdims=True)

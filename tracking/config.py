@@ -29,11 +29,20 @@ class TrackConfig:
     freeze_shape_after: stop updating the shape after this many frames (None = never).
     init_iterations: fit steps of each first-frame start; init_headings: headings tried at the first frame.
     lost_px: a frame whose mean contour error exceeds this (px) is flagged "poor".
-    reinit_after: this many poor frames in a row re-initialise.
+    reinit_after: this many poor frames in a row re-initialise (the search competes with the tracked fit);
+        reinit_backoff_max: each attempt that leaves the track poor doubles the streak the next one
+        needs, up to this many frames.
     recheck_every: every this many frames the fit's silhouette overlap is checked (0 = never) and, when
         it is worse than ``recheck_rise`` times the best of the last 8 checks, the arms are re-searched:
         each variant fitted for ``recheck_screen`` steps, the best per arm for the rest of
         ``recheck_iterations``.
+    orientation_margin: the front/back test (``orientation.Orientation``): a hypothesis whose silhouette
+        mismatch is below 1 / (1 + this) times the other's wins at once; closer, a rival window opens.
+    orientation_window: frames the depth-reflected rival is tracked beside the fit at most (0 = none).
+    orientation_evidence: the summed log ratio of the two mismatches that decides a window early.
+    orientation_check_every: every this many frames the reflection of the fit is tested (0 = only at
+        initialisation).
+    orientation_iterations: fit steps of a tested reflection.
     velocity: constant-velocity prediction factor (0 = the previous frame).
     shape_memory: per-frame decay of the accumulated shape information.
     margin_px: distance-field margin around the person (px).
@@ -58,10 +67,16 @@ class TrackConfig:
     init_headings: int = 8
     lost_px: float = 5.0
     reinit_after: int = 3
+    reinit_backoff_max: int = 48
     recheck_every: int = 4
     recheck_rise: float = 1.1
     recheck_iterations: int = 5
     recheck_screen: int = 2
+    orientation_margin: float = 0.15
+    orientation_window: int = 15
+    orientation_evidence: float = 0.5
+    orientation_check_every: int = 8
+    orientation_iterations: int = 10
     velocity: float = 0.8
     shape_memory: float = 0.9
     margin_px: int = 32

@@ -34,7 +34,8 @@ OUTPUT_FILES = ("track.npz", "metrics.json", "motion.bvh", "motion.usda")
 class FrameRecord:
     """One frame in ``metrics.json``: status (tracked | initialised | poor | lost), the contour error per
     camera and its mean (px; None = camera unused), outline points per camera, the stature estimate (m),
-    stage timings (ms) and the frame's flags."""
+    stage timings (ms), the frame's flags and its orientation decision (``orientation.OrientationRecord``
+    as a dict)."""
 
     frame: int
     status: str
@@ -44,6 +45,7 @@ class FrameRecord:
     stature_m: float | None
     timings_ms: dict[str, float]
     flags: list[str]
+    orientation: dict = field(default_factory=dict)
 
 
 @dataclass

@@ -2,8 +2,10 @@
 
 Per frame (``Tracker.process``): the observation (``observe``: silhouettes by background subtraction, one
 signed distance field per camera), a prediction from the previous frames (constant velocity), then
-``Fitter.fit``, and every few frames the arm check (``arms.recheck_arms``). The first frame (and any frame
-after the person was lost) is found by ``initialise.initialise``. The shape converges over the sequence
+``Fitter.fit``, every few frames the arm check (``arms.recheck_arms``), then the front/back hypothesis test
+(``orientation.Orientation``: the depth reflection of the fit, tested at every start and every few frames
+and tracked beside the fit while the two explain the silhouettes about equally). The first frame (and
+any frame after the person was lost) is found by ``initialise.initialise``. The shape converges over the sequence
 (its information accumulates, ``ShapeMemory``) and can be frozen after N frames.
 
 Outputs in ``out_dir`` (``outputs.write_outputs``; written atomically, never over existing files unless
@@ -36,6 +38,7 @@ from .config import TrackConfig
 from .fit import Fitter, FitResult, ShapeMemory
 from .initialise import initialise
 from .observe import clocks, observe, record_time
+from .orientation import Orientation, OrientationRecord
 from .outputs import (OUTPUT_FILES, FrameRecord, NoShapeComparison, TrackFailure, TrackLog, TrackSummary, num,
                       plot_comparison, write_outputs, write_overlays)
 from .rig import Rig, open_rig
@@ -45,7 +48,9 @@ from .silhouette import Silhouette
 @dataclass
 class FrameResult:
     """One processed frame: status (tracked | initialised | poor | lost), parameters (P,) or None,
-    the fit (None when lost), flags, stage timings (ms) and the silhouettes (one per camera or None)."""
+    the fit (None when lost), flags, stage timings (ms), the silhouettes (one per camera or None), the
+    orientation record and earlier frames to rewrite (frame -> parameters (P,): a rival hypothesis
+    that won, ``orientation.Orientation``)."""
 
     status: str
     params: np.ndarray | None
@@ -53,10 +58,18 @@ class FrameResult:
     flags: list[str]
     timings: dict[str, float]
     silhouettes: list[Silhouette | None]
+    orientation: OrientationRecord
+    rewrite: dict[int, np.ndarray]
 
 
 class Tracker:
-    """The per-frame state machine: observe, predict, fit (or initialise), flag."""
+    """The per-frame state machine: observe, predict, fit (or initialise), test the orientation, flag.
+
+    Re-initialisation cannot loop: after ``reinit_after`` poor frames in a row the start search runs
+    and competes with the frame's tracked fit (the one that explains the silhouettes better is kept),
+    and each attempt that leaves the track still poor doubles the poor streak the next attempt needs
+    (up to ``reinit_backoff_max``), so a sequence whose silhouettes stay hard to explain (a shadow
+    segmented as person) costs a few searches, not one per frame."""
 
     def __init__(self, asset: BodyAsset, rig: Rig, config: TrackConfig):
         self.asset = asset
@@ -66,18 +79,21 @@ class Tracker:
         self.up = estimate_up(self.cams)
         self.model = BodyModel(asset, config.dof)
         self.fitter = Fitter(self.model, config.fit)
+        self.orientation = Orientation(self.fitter, self.cams, self.up, config)
         self.memory = ShapeMemory.empty(self.model.n_shape, config.shape_memory)
         self.x = self.prev = self.shape_est = None
         self.bad_streak = 0
+        self.reinit_streak = config.reinit_after  # poor frames in a row that trigger the next re-initialisation
         self.need_init = True
+        self.lost = False  # the person was lost since the last fit (the next start does not compete)
         self.frame = 0
         self.rois: dict[str, tuple[int, int, int, int]] = {}  # camera -> where to look for the person next
         self.mismatch: collections.deque = collections.deque(maxlen=8)  # silhouette mismatch of recent rechecks
 
     def process(self, images: dict, flags: list | None = None) -> FrameResult:
         """Track one frame from its images (camera name -> (H, W, 3) uint8 or None)."""
-        config, model, fitter = self.config, self.model, self.fitter
-        L = model.layout
+        config = self.config
+        L = self.model.layout
         flags = list(flags or [])
         timings = {}
         t1 = clocks()
@@ -91,37 +107,23 @@ class Tracker:
         self.frame += 1
         shape_on = config.shape and (config.freeze_shape_after is None or f < config.freeze_shape_after)
         memory = self.memory if shape_on else None
-        status, res = "tracked", None
+        status, res, turn = "tracked", None, None
         if all(v.field is None for v in views):
             status = "lost"
             flags.append("no camera sees the person; frame marked lost")
-            self.need_init = True
         elif self.need_init or self.x is None:
-            res = initialise(fitter, model, views, sils, self.cams, self.up, self.shape_est, config, memory)
-            if res is None:
-                status = "lost"
-                flags.append("the silhouettes do not intersect in 3D (no visual hull); frame marked lost")
-            else:
-                status = "initialised"
-                self.mismatch.clear()
-                self.mismatch.append(silhouette_mismatch(fitter, res.params, self.cams, half_masks(self.cams, sils)))
-                self.prev = res.params
+            status, res, turn = self._start(f, views, sils, memory, shape_on, flags)
         else:
-            pred = self.x.copy()
-            if self.prev is not None:
-                pred[L.pose] += config.velocity * (self.x[L.pose] - self.prev[L.pose])
-            pred = np.clip(pred, fitter.lower, fitter.upper)
-            res = fitter.fit(views, pred, memory, shape=shape_on)
-            if config.recheck_every and f % config.recheck_every == 0:
-                res = recheck_arms(fitter, model, views, sils, self.cams, res, memory, shape_on, self.mismatch, config.recheck_rise,
-                                   config.recheck_iterations, config.recheck_screen)
-            self.prev = self.x
+            res, turn = self._follow(f, views, sils, memory, shape_on)
+        if status == "lost":
+            self.need_init = self.lost = True
+            self.orientation.drop()
         t3 = clocks()
         record_time(timings, "fit", t3 - t2)
         record_time(timings, "total", t3 - t1)
         if res is not None:
             self.x = res.params
-            self.need_init = False
+            self.need_init = self.lost = False
             if shape_on and res.shape_info is not None:
                 self.memory.update(self.x[L.shape], res.shape_info)
             self.shape_est = self.x[L.shape].copy()
@@ -130,12 +132,59 @@ class Tracker:
                 self.bad_streak += 1
                 flags.append(f"contour error {mean_err:.2f} px exceeds {config.lost_px:g} px")
                 status = "poor"
-                if self.bad_streak >= config.reinit_after:
+                if self.bad_streak >= self.reinit_streak:
                     self.need_init = True
                     flags.append("re-initialising at the next frame")
             else:
                 self.bad_streak = 0
-        return FrameResult(status, None if self.x is None else self.x.copy(), res, flags, timings, sils)
+                self.reinit_streak = config.reinit_after
+        return FrameResult(status, None if self.x is None else self.x.copy(), res, flags, timings, sils,
+                           turn.record if turn is not None else OrientationRecord(), turn.rewrite if turn is not None else {})
+
+    def _start(self, f: int, views, sils, memory, shape_on: bool, flags: list):
+        """(status, fit, orientation turn) of a frame that (re-)initialises. A re-initialisation of a
+        track that went poor competes with the frame's tracked fit and backs off (class docstring)."""
+        config = self.config
+        res = initialise(self.fitter, self.model, views, sils, self.cams, self.up, self.shape_est, config, memory)
+        if res is None:
+            flags.append("the silhouettes do not intersect in 3D (no visual hull); frame marked lost")
+            return "lost", None, None
+        if self.x is not None and not self.lost:  # the track went poor: the search must beat following it
+            self.bad_streak = 0
+            self.reinit_streak = min(2 * self.reinit_streak, config.reinit_backoff_max)
+            masks = half_masks(self.cams, sils)
+            followed, turn = self._follow(f, views, sils, memory, shape_on)
+            if silhouette_mismatch(self.fitter, followed.params, self.cams, masks) <= \
+                    silhouette_mismatch(self.fitter, res.params, self.cams, masks):
+                flags.append("the re-initialisation did not explain the silhouettes better; kept the track")
+                return "tracked", followed, turn
+        turn = self.orientation.start(f, views, sils, res)
+        self.mismatch.clear()
+        self.mismatch.append(turn.score)
+        self.prev = turn.res.params
+        return "initialised", turn.res, turn
+
+    def _follow(self, f: int, views, sils, memory, shape_on: bool):
+        """(fit, orientation turn) of a tracked frame: predict, fit, every few frames the arm check, then
+        the orientation step (which may switch the track to its depth reflection)."""
+        config, fitter = self.config, self.fitter
+        L = self.model.layout
+        pred = self.x.copy()
+        if self.prev is not None:
+            pred[L.pose] += config.velocity * (self.x[L.pose] - self.prev[L.pose])
+        pred = np.clip(pred, fitter.lower, fitter.upper)
+        res = fitter.fit(views, pred, memory, shape=shape_on)
+        checked = config.recheck_every and f % config.recheck_every == 0
+        if checked:
+            res = recheck_arms(fitter, self.model, views, sils, self.cams, res, memory, shape_on, self.mismatch,
+                               config.recheck_rise, config.recheck_iterations, config.recheck_screen)
+        turn = self.orientation.step(f, views, sils, res, self.mismatch[-1] if checked else None, self.x)
+        self.prev = self.x
+        if turn.prev is not None:  # the track switched to its depth reflection
+            self.prev = turn.prev
+            self.mismatch.clear()
+            self.mismatch.append(turn.score)
+        return turn.res, turn
 
 
 # ------------------------------------------------------------------ one sequence
@@ -196,6 +245,9 @@ def _track(seq_dir: Path, out_dir: Path, asset: BodyAsset, config: TrackConfig, 
         log.lost[f] = fr.status == "lost"
         if fr.params is not None:
             log.params[f] = fr.params
+        for k, p in fr.rewrite.items():  # a rival orientation won: its fits replace the earlier frames'
+            log.params[k] = p
+            log.frames[k].orientation["decision"] = "rewritten"
         if config.overlays and res is not None:
             verts = model.evaluate(res.params).vertices
             write_overlays(overlay_dir, f, images, cams, fr.silhouettes, verts, model, overwrite)
@@ -208,6 +260,7 @@ def _track(seq_dir: Path, out_dir: Path, asset: BodyAsset, config: TrackConfig, 
             stature_m=num(stature(asset, fr.params[model.layout.shape])) if fr.params is not None else None,
             timings_ms={k: round(v, 3) for k, v in fr.timings.items()},
             flags=fr.flags,
+            orientation=dataclasses.asdict(fr.orientation),
         ))
     rig.frames.close()
     return write_outputs(out_dir, seq_dir, asset, model, config, rig, log, overwrite)
