@@ -81,15 +81,17 @@ def evaluate(seq: Path, out: Path, summary, asset, exact: bool) -> dict:
          "cpu_ms_mean": float(np.nanmean(cpu)) if cpu.size else None,
          "stature_error_mm": 1000.0 * (metrics["stature_m"] - float(gt["stature_m"])) if metrics["stature_m"] else None}
     if "refine" in metrics:
-        r["refine_ms_per_frame"] = metrics["refine"].get("ms_per_frame")
+        r["refine_ms_per_frame"] = metrics["refine"]["ms_per_frame"]
+        r["refine_overridden_frames"] = len(metrics["refine"]["overridden_frames"])
     for prefix in ("", "raw_"):
         if prefix + "joints" not in tr:
             continue
         acc = joint_accuracy(gt["joints"], gt["joint_names"], tr[prefix + "joints"], tr["joint_names"], remove_offset=not exact)
         r[prefix + "joints"] = acc.summary()
         r[prefix + "swapped_frame_list"] = [int(f) for f in np.flatnonzero(acc.swapped)]
-        if exact and gt["vertices"].shape == tr[prefix + "vertices"].shape:
-            r[prefix + "vertex_error_mm"] = float(np.linalg.norm(tr[prefix + "vertices"] - gt["vertices"], axis=2).mean() * 1000)
+        verts = tr["vertices"] if not prefix else asset.evaluate(tr["raw_shape"], tr["raw_pose"], tr["raw_translation"])[0]
+        if exact and gt["vertices"].shape == verts.shape:
+            r[prefix + "vertex_error_mm"] = float(np.linalg.norm(verts - gt["vertices"], axis=2).mean() * 1000)
         if prefix:
             r["raw_stature_error_mm"] = 1000.0 * (stature(asset, tr["raw_shape"][-1]) - float(gt["stature_m"]))
     return r

@@ -27,7 +27,8 @@ class TrackConfig:
         ``mog2`` (estimated from ``background_frames`` sampled frames).
     background_frames: frames sampled to estimate a background.
     freeze_shape_after: stop updating the shape after this many frames (None = never).
-    init_iterations: fit steps of each first-frame start; init_headings: headings tried at the first frame.
+    init_iterations: fit steps of each first-frame start; init_headings: headings tried at the first frame;
+        init_candidates: the best this many of them (distinct by > 30 degrees) are fitted with the shape.
     lost_px: a frame whose mean contour error exceeds this (px) is flagged "poor".
     reinit_after: this many poor frames in a row re-initialise (the search competes with the tracked fit);
         reinit_backoff_max: each attempt that leaves the track poor doubles the streak the next one
@@ -37,12 +38,20 @@ class TrackConfig:
         each variant fitted for ``recheck_screen`` steps, the best per arm for the rest of
         ``recheck_iterations``.
     orientation_margin: the front/back test (``orientation.Orientation``): a hypothesis whose silhouette
-        mismatch is below 1 / (1 + this) times the other's wins at once; closer, a rival window opens.
+        mismatch (``arms.silhouette_mismatch``: wrong pixels over observed pixels) is lower than the
+        other's by more than this wins at once; closer, a rival window opens.
     orientation_window: frames the depth-reflected rival is tracked beside the fit at most (0 = none).
-    orientation_evidence: the summed log ratio of the two mismatches that decides a window early.
+    orientation_evidence: the summed mismatch difference over a window that decides it early.
     orientation_check_every: every this many frames the reflection of the fit is tested (0 = only at
         initialisation).
     orientation_iterations: fit steps of a tested reflection.
+    refine: the offline refinement pass after the last frame (``tracking.refine``: the per-frame fits
+        smoothed over the sequence with a constant-acceleration prior and joint limits, robust to single
+        bad frames; one shape pooled over the sequence); the files then hold the refined motion, and
+        ``track.npz`` the per-frame fits as ``raw_*``. Off: the per-frame results as a live tracker has them.
+    refine_cutoff_hz: half-power frequency of the refinement's smoothing (Hz at the capture rate).
+    refine_outlier: Huber threshold of the refinement's robust weights (robust standard deviations).
+    refine_iterations: reweighting passes of the refinement.
     velocity: constant-velocity prediction factor (0 = the previous frame).
     shape_memory: per-frame decay of the accumulated shape information.
     margin_px: distance-field margin around the person (px).
@@ -65,6 +74,7 @@ class TrackConfig:
     freeze_shape_after: int | None = None
     init_iterations: int = 30
     init_headings: int = 8
+    init_candidates: int = 3
     lost_px: float = 5.0
     reinit_after: int = 3
     reinit_backoff_max: int = 48
@@ -72,11 +82,15 @@ class TrackConfig:
     recheck_rise: float = 1.1
     recheck_iterations: int = 5
     recheck_screen: int = 2
-    orientation_margin: float = 0.15
+    orientation_margin: float = 0.1
     orientation_window: int = 15
-    orientation_evidence: float = 0.5
+    orientation_evidence: float = 0.3
     orientation_check_every: int = 8
     orientation_iterations: int = 10
+    refine: bool = True
+    refine_cutoff_hz: float = 4.0
+    refine_outlier: float = 2.5
+    refine_iterations: int = 3
     velocity: float = 0.8
     shape_memory: float = 0.9
     margin_px: int = 32

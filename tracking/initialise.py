@@ -148,7 +148,9 @@ def initial_guesses(model: BodyModel, hull: Hull, up: np.ndarray, shape: np.ndar
 
 def initialise(fitter: Fitter, model: BodyModel, views, sils, cams, up, shape, config: TrackConfig, memory):
     """Best fitted standing-pose start (params, FitResult) for this frame, or None without silhouettes:
-    the best heading by silhouette overlap, fitted with the shape, then each arm's variants."""
+    every heading fitted briefly (pose only), the ``init_candidates`` best of distinct headings fitted
+    with the shape, the best of those by silhouette overlap, then each arm's variants. (A brief fit's
+    overlap ranks the headings poorly: over a standing start the arms are still wrong.)"""
     hull = visual_hull(cams, sils, up)
     if hull is None:
         return None
@@ -156,9 +158,23 @@ def initialise(fitter: Fitter, model: BodyModel, views, sils, cams, up, shape, c
         shape = shape_for_height(model, hull.height) if config.shape else np.zeros(model.n_shape)
     masks = half_masks(cams, sils)
     n_it = max(config.init_iterations // 2, 1)
-    best = min((fitter.fit(views, x0, None, shape=False, iterations=n_it)
-                for x0 in initial_guesses(model, hull, up, shape, config.init_headings)),
-               key=lambda r: silhouette_mismatch(fitter, r.params, cams, masks))
-    best = fitter.fit(views, best.params, None, shape=config.shape, iterations=config.init_iterations)
+    score = lambda r: silhouette_mismatch(fitter, r.params, cams, masks)  # noqa: E731
+    brief = sorted(((score(r), i, r) for i, r in enumerate(fitter.fit(views, x0, None, shape=False, iterations=n_it)
+                                                        for x0 in initial_guesses(model, hull, up, shape, config.init_headings))),
+                   key=lambda t: t[:2])
+    kept: list = []
+    for _, _, r in brief:  # the best few whose headings differ by more than 30 degrees
+        if len(kept) < config.init_candidates and all(_turn_deg(model, r.params, k.params, up) > 30.0 for k in kept):
+            kept.append(r)
+    best = min((fitter.fit(views, r.params, None, shape=config.shape, iterations=config.init_iterations) for r in kept), key=score)
     best, _ = search_arms(fitter, model, views, cams, masks, best, n_it)
     return fitter.fit(views, best.params, memory, shape=config.shape, iterations=config.init_iterations)
+
+
+def _turn_deg(model: BodyModel, a: np.ndarray, b: np.ndarray, up: np.ndarray) -> float:
+    """Angle (deg) between the headings about ``up`` of the bodies of parameters ``a`` and ``b`` (P,)."""
+    e = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e /= np.linalg.norm(e)
+    h = rodrigues(a[model.layout.rotation]) @ rodrigues(b[model.layout.rotation]).T @ e
+    h -= (h @ up) * up
+    return float(np.degrees(np.arccos(np.clip(h @ e / max(np.linalg.norm(h), 1e-12), -1.0, 1.0))))

@@ -132,9 +132,10 @@ def facing(model: BodyModel, params: np.ndarray, forward: np.ndarray, up: np.nda
 class OrientationRecord:
     """One frame's orientation, as ``metrics.json`` holds it: ``facing_deg`` the heading of the output
     body about the up axis (deg, world); ``test``: the hypothesis test run on this frame (None, or
-    ``{"kind": "reflect", "kept": mismatch of the track, "rival": mismatch of its depth reflection}``);
-    ``rival_evidence``: while a rival is tracked, the summed log ratio of the mismatches so far (> 0: the
-    track explains the silhouettes better); ``decision``: None, ``kept`` (the track won), ``switched``
+    ``{"kind": "reflect", "kept": mismatch of the track, "rival": mismatch of its depth reflection}``, or
+    ``"rival"`` for a frame of a rival window); ``rival_evidence``: while a rival is tracked, the summed
+    difference of the mismatches so far (rival minus track, in observed silhouette areas; > 0: the track
+    explains the silhouettes better); ``decision``: None, ``kept`` (the track won), ``switched``
     (the rival won: from this frame on it is the track), ``rewritten`` (this frame was rewritten with
     the winning rival's fit), ``corrected`` (a later test found the reflection clearly better)."""
 
@@ -197,16 +198,16 @@ class Orientation:
         masks = half_masks(self.cams, sils)
         if score is None:
             score = silhouette_mismatch(self.fitter, res.params, self.cams, masks)
-        r, rscore = self._reflected_fit(views, masks, res.params, cfg.orientation_iterations)
+        r, rscore = self._reflected_fit(views, masks, res.params, cfg.init_iterations if at_start else cfg.orientation_iterations)
         record.test = {"kind": "reflect", "kept": _num(score), "rival": _num(rscore)}
-        ratio = rscore / score if score > 0 else math.inf
-        if ratio < 1.0 / (1.0 + cfg.orientation_margin):  # the reflection is clearly better
+        gain = rscore - score  # > 0: the track explains the silhouettes better
+        if gain < -cfg.orientation_margin:  # the reflection is clearly better
             self.rival = None
             record.decision = "switched" if at_start else "corrected"
             return Turn(r, rscore, r.params, {}, record)
-        if ratio <= 1.0 + cfg.orientation_margin and cfg.orientation_window > 0 and self.rival is None:
+        if gain <= cfg.orientation_margin and cfg.orientation_window > 0 and self.rival is None:
             self.rival = Rival(r.params, r.params if prev is None else reflect(self.model, self.mirror, prev), frame)
-            self.rival.evidence = math.log(ratio)
+            self.rival.evidence = gain
             self.rival.history[frame] = r.params
             record.rival_evidence = self.rival.evidence
         elif at_start:
@@ -255,7 +256,7 @@ class Orientation:
         rscore = silhouette_mismatch(self.fitter, r.params, self.cams, masks)
         rv.prev, rv.x = rv.x, r.params
         rv.history[frame] = r.params
-        rv.evidence += math.log(max(rscore, 1e-9) / max(score, 1e-9))
+        rv.evidence += rscore - score
         record.rival_evidence = rv.evidence
         record.test = {"kind": "rival", "kept": _num(score), "rival": _num(rscore)}
         over = frame - rv.start + 1 >= cfg.orientation_window

@@ -20,10 +20,11 @@ import numpy as np
 from formats import BodyAsset
 from formats.atomic import atomic_path, write_bytes, write_json
 
-from .body import BodyModel
+from .body import BodyModel, stature
 from .cameras import Camera
 from .config import TrackConfig
 from .contour import rasterise
+from .refine import Refined
 from .rig import Rig
 
 OUTPUT_FILES = ("track.npz", "metrics.json", "motion.bvh", "motion.usda")
@@ -51,11 +52,13 @@ class FrameRecord:
 @dataclass
 class TrackLog:
     """What the frame loop gathers over F frames and C cameras: parameters (F, P) (NaN rows = never
-    tracked), contour error (F, C) px, lost (F,) bool and one ``FrameRecord`` per frame."""
+    tracked), contour error (F, C) px, lost (F,) bool, each frame's shape information (F, t, t) (the
+    data part of its shape normal equations; zero = none) and one ``FrameRecord`` per frame."""
 
     params: np.ndarray
     contour_error: np.ndarray
     lost: np.ndarray
+    shape_info: np.ndarray
     frames: list[FrameRecord] = field(default_factory=list)
 
     @property
@@ -100,10 +103,28 @@ class NoShapeComparison:
 
 
 @dataclass
+class RefineEffect:
+    """What the refinement pass (``tracking.refine``) changed: its CPU ms per frame, the smoother's
+    cut-off (Hz), the frames where some pose parameter's fit was overridden (robust weight < 0.5), how
+    far it moved the joints (mm; mean and max over frames of each frame's largest joint move, and per
+    frame) and the stature of the pooled shape against the last frame's (m)."""
+
+    ms_per_frame: float
+    cutoff_hz: float
+    overridden_frames: list[int]
+    joint_change_mm_mean: float
+    joint_change_mm_max: float
+    joint_change_mm_per_frame: list[float]
+    stature_m_pooled: float | None
+    stature_m_last_frame: float | None
+
+
+@dataclass
 class TrackSummary:
     """The outcome of tracking one sequence, as ``metrics.json`` holds it (``to_json``; ``out_dir`` is not
-    written). fps: tracker frames per second (median frame time); stature_m: the last estimate (m);
-    shape: the final shape (sigma) or None when never tracked; outputs: files written to ``out_dir``."""
+    written). fps: tracker frames per second (median frame time); stature_m: the last estimate (m; with
+    the refinement, that of the pooled shape); shape: the final shape (sigma) or None when never
+    tracked; outputs: files written to ``out_dir``; refine: the refinement's effect (None = off)."""
 
     sequence: str
     asset: dict
@@ -124,14 +145,16 @@ class TrackSummary:
     dof_names: list[str]
     per_frame: list[FrameRecord]
     outputs: list[str] = field(default_factory=list)
+    refine: RefineEffect | None = None
     no_shape: NoShapeComparison | None = None
     out_dir: str | None = None
 
     def to_json(self) -> dict:
         d = dataclasses.asdict(self)
         del d["out_dir"]
-        if d["no_shape"] is None:
-            del d["no_shape"]
+        for key in ("no_shape", "refine"):
+            if d[key] is None:
+                del d[key]
         return d
 
 
@@ -150,29 +173,42 @@ def num(v) -> float | None:
     return round(v, 6) if math.isfinite(v) else None
 
 
+def capture_fps(config: TrackConfig, rig: Rig) -> float:
+    """The capture frame rate for the exports and the refinement: ``config.fps``, else the videos', else 30."""
+    return config.fps or _video_fps(rig) or 30.0
+
+
 def write_outputs(out_dir: Path, seq_dir: Path, asset: BodyAsset, model: BodyModel, config: TrackConfig, rig: Rig,
-                  log: TrackLog, overwrite: bool) -> TrackSummary:
-    """Write the outputs of one tracked sequence into ``out_dir`` and return its summary."""
+                  log: TrackLog, overwrite: bool, refined: Refined | None = None) -> TrackSummary:
+    """Write the outputs of one tracked sequence into ``out_dir`` and return its summary. With
+    ``refined`` the files hold the refined motion and shape, and ``track.npz`` the per-frame fits too
+    (``raw_`` keys)."""
     L = model.layout
     tracked = log.tracked
-    filled = log.filled()
-    fps = config.fps or _video_fps(rig) or 30.0
+    raw = log.filled()
+    final = raw if refined is None else refined.params
+    fps = capture_fps(config, rig)
     summary = summarise(seq_dir, asset, model, config, rig, log)
     if tracked.any():
-        translation = filled[:, L.translation]
-        rotation = filled[:, L.rotation]
-        angles = filled[:, L.angles]
-        shapes = filled[:, L.shape]
-        poses = np.stack([model.asset_pose(r, a) for r, a in zip(rotation, angles)])
-        verts, joints = asset.evaluate(shapes, poses, translation)
+        poses, verts, joints = _posed(asset, model, final)
+        extra = {}
+        if refined is not None:
+            raw_poses, _, raw_joints = _posed(asset, model, raw, vertices=False)
+            extra = {"raw_translation": raw[:, L.translation], "raw_rotation": raw[:, L.rotation],
+                     "raw_joint_angles": raw[:, L.angles], "raw_shape": raw[:, L.shape], "raw_pose": raw_poses,
+                     "raw_joints": raw_joints}
+            summary.refine = _refine_effect(asset, model, config, refined, joints, raw_joints, raw)
+            summary.stature_m = summary.refine.stature_m_pooled or summary.stature_m
+            summary.shape = [float(v) for v in final[-1, L.shape]]
+        translation, shapes = final[:, L.translation], final[:, L.shape]
         with atomic_path(out_dir / "track.npz", overwrite) as tmp:
             np.savez_compressed(
-                tmp, translation=translation, rotation=rotation, joint_angles=angles,
+                tmp, translation=translation, rotation=final[:, L.rotation], joint_angles=final[:, L.angles],
                 dof_names=np.asarray(model.dofs.names, dtype=str), shape=shapes, pose=poses,
                 joints=joints, joint_names=np.asarray(asset.joint_names, dtype=str),
                 vertices=verts.astype(np.float32), faces=asset.faces.astype(np.int32), tracked=tracked, lost=log.lost,
                 contour_error_px=log.contour_error, camera_names=np.asarray([c.name for c in rig.cameras], dtype=str),
-                capture_fps=np.float64(fps),
+                capture_fps=np.float64(fps), refined=np.bool_(refined is not None), **extra,
             )
         from formats.bvh import write_bvh
         from formats.usd import write_usd_animation
@@ -187,6 +223,29 @@ def write_outputs(out_dir: Path, seq_dir: Path, asset: BodyAsset, model: BodyMod
     write_json(out_dir / "metrics.json", summary.to_json(), overwrite)
     summary.out_dir = str(out_dir)
     return summary
+
+
+def _posed(asset: BodyAsset, model: BodyModel, params: np.ndarray, vertices: bool = True):
+    """Asset poses (F, J, 3), vertices (F, k, 3) (None unless ``vertices``) and joints (F, J, 3) of ``params`` (F, P)."""
+    L = model.layout
+    poses = np.stack([model.asset_pose(r, a) for r, a in zip(params[:, L.rotation], params[:, L.angles])])
+    if not vertices:
+        joints = np.stack([model.kinematics(p).pos for p in params])
+        return poses, None, joints
+    verts, joints = asset.evaluate(params[:, L.shape], poses, params[:, L.translation])
+    return poses, verts, joints
+
+
+def _refine_effect(asset: BodyAsset, model: BodyModel, config: TrackConfig, refined: Refined, joints: np.ndarray,
+                   raw_joints: np.ndarray, raw: np.ndarray) -> RefineEffect:
+    move = 1000.0 * np.linalg.norm(joints - raw_joints, axis=2).max(axis=1)
+    L = model.layout
+    return RefineEffect(
+        ms_per_frame=num(1000.0 * refined.seconds / max(len(raw), 1)), cutoff_hz=config.refine_cutoff_hz,
+        overridden_frames=refined.overridden_frames(), joint_change_mm_mean=num(move.mean()),
+        joint_change_mm_max=num(move.max()), joint_change_mm_per_frame=[num(v) for v in move],
+        stature_m_pooled=num(stature(asset, refined.shape)) if refined.shape is not None else None,
+        stature_m_last_frame=num(stature(asset, raw[-1, L.shape])))
 
 
 def _video_fps(rig: Rig) -> float:

@@ -8,6 +8,8 @@ and tracked beside the fit while the two explain the silhouettes about equally).
 any frame after the person was lost) is found by ``initialise.initialise``. The shape converges over the sequence
 (its information accumulates, ``ShapeMemory``) and can be frozen after N frames.
 
+After the last frame, unless ``TrackConfig.refine`` is off, the offline refinement (``refine.refine``:
+the per-frame fits smoothed over the sequence, the shape pooled over it) gives what the files hold.
 Outputs in ``out_dir`` (``outputs.write_outputs``; written atomically, never over existing files unless
 ``overwrite``): ``track.npz``, ``metrics.json``, ``motion.bvh``, ``motion.usda``, optional
 ``overlays/<cam>/*.jpg``, ``stature.png`` and, when the run without shape estimation is done too,
@@ -39,8 +41,9 @@ from .fit import Fitter, FitResult, ShapeMemory
 from .initialise import initialise
 from .observe import clocks, observe, record_time
 from .orientation import Orientation, OrientationRecord
-from .outputs import (OUTPUT_FILES, FrameRecord, NoShapeComparison, TrackFailure, TrackLog, TrackSummary, num,
-                      plot_comparison, write_outputs, write_overlays)
+from .outputs import (OUTPUT_FILES, FrameRecord, NoShapeComparison, TrackFailure, TrackLog, TrackSummary, capture_fps,
+                      num, plot_comparison, write_outputs, write_overlays)
+from .refine import refine
 from .rig import Rig, open_rig
 from .silhouette import Silhouette
 
@@ -226,7 +229,7 @@ def _track(seq_dir: Path, out_dir: Path, asset: BodyAsset, config: TrackConfig, 
     if n_frames == 0:
         raise ValueError(f"{seq_dir}: the cameras have no frames")
     log = TrackLog(np.full((n_frames, model.n_params), np.nan), np.full((n_frames, len(cams)), np.nan),
-                   np.zeros(n_frames, dtype=bool))
+                   np.zeros(n_frames, dtype=bool), np.zeros((n_frames, model.n_shape, model.n_shape)))
     overlay_dir = out_dir / "overlays"
     iterator = range(n_frames)
     if progress and n_frames > 1:
@@ -242,6 +245,8 @@ def _track(seq_dir: Path, out_dir: Path, asset: BodyAsset, config: TrackConfig, 
         res = fr.fit
         if res is not None:
             log.contour_error[f] = res.contour_error
+            if res.shape_info is not None:
+                log.shape_info[f] = res.shape_info
         log.lost[f] = fr.status == "lost"
         if fr.params is not None:
             log.params[f] = fr.params
@@ -263,7 +268,12 @@ def _track(seq_dir: Path, out_dir: Path, asset: BodyAsset, config: TrackConfig, 
             orientation=dataclasses.asdict(fr.orientation),
         ))
     rig.frames.close()
-    return write_outputs(out_dir, seq_dir, asset, model, config, rig, log, overwrite)
+    refined = None
+    if config.refine:
+        refined = refine(model, log.params, [r.status for r in log.frames], log.shape_info, capture_fps(config, rig),
+                         tracker.up, tracker.orientation.forward, config.refine_cutoff_hz, config.refine_outlier,
+                         config.refine_iterations)
+    return write_outputs(out_dir, seq_dir, asset, model, config, rig, log, overwrite, refined)
 
 
 # ------------------------------------------------------------------ many sequences

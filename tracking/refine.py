@@ -1,0 +1,174 @@
+"""The offline refinement pass (``TrackConfig.refine``, on by default for files; ``--no-refine`` for the
+per-frame results as a live tracker has them): the per-frame solutions smoothed over the whole sequence,
+and the shape pooled over it.
+
+Pose (translation, global rotation, joint angles): per parameter the trajectory ``s`` (F,) minimising
+
+    sum_f w_f (s_f - z_f)^2 + lambda sum_f (s_{f-1} - 2 s_f + s_{f+1})^2
+
+over the per-frame fits ``z`` (a constant-acceleration prior: the second difference penalised), i.e.
+a zero-phase low-pass filter whose half-power frequency is ``refine_cutoff_hz``:
+``lambda = 1 / (2 - 2 cos(2 pi f_c / fps))^2``. The weights are robust (iteratively reweighted, Huber
+at ``refine_outlier`` robust standard deviations of each parameter's residuals), so one bad frame (an
+arm swung the wrong way, a leg on the wrong side) is pulled to its neighbours instead of bending the
+trajectory; frames without a fit (lost) have weight 0 and are interpolated, poor frames count a
+quarter. All parameters are solved at once: one banded symmetric solve (LAPACK ``pbsv`` through
+``scipy.linalg.solveh_banded``) of the stacked pentadiagonal systems, O(F P). Joint angles are then
+projected onto the joint limits.
+
+The global rotation is smoothed in a chart without wrap-around: the heading about the up axis
+(unwrapped, so a turn through 180 degrees or several full turns stays continuous) and the remaining
+tilt as a rotation vector relative to the first tracked frame's.
+
+Shape: one shape for the whole sequence, the per-frame shape estimates pooled by their information
+(the data part of each frame's shape normal equations, ``FitResult.shape_info``):
+``b = (sum_f I_f)^-1 sum_f I_f b_f`` over the frames that informed the shape; the translation is
+corrected so that each frame's root joint stays where the fit put it.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import solveh_banded
+from scipy.spatial.transform import Rotation
+
+from formats import rodrigues
+
+from .body import BodyModel
+
+STATUS_WEIGHT = {"tracked": 1.0, "initialised": 1.0, "poor": 0.25, "lost": 0.0}
+
+
+@dataclass(frozen=True)
+class Refined:
+    """The refined sequence: parameters (F, P); the robust weight of each frame's fit per pose parameter
+    (F, n_pose) (1 = it agreed with the smooth trajectory, 0 = ignored); the pooled shape (t,) (None =
+    no frame informed the shape, the per-frame shapes are kept); CPU seconds of the pass."""
+
+    params: np.ndarray
+    weights: np.ndarray
+    shape: np.ndarray | None
+    seconds: float
+
+    def overridden_frames(self, below: float = 0.5) -> list[int]:
+        """Frames where the fit of some pose parameter got a weight below ``below``."""
+        return [int(f) for f in np.flatnonzero((self.weights < below).any(axis=1))]
+
+
+def smoothing_weight(cutoff_hz: float, fps: float) -> float:
+    """``lambda`` of a second-difference smoother with half-power frequency ``cutoff_hz`` at ``fps``."""
+    w = 2.0 * np.pi * min(cutoff_hz / fps, 0.5)
+    return float(1.0 / (2.0 - 2.0 * np.cos(w)) ** 2)
+
+
+def smooth(z: np.ndarray, w: np.ndarray, lam: np.ndarray) -> np.ndarray:
+    """Columns ``s`` (F, C) minimising ``sum w (s - z)^2 + lam sum (second difference of s)^2`` per
+    column, for data ``z`` (F, C), weights ``w`` (F, C) >= 0 and ``lam`` (C,), in one banded solve."""
+    F, C = z.shape
+    if F < 3:
+        return z.copy()
+    i = np.arange(F)
+    rows = lambda k: (k >= 0) & (k <= F - 3)  # noqa: E731  second-difference rows touching a frame
+    main = 1.0 * rows(i - 2) + 4.0 * rows(i - 1) + 1.0 * rows(i)
+    first = -2.0 * rows(i) - 2.0 * rows(i - 1)  # (i, i+1); last entry unused
+    second = 1.0 * rows(i)  # (i, i+2); last two unused
+    lam = np.asarray(lam, dtype=np.float64)
+    ab = np.zeros((3, C, F))  # upper banded form of the block-diagonal (column after column) system
+    ab[2] = lam[:, None] * main + np.maximum(w.T, 1e-9)
+    ab[1, :, 1:] = lam[:, None] * first[:-1]
+    ab[0, :, 2:] = lam[:, None] * second[:-2]
+    rhs = (np.where(w > 0, w * np.nan_to_num(z), 0.0)).T.reshape(-1)
+    return solveh_banded(ab.reshape(3, C * F), rhs, check_finite=False).reshape(C, F).T
+
+
+def robust_smooth(z: np.ndarray, w0: np.ndarray, lam: np.ndarray, k: float, floor: np.ndarray,
+                  iterations: int) -> tuple[np.ndarray, np.ndarray]:
+    """``smooth`` with Huber weights (threshold ``k`` robust standard deviations of each column's
+    residuals, at least ``floor`` (C,)), reweighted ``iterations`` times: (smoothed (F, C), weights (F, C))."""
+    w = w0.copy()
+    s = smooth(z, w, lam)
+    for _ in range(iterations):
+        r = np.abs(np.nan_to_num(z) - s)
+        used = w0 > 0
+        mad = np.array([np.median(r[used[:, c], c]) if used[:, c].any() else 0.0 for c in range(z.shape[1])])
+        sigma = np.maximum(1.4826 * mad, floor)
+        w = w0 * np.minimum(1.0, k * sigma / np.maximum(r, 1e-12))
+        s = smooth(z, w, lam)
+    return s, np.where(w0 > 0, w / np.maximum(w0, 1e-12), 0.0)
+
+
+def _horizontal_basis(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    e1 = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(up, e1)
+
+
+def rotation_chart(rot: np.ndarray, forward: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """World axis-angles (F, 3) -> (unwrapped heading about ``up`` (F,) rad, tilt rotation vectors (F, 3)
+    relative to the first frame's, the first frame's heading-free rotation (3, 3)); ``forward`` (3,) is
+    the rest body's facing. Inverse: ``from_chart``."""
+    R = rodrigues(rot)
+    e1, e2 = _horizontal_basis(up)
+    f = R @ forward
+    heading = np.unwrap(np.arctan2(f @ e2, f @ e1))
+    Q = rodrigues(-heading[:, None] * up) @ R
+    tilt = Rotation.from_matrix(Q @ Q[0].T).as_rotvec()
+    return heading, tilt, Q[0]
+
+
+def from_chart(heading: np.ndarray, tilt: np.ndarray, q0: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """World axis-angles (F, 3) of a ``rotation_chart``."""
+    R = rodrigues(heading[:, None] * up) @ rodrigues(tilt) @ q0
+    return Rotation.from_matrix(R).as_rotvec()
+
+
+def pooled_shape(shapes: np.ndarray, infos: np.ndarray, used: np.ndarray) -> np.ndarray | None:
+    """``(sum I_f)^-1 sum I_f b_f`` over the frames ``used`` (F,) bool, shapes (F, t), infos (F, t, t);
+    None when they carry no shape information."""
+    if not used.any():
+        return None
+    I = infos[used].sum(axis=0)
+    if np.trace(I) <= 0:
+        return None
+    g = np.einsum("fij,fj->i", infos[used], shapes[used])
+    return np.linalg.solve(I + 1e-9 * np.trace(I) * np.eye(I.shape[0]), g)
+
+
+def refine(model: BodyModel, params: np.ndarray, status: list[str], shape_info: np.ndarray, fps: float,
+           up: np.ndarray, forward: np.ndarray, cutoff_hz: float, outlier: float, iterations: int) -> Refined:
+    """Refine the per-frame parameters ``params`` (F, P) (NaN rows: no fit) with the frames' ``status``,
+    their shape information ``shape_info`` (F, t, t) (zero = none), at ``fps``; ``up`` (3,) world up,
+    ``forward`` (3,) the rest body's facing (``orientation.rest_forward``). See the module docstring."""
+    t0 = time.thread_time()
+    L = model.layout
+    F = params.shape[0]
+    have = np.isfinite(params).all(axis=1)
+    w0 = np.array([STATUS_WEIGHT.get(s, 1.0) for s in status]) * have
+    out = params.copy()
+    if have.sum() < 3:
+        return Refined(out, np.tile(w0[:, None], (1, L.n_pose)), None, time.thread_time() - t0)
+    last = np.maximum.accumulate(np.where(have, np.arange(F), -1))  # frames without a fit: the last fit's
+    z = params[np.where(last >= 0, last, int(np.flatnonzero(have)[0]))]  # (continuous heading for the chart)
+    # one shape for the sequence; the root joint stays where each frame's fit put it
+    shape = pooled_shape(z[:, L.shape], shape_info, have & (np.abs(shape_info).sum(axis=(1, 2)) > 0)) if model.n_shape else None
+    if shape is not None:
+        root_shift = (model.joint_basis[:, model.root].T @ (z[:, L.shape] - shape).T).T  # (F, 3)
+        z[:, L.translation] += root_shift
+        z[:, L.shape] = shape
+    heading, tilt, q0 = rotation_chart(z[:, L.rotation], forward, up)
+    cols = np.concatenate([z[:, L.translation], heading[:, None], tilt, z[:, L.angles]], axis=1)
+    n_t, n_a = 3, L.n_dof
+    # floors of the robust scale: 2 mm, 0.5 degree
+    floor = np.concatenate([np.full(n_t, 0.002), np.full(4 + n_a, np.radians(0.5))])
+    lam = np.full(cols.shape[1], smoothing_weight(cutoff_hz, fps))
+    s, w = robust_smooth(cols, np.repeat(w0[:, None], cols.shape[1], axis=1), lam, outlier, floor, iterations)
+    out[:, L.translation] = s[:, :n_t]
+    out[:, L.rotation] = from_chart(s[:, n_t], s[:, n_t + 1:n_t + 4], q0, up)
+    out[:, L.angles] = np.clip(s[:, n_t + 4:], model.dofs.lower, model.dofs.upper)
+    out[:, L.shape] = z[:, L.shape]
+    # per pose parameter weights: translation, rotation (the heading's and tilt's smallest), angles
+    weights = np.concatenate([w[:, :n_t], w[:, n_t:n_t + 4].min(axis=1, keepdims=True).repeat(3, axis=1), w[:, n_t + 4:]], axis=1)
+    return Refined(out, weights, shape, time.thread_time() - t0)
