@@ -148,9 +148,10 @@ def initial_guesses(model: BodyModel, hull: Hull, up: np.ndarray, shape: np.ndar
 
 def initialise(fitter: Fitter, model: BodyModel, views, sils, cams, up, shape, config: TrackConfig, memory):
     """Best fitted standing-pose start (params, FitResult) for this frame, or None without silhouettes:
-    every heading fitted briefly (pose only), the ``init_candidates`` best of distinct headings fitted
-    with the shape, the best of those by silhouette overlap, then each arm's variants. (A brief fit's
-    overlap ranks the headings poorly: over a standing start the arms are still wrong.)"""
+    every heading fitted briefly (pose only), then the ``init_candidates`` best of distinct headings each
+    fitted with the shape and its arms searched (``arms.search_arms``), the best of those by silhouette
+    overlap refined. A brief fit's overlap ranks the headings poorly while an arm is raised or swung
+    (the standing start has it hanging), and the two best are often each other's front/back reflection."""
     hull = visual_hull(cams, sils, up)
     if hull is None:
         return None
@@ -166,8 +167,10 @@ def initialise(fitter: Fitter, model: BodyModel, views, sils, cams, up, shape, c
     for _, _, r in brief:  # the best few whose headings differ by more than 30 degrees
         if len(kept) < config.init_candidates and all(_turn_deg(model, r.params, k.params, up) > 30.0 for k in kept):
             kept.append(r)
-    best = min((fitter.fit(views, r.params, None, shape=config.shape, iterations=config.init_iterations) for r in kept), key=score)
-    best, _ = search_arms(fitter, model, views, cams, masks, best, n_it)
+    searched = [search_arms(fitter, model, views, cams, masks,
+                            fitter.fit(views, r.params, None, shape=config.shape, iterations=config.init_iterations), n_it)
+                for r in kept]
+    best, _ = min(searched, key=lambda t: t[1])
     return fitter.fit(views, best.params, memory, shape=config.shape, iterations=config.init_iterations)
 
 
