@@ -2,8 +2,9 @@
 and the dev sequences (the measurement behind the orientation and refinement defaults, issue 11).
 
 Simulated sequences (``tracking.synthetic``; rendered once into ``--cache`` and reused): for each camera
-count and seed, the motion ``MOTIONS[seed % len(MOTIONS)]`` with a random shape, random cameras and a
-random heading (so some start with the back to the cameras). Joints are compared exactly (same asset
+count and seed, the motion ``MOTIONS[seed % len(MOTIONS)]`` (``--motions``: built-in names or BVH files,
+a BVH clip looped to the length asked for) with a random shape and random cameras around it, so the
+heading relative to the cameras is random too (some start with the back to the cameras). Joints are compared exactly (same asset
 skeleton); on ``../shared`` dev sequences (``--dev``) after removing each joint's mean offset in the true
 body frame (``tracking.accuracy``). Per sequence: joint error mean / p95 (mm), swapped frames (facing and
 limb), posed-vertex error (mm, simulated only), stature error (mm), re-initialisations, the facing at
@@ -52,6 +53,19 @@ def parse_seeds(text: str) -> list[int]:
     for part in text.split(","):
         a, _, b = part.partition("-")
         out += list(range(int(a), int(b) + 1)) if b else [int(a)]
+    return out
+
+
+def looped_bvh(path: Path, frames: int, fps: float, out: Path) -> Path:
+    """``out``: the BVH clip ``path`` repeated to last at least ``frames`` frames at ``fps``."""
+    lines = path.read_text().splitlines()
+    m = next(i for i, t in enumerate(lines) if t.strip() == "MOTION")
+    n = int(lines[m + 1].split(":")[1])
+    dt = float(lines[m + 2].split(":")[1])
+    rows = [t for t in lines[m + 3:] if t.strip()][:n]
+    reps = int(np.ceil(frames / fps / dt / n)) + 1
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text("\n".join(lines[:m + 1] + [f"Frames: {n * reps}", lines[m + 2]] + rows * reps) + "\n")
     return out
 
 
@@ -157,7 +171,10 @@ def main(argv=None) -> int:
             for cams in (int(c) for c in args.cams.split(",")):
                 for seed in parse_seeds(args.seeds):
                     motion = motions[seed % len(motions)]
-                    jobs.append((f"sim-{cams}cam", cache / f"c{cams}_s{seed}_{motion}_f{args.frames}", True,
+                    name = Path(motion).stem
+                    if motion.endswith(".bvh"):
+                        motion = str(looped_bvh(Path(motion), args.frames, 30.0, cache / "motions" / f"{name}-looped.bvh"))
+                    jobs.append((f"sim-{cams}cam", cache / f"c{cams}_s{seed}_{name}_f{args.frames}", True,
                                  SynthConfig(cams=cams, frames=args.frames, seed=seed, motion=motion)))
         if args.dev or args.no_sim:
             jobs += [(name, REPO.parent / "shared" / "sequences" / name, False, None) for name in DEV]

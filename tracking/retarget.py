@@ -1,8 +1,9 @@
 """Retarget a BVH motion onto a statbody asset's skeleton (for ``statbody synth sequence``); the file is
 read by ``formats.bvh.read_bvh``, whose rotation channels are intrinsic Euler angles in the listed order.
 
-Axes and units: BVH is +Y up with the subject facing +Z (asset (x, y, z) = BVH (x, -z, y)); the skeleton
-is scaled so that its leg length matches the asset's.
+Axes and units: BVH is +Y up with the subject facing +Z (asset (x, y, z) = BVH (x, -z, y)); a file whose
+spine (root -> neck in the first frame) runs along another axis (Z-up exporters, such as MakeHuman's) is
+turned so that this axis is up. The skeleton is scaled so that its leg length matches the asset's.
 
 Retargeting: BVH joints are matched to the asset's roles (root, spine, arm and leg chains from
 ``skeleton_roles``) by common names (Hips/pelvis, LeftUpLeg/thigh/hip_l, LeftLeg/shin/knee_l,
@@ -28,7 +29,7 @@ from .body import skeleton_roles
 
 ROLE_PATTERNS = {
     "shoulder": ("upperarm", "uparm", "humerus", "shldr", r"(^|[^e])arm$", "shoulder"),
-    "elbow": ("forearm", "lowerarm", "elbow", "radius"),
+    "elbow": ("forearm", "lowerarm", "loarm", "elbow", "radius"),
     "wrist": ("hand", "wrist"),
     "hip": ("upleg", "upperleg", "thigh", "femur", r"hip(?!s)"),
     "knee": ("lowerleg", "shin", "knee", "calf", "tibia", r"(^|[^p])leg$"),
@@ -38,9 +39,9 @@ ROLE_PATTERNS = {
 
 def _side(name: str) -> str | None:
     n = name.lower()
-    if "left" in n or re.search(r"(^l[_.]?[a-z])|([_.]l$)|(^l(?=[A-Z]))", name) or re.match(r"^l[A-Z]", name):
+    if "left" in n or re.search(r"(^l[_.]?[a-z])|([_.][lL]$)|(^l(?=[A-Z]))", name) or re.match(r"^l[A-Z]", name):
         return "l"
-    if "right" in n or re.search(r"(^r[_.]?[a-z])|([_.]r$)", name) or re.match(r"^r[A-Z]", name):
+    if "right" in n or re.search(r"(^r[_.]?[a-z])|([_.][rR]$)", name) or re.match(r"^r[A-Z]", name):
         return "r"
     return None
 
@@ -49,15 +50,19 @@ def _strip_side(name: str) -> str:
     n = name.lower()
     if "left" in n or "right" in n:
         return n.replace("left", "").replace("right", "").strip("_.")
-    return re.sub(r"(^[lr][_.]?)|([_.][lr]$)", "", n)
+    if re.search(r"[_.][lr]$", n):  # a side suffix (UpArm_L): the name's first letter is not a side
+        return n[:-2]
+    return re.sub(r"^[lr][_.]?", "", n)
 
 
 def match_joints(names: list[str]) -> dict[str, int]:
     """BVH joint index for each role key ('root', 'spine_top', 'shoulder_l', 'elbow_l', ... )."""
     found: dict[str, int] = {}
+    order = sorted(range(len(names)), key=lambda j: names[j].startswith("_"))  # helper joints (__UpLeg_L) last
     for role, pats in ROLE_PATTERNS.items():
         for pat in pats:  # patterns in priority order
-            for j, nm in enumerate(names):
+            for j in order:
+                nm = names[j]
                 side = _side(nm)
                 if side is None:
                     continue
@@ -87,8 +92,17 @@ def retarget_bvh(asset: BodyAsset, path: str | Path, frames: int, fps: float, sh
     needed = [f"{r}_{s}" for r in ("hip", "knee", "shoulder", "elbow") for s in "lr"] + ["spine_top"]
     missing = [k for k in needed if k not in found]
     if missing:
-        raise ValueError(f"{path}: cannot match BVH joints for {', '.join(missing)} (joints: {', '.join(bvh['names'])})")
-    src = bvh_positions(bvh) @ Y_UP_FROM_ASSET  # BVH (x, y, z) -> asset (x, -z, y), the inverse rotation
+        raise ValueError(f"{path}: cannot match BVH joints for {', '.join(missing)} (joints: {', '.join(bvh.names)})")
+    src = bvh_positions(bvh)
+    spine = src[0, found["spine_top"]] - src[0, found["root"]]
+    k = int(np.argmax(np.abs(spine)))
+    if k == 1 and spine[1] > 0:  # the BVH convention: +Y up
+        src = src @ Y_UP_FROM_ASSET  # BVH (x, y, z) -> asset (x, -z, y), the inverse rotation
+    else:  # another up axis: the smallest rotation taking it to +Z
+        axis = np.zeros(3)
+        axis[k] = np.sign(spine[k])
+        R = Rotation.align_vectors([[0.0, 0.0, 1.0]], [axis])[0].as_matrix()
+        src = src @ R.T
     n_src = src.shape[0]
     idx = np.minimum(np.round(np.arange(frames) / fps / bvh.frame_time).astype(int), n_src - 1)
     idx = idx[: int(np.searchsorted(idx, n_src - 1, side="right"))] if idx[-1] >= n_src - 1 else idx
