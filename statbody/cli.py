@@ -222,6 +222,10 @@ def add_track(sub) -> None:
     p.add_argument("--recheck-every", type=int, default=4, metavar="N",
                    help="every N frames check the silhouette overlap and, when it got worse, re-search the arms "
                    "(0 = never; 2 recovers 2-camera arms more often at a higher cost per frame, docs/tracking.md; default: %(default)s)")
+    p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
+                   help="after the last frame, smooth the per-frame fits over the sequence (robust to single bad frames, "
+                   "joint limits kept) and pool one shape over it; the files then hold the refined motion and track.npz "
+                   "the per-frame fits as raw_*. --no-refine: the per-frame results as a live tracker has them (default: on)")
     p.add_argument("--solver", choices=["lm", "paper"], default="lm",
                    help="lm: Levenberg-Marquardt over pose and shape; paper: LM on pose + Tarumi et al.'s delta b = sum F_j e_j (default: %(default)s)")
     p.add_argument("--distance", choices=["edt", "chamfer", "fmm"], default="chamfer", help="distance transform: exact EDT (OpenCV), its 5x5 chamfer approximation (~2.5x faster, within 0.1 px near the contour) or fast marching (scikit-fmm) (default: %(default)s)")
@@ -255,7 +259,7 @@ def run_track(args) -> int:
     cams = tuple(c.strip() for c in args.cameras.split(",") if c.strip()) if args.cameras else None
     config = TrackConfig(dof=args.dof, shape=not args.no_shape, distance=args.distance, contour=args.contour,
                          cameras=cams, background=args.background, freeze_shape_after=args.freeze_shape_after,
-                         recheck_every=args.recheck_every,
+                         recheck_every=args.recheck_every, refine=args.refine,
                          max_frames=args.max_frames, fps=args.fps, overlays=args.overlays, fit=fit)
     with _mapper(args) as mapper:
         results = track(args.seq_dir, args.out, args.asset, config, rig_file=args.rig, overwrite=args.overwrite,

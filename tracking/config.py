@@ -50,7 +50,7 @@ class TrackConfig:
         bad frames; one shape pooled over the sequence); the files then hold the refined motion, and
         ``track.npz`` the per-frame fits as ``raw_*``. Off: the per-frame results as a live tracker has them.
     refine_cutoff_hz: half-power frequency of the refinement's smoothing (Hz at the capture rate).
-    refine_outlier: Huber threshold of the refinement's robust weights (robust standard deviations).
+    refine_outlier: scale of the refinement's Cauchy weights (robust standard deviations).
     refine_iterations: reweighting passes of the refinement.
     velocity: constant-velocity prediction factor (0 = the previous frame).
     shape_memory: per-frame decay of the accumulated shape information.

@@ -8,10 +8,10 @@ Pose (translation, global rotation, joint angles): per parameter the trajectory 
 
 over the per-frame fits ``z`` (a constant-acceleration prior: the second difference penalised), i.e.
 a zero-phase low-pass filter whose half-power frequency is ``refine_cutoff_hz``:
-``lambda = 1 / (2 - 2 cos(2 pi f_c / fps))^2``. The weights are robust (iteratively reweighted, Huber
-at ``refine_outlier`` robust standard deviations of each parameter's residuals), so one bad frame (an
-arm swung the wrong way, a leg on the wrong side) is pulled to its neighbours instead of bending the
-trajectory; frames without a fit (lost) have weight 0 and are interpolated, poor frames count a
+``lambda = (sqrt(2) - 1) / (2 - 2 cos(2 pi f_c / fps))^2`` (the gain is ``1 / (1 + lambda (2 - 2 cos w)^2)``). The weights are robust (iteratively reweighted, Cauchy
+with scale ``refine_outlier`` robust standard deviations of each parameter's residuals), so one bad
+frame (an arm swung the wrong way, a leg on the wrong side) is pulled to its neighbours instead of
+bending the trajectory; frames without a fit (lost) have weight 0 and are interpolated, poor frames count a
 quarter. All parameters are solved at once: one banded symmetric solve (LAPACK ``pbsv`` through
 ``scipy.linalg.solveh_banded``) of the stacked pentadiagonal systems, O(F P). Joint angles are then
 projected onto the joint limits.
@@ -61,7 +61,7 @@ class Refined:
 def smoothing_weight(cutoff_hz: float, fps: float) -> float:
     """``lambda`` of a second-difference smoother with half-power frequency ``cutoff_hz`` at ``fps``."""
     w = 2.0 * np.pi * min(cutoff_hz / fps, 0.5)
-    return float(1.0 / (2.0 - 2.0 * np.cos(w)) ** 2)
+    return float((np.sqrt(2.0) - 1.0) / (2.0 - 2.0 * np.cos(w)) ** 2)
 
 
 def smooth(z: np.ndarray, w: np.ndarray, lam: np.ndarray) -> np.ndarray:
@@ -86,8 +86,9 @@ def smooth(z: np.ndarray, w: np.ndarray, lam: np.ndarray) -> np.ndarray:
 
 def robust_smooth(z: np.ndarray, w0: np.ndarray, lam: np.ndarray, k: float, floor: np.ndarray,
                   iterations: int) -> tuple[np.ndarray, np.ndarray]:
-    """``smooth`` with Huber weights (threshold ``k`` robust standard deviations of each column's
-    residuals, at least ``floor`` (C,)), reweighted ``iterations`` times: (smoothed (F, C), weights (F, C))."""
+    """``smooth`` with Cauchy weights ``1 / (1 + (r / (k sigma))^2)`` (``sigma``: each column's robust
+    standard deviation of the residuals, at least ``floor`` (C,)), reweighted ``iterations`` times:
+    (smoothed (F, C), weights (F, C)). The Cauchy weight lets a gross outlier go almost entirely."""
     w = w0.copy()
     s = smooth(z, w, lam)
     for _ in range(iterations):
@@ -95,7 +96,7 @@ def robust_smooth(z: np.ndarray, w0: np.ndarray, lam: np.ndarray, k: float, floo
         used = w0 > 0
         mad = np.array([np.median(r[used[:, c], c]) if used[:, c].any() else 0.0 for c in range(z.shape[1])])
         sigma = np.maximum(1.4826 * mad, floor)
-        w = w0 * np.minimum(1.0, k * sigma / np.maximum(r, 1e-12))
+        w = w0 / (1.0 + (r / (k * sigma)) ** 2)
         s = smooth(z, w, lam)
     return s, np.where(w0 > 0, w / np.maximum(w0, 1e-12), 0.0)
 
