@@ -28,9 +28,11 @@ LATERAL_PAIRS = (("shoulder_l", "shoulder_r"), ("hip_l", "hip_r"))
 @dataclass(frozen=True)
 class JointAccuracy:
     """Per frame (F,): ``error_m`` mean joint distance (m), ``facing_swap`` (shoulder or hip left -> right
-    against the truth's), ``limb_swap`` (a limb pair crossed); ``joints``: the names compared."""
+    against the truth's), ``limb_swap`` (a limb pair crossed); ``joint_error_m`` (F, J) each joint's
+    distance; ``joints``: the names compared (J)."""
 
     error_m: np.ndarray
+    joint_error_m: np.ndarray
     facing_swap: np.ndarray
     limb_swap: np.ndarray
     joints: tuple[str, ...]
@@ -46,7 +48,8 @@ class JointAccuracy:
         return {"joint_error_mm": float(e.mean()), "joint_error_mm_median": float(np.median(e)),
                 "joint_error_mm_p95": float(np.percentile(e, 95)), "joint_error_mm_max": float(e.max()),
                 "swapped_frames": int(self.swapped.sum()), "facing_swap_frames": int(self.facing_swap.sum()),
-                "limb_swap_frames": int(self.limb_swap.sum())}
+                "limb_swap_frames": int(self.limb_swap.sum()),
+                "per_joint_mm": {n: round(float(v), 1) for n, v in zip(self.joints, 1000.0 * self.joint_error_m.mean(axis=0))}}
 
 
 def body_frames(joints: np.ndarray, index: dict[str, int]) -> np.ndarray:
@@ -79,7 +82,7 @@ def joint_accuracy(true: np.ndarray, true_names, est: np.ndarray, est_names, rem
         R = body_frames(T, idx)  # (F, 3, 3)
         local = np.einsum("fji,fkj->fki", R, E - T)  # R^T (e - t) per joint
         E_cmp = E - np.einsum("fij,kj->fki", R, local.mean(axis=0))
-    error = np.linalg.norm(E_cmp - T, axis=2).mean(axis=1)
+    per_joint = np.linalg.norm(E_cmp - T, axis=2)
     facing = np.zeros(T.shape[0], dtype=bool)
     for a, b in LATERAL_PAIRS:
         if a in idx and b in idx:
@@ -91,4 +94,4 @@ def joint_accuracy(true: np.ndarray, true_names, est: np.ndarray, est_names, rem
             straight = np.linalg.norm(ea - ta, axis=1) + np.linalg.norm(eb - tb, axis=1)
             crossed = np.linalg.norm(ea - tb, axis=1) + np.linalg.norm(eb - ta, axis=1)
             limb |= crossed < straight - limb_margin_m
-    return JointAccuracy(error, facing, limb, common)
+    return JointAccuracy(per_joint.mean(axis=1), per_joint, facing, limb, common)

@@ -104,9 +104,12 @@ def retarget_bvh(asset: BodyAsset, path: str | Path, frames: int, fps: float, sh
         R = Rotation.align_vectors([[0.0, 0.0, 1.0]], [axis])[0].as_matrix()
         src = src @ R.T
     n_src = src.shape[0]
-    idx = np.minimum(np.round(np.arange(frames) / fps / bvh.frame_time).astype(int), n_src - 1)
-    idx = idx[: int(np.searchsorted(idx, n_src - 1, side="right"))] if idx[-1] >= n_src - 1 else idx
-    src = src[idx]
+    at = np.arange(frames) / fps / bvh.frame_time  # BVH frame of each output frame, interpolated (nearest
+    at = np.minimum(at[at <= n_src - 1 + 1e-3], n_src - 1)  # frames would repeat one in four from 24 to 30 fps)
+    i0 = np.minimum(np.floor(at).astype(int), n_src - 1)
+    i1 = np.minimum(i0 + 1, n_src - 1)
+    a = (at - i0)[:, None, None]
+    src = (1.0 - a) * src[i0] + a * src[i1]
     F = src.shape[0]
     roles = skeleton_roles(asset)
     v_rest = asset.shaped_vertices(shape)
