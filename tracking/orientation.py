@@ -73,6 +73,9 @@ def skeleton_mirror(asset: BodyAsset) -> SkeletonMirror:
         raise ValueError("the skeleton is not left/right symmetric (no one-to-one mirror joints)")
     O = asset.rest_frames
     maps = -np.einsum("kji,jl,klm->kim", O[partner], S, O)  # O_partner^T (-S) O_j
+    snapped = np.round(maps)
+    if np.abs(maps - snapped).max() < 0.05:  # mirrored rest frames: each axis maps to one axis (up to sign)
+        maps = snapped
     return SkeletonMirror(partner, maps, lat, up)
 
 
