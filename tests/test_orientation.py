@@ -83,7 +83,7 @@ def test_mirrored_hypothesis_is_rejected_by_the_silhouettes(asset, tmp_path):
         return orientation.start(f, views, sils, fitter.fit(views, start, None, shape=False, iterations=config.init_iterations))
 
     def accuracy(params):
-        return joint_accuracy(gt["joints"][f:f + 1], gt["joint_names"], model.kinematics(params).pos[None], asset.joint_names)
+        return joint_accuracy(model.kinematics(params).pos[None], asset.joint_names, gt["joints"][f:f + 1], gt["joint_names"], "exact")
 
     true = model.params_from_pose(gt["translations"][f], gt["poses"][f], gt["shape"])
     mirror = skeleton_mirror(asset)
@@ -93,8 +93,8 @@ def test_mirrored_hypothesis_is_rejected_by_the_silhouettes(asset, tmp_path):
     back = test_from(reflect(model, mirror, true))
     assert back.record.decision == "switched", back.record
     before, after = accuracy(reflect(model, mirror, true)), accuracy(back.res.params)
-    assert before.facing_swap[0] and not after.facing_swap[0]
-    assert after.error_m[0] < 0.5 * before.error_m[0], (after.error_m, before.error_m)
+    assert before.swapped[0] and not after.swapped[0]
+    assert after.mean_mm < 0.5 * before.mean_mm, (after.mean_mm, before.mean_mm)
 
 
 def test_rival_window_rejects_a_mirrored_start_over_time(asset, tmp_path, monkeypatch):
@@ -124,8 +124,8 @@ def test_rival_window_rejects_a_mirrored_start_over_time(asset, tmp_path, monkey
     assert 0 < switched < config.orientation_window and decisions[:switched] == ["rewritten"] * switched, decisions
     gt = np.load(seq / "gt.npz")
     tr = np.load(tmp_path / "out" / "track.npz")
-    acc = joint_accuracy(gt["joints"], gt["joint_names"], tr["raw_joints"], tr["joint_names"])
-    assert not acc.facing_swap.any(), np.flatnonzero(acc.facing_swap)
+    acc = joint_accuracy(tr["raw_joints"], tr["joint_names"], gt["joints"], gt["joint_names"], "exact")
+    assert acc.swapped_frames == 0, np.flatnonzero(acc.swapped)
 
 
 @pytest.mark.slow
@@ -138,11 +138,11 @@ def test_walk_that_starts_with_the_back_to_the_cameras(asset, tmp_path, seed):
     track_sequence(seq, tmp_path / "out", asset, TrackConfig(), overwrite=True, progress=False)
     gt = np.load(seq / "gt.npz")
     tr = np.load(tmp_path / "out" / "track.npz")
-    acc = joint_accuracy(gt["joints"], gt["joint_names"], tr["joints"], tr["joint_names"])
-    assert not acc.facing_swap.any() and not acc.limb_swap.any(), np.flatnonzero(acc.swapped)
-    assert acc.error_m.mean() < 0.040, acc.summary()
-    raw = joint_accuracy(gt["joints"], gt["joint_names"], tr["raw_joints"], tr["joint_names"])
-    assert not raw.facing_swap.any()
+    acc = joint_accuracy(tr["joints"], tr["joint_names"], gt["joints"], gt["joint_names"], "exact")
+    assert acc.swapped_frames == 0 and acc.limb_swapped_frames == 0, (np.flatnonzero(acc.swapped), np.flatnonzero(acc.limbs_swapped))
+    assert acc.mean_mm < 40.0, acc.to_json()
+    raw = joint_accuracy(tr["raw_joints"], tr["joint_names"], gt["joints"], gt["joint_names"], "exact")
+    assert raw.swapped_frames == 0
     metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
     first = metrics["per_frame"][0]["orientation"]
     assert first["test"]["kind"] == "reflect" and first["facing_deg"] is not None

@@ -1,18 +1,24 @@
-"""Joint accuracy and orientation of a track against ground truth joints (evaluation only; the tracker
-never reads ground truth).
+"""Joint accuracy and orientation of a track against the truth: joint error and swapped frames.
 
-``joint_accuracy`` compares estimated joints with true ones, joint by joint where the names agree:
+Joints are compared by name (statbody's ``pelvis``, ``neck``, ``head``, ``shoulder_l`` ... ``ankle_r``, the
+names of ``../shared/sequences`` too). Two ways, as ``../shared/sequences/README.md`` prescribes:
 
-- joint error (m): per frame the mean distance over the common joints. For the same skeleton (our
-  simulator's sequences) the distances are exact; with ``remove_offset`` (the ``../shared/sequences``
-  truth, another skeleton's joint definitions) each joint's mean offset, expressed in the true body
-  frame, is removed first, as ``../shared/sequences/README.md`` prescribes (body frame per frame:
-  lateral = hip_r - hip_l (the subject's right), up = pelvis -> neck, forward = up x right);
-- front/back or left/right swap per frame: the estimated shoulder_l -> shoulder_r or hip_l -> hip_r
-  vector points against the truth's (negative dot product);
-- limb swap per frame: for a left/right pair of limb joints (elbows, wrists, knees, ankles) the crossed
-  assignment (estimated left at the true right and vice versa) is closer than the straight one by more
-  than ``limb_margin_m`` (summed over the pair): a leg or arm tracked on the wrong side.
+- ``exact``: the truth comes from the same skeleton (statbody's simulator renders the asset), so the
+  error is the plain distance between estimated and true joint positions;
+- ``offset``: the truth comes from another skeleton whose joints sit elsewhere inside the body, so each
+  joint's mean offset is removed first, expressed in the true body frame of each frame (lateral =
+  hip_l - hip_r, up = pelvis -> neck of the true joints): error = ``|d_f - mean_f(d_f)|`` with
+  ``d_f = B_f^T (est_f - true_f)``.
+
+A frame is **swapped** when the estimated shoulder or hip left -> right vector points against the
+truth's (more than 90 degrees apart): the body is tracked facing backwards (front/back) or with its
+sides exchanged (left/right, a mirror image), which the outline and the surface error barely show.
+A frame has a **limb swap** when, for a left/right pair of limb joints (elbows, wrists, knees,
+ankles), the crossed assignment (the estimated left one at the true right one and vice versa) is closer
+than the straight one by more than ``LIMB_MARGIN_M`` summed over the pair, on the compared (offset-free)
+positions: an arm swung forward for backward, or the legs crossed, with the body facing the right way.
+It is not a swap by the definition above (the shoulders and hips are right), and is counted apart.
+Arrays: joints (F, J, 3) metres; frames where the estimate is missing (NaN) are left out.
 """
 
 from __future__ import annotations
@@ -21,77 +27,108 @@ from dataclasses import dataclass
 
 import numpy as np
 
+MODES = ("exact", "offset")
 LIMB_PAIRS = (("elbow_l", "elbow_r"), ("wrist_l", "wrist_r"), ("knee_l", "knee_r"), ("ankle_l", "ankle_r"))
-LATERAL_PAIRS = (("shoulder_l", "shoulder_r"), ("hip_l", "hip_r"))
+LIMB_MARGIN_M = 0.1
 
 
 @dataclass(frozen=True)
 class JointAccuracy:
-    """Per frame (F,): ``error_m`` mean joint distance (m), ``facing_swap`` (shoulder or hip left -> right
-    against the truth's), ``limb_swap`` (a limb pair crossed); ``joint_error_m`` (F, J) each joint's
-    distance; ``joints``: the names compared (J)."""
+    """Joint error of a track (millimetres) and its swapped frames.
 
-    error_m: np.ndarray
-    joint_error_m: np.ndarray
-    facing_swap: np.ndarray
-    limb_swap: np.ndarray
+    mode: ``exact`` | ``offset`` (module doc); joints: the names compared; per_frame_mm (F,): mean over
+    the joints per frame (NaN where the estimate is missing); mean_mm, p95_mm, max_mm: over the frames;
+    per_joint_mm: mean over the frames per joint; shoulders_swapped, hips_swapped (F,) bool per frame;
+    swapped (F,) bool (either); swapped_frames: their count; limbs_swapped (F,) bool: a limb swap (module
+    doc); limb_swapped_frames: their count.
+    """
+
+    mode: str
     joints: tuple[str, ...]
+    per_frame_mm: np.ndarray
+    mean_mm: float
+    p95_mm: float
+    max_mm: float
+    per_joint_mm: dict
+    shoulders_swapped: np.ndarray
+    hips_swapped: np.ndarray
+    swapped: np.ndarray
+    swapped_frames: int
+    limbs_swapped: np.ndarray
+    limb_swapped_frames: int
 
-    @property
-    def swapped(self) -> np.ndarray:
-        """(F,) bool: frames with any swap."""
-        return self.facing_swap | self.limb_swap
-
-    def summary(self) -> dict:
-        """Mean, median, 95th percentile and max joint error (mm) and the swapped-frame counts."""
-        e = 1000.0 * self.error_m
-        return {"joint_error_mm": float(e.mean()), "joint_error_mm_median": float(np.median(e)),
-                "joint_error_mm_p95": float(np.percentile(e, 95)), "joint_error_mm_max": float(e.max()),
-                "swapped_frames": int(self.swapped.sum()), "facing_swap_frames": int(self.facing_swap.sum()),
-                "limb_swap_frames": int(self.limb_swap.sum()),
-                "per_joint_mm": {n: round(float(v), 1) for n, v in zip(self.joints, 1000.0 * self.joint_error_m.mean(axis=0))}}
+    def to_json(self) -> dict:
+        return {"mode": self.mode, "joints": list(self.joints), "mean_mm": self.mean_mm, "p95_mm": self.p95_mm,
+                "max_mm": self.max_mm, "per_joint_mm": self.per_joint_mm, "swapped_frames": self.swapped_frames,
+                "shoulder_swapped_frames": int(self.shoulders_swapped.sum()), "hip_swapped_frames": int(self.hips_swapped.sum()),
+                "swapped": [int(f) for f in np.flatnonzero(self.swapped)],
+                "limb_swapped_frames": self.limb_swapped_frames, "limbs_swapped": [int(f) for f in np.flatnonzero(self.limbs_swapped)],
+                "per_frame_mm": [None if not np.isfinite(v) else round(float(v), 2) for v in self.per_frame_mm]}
 
 
-def body_frames(joints: np.ndarray, index: dict[str, int]) -> np.ndarray:
-    """(F, 3, 3) right-handed orthonormal body frames of joints (F, J, 3): columns the subject's right,
-    forward and up."""
-    lat = joints[:, index["hip_r"]] - joints[:, index["hip_l"]]
+def body_frames(joints: np.ndarray, index: dict) -> np.ndarray:
+    """(F, 3, 3) body frames, columns (lateral, forward, up): up = pelvis -> neck, lateral = hip_l - hip_r
+    made orthogonal to it, forward = up x lateral (the subject faces it)."""
     up = joints[:, index["neck"]] - joints[:, index["pelvis"]]
-    z = up / np.linalg.norm(up, axis=1, keepdims=True)
-    x = lat - z * (lat * z).sum(axis=1, keepdims=True)
-    x /= np.linalg.norm(x, axis=1, keepdims=True)
-    return np.stack([x, np.cross(z, x), z], axis=2)
+    up /= np.linalg.norm(up, axis=1, keepdims=True)
+    lat = joints[:, index["hip_l"]] - joints[:, index["hip_r"]]
+    lat -= up * (lat * up).sum(axis=1, keepdims=True)
+    lat /= np.linalg.norm(lat, axis=1, keepdims=True)
+    return np.stack([lat, np.cross(up, lat), up], axis=2)
 
 
-def joint_accuracy(true: np.ndarray, true_names, est: np.ndarray, est_names, remove_offset: bool = False,
-                   limb_margin_m: float = 0.1) -> JointAccuracy:
-    """Compare estimated joints ``est`` (F, J', 3) with ``true`` (F, J, 3) (metres) over the joint names
-    both have (see the module docstring)."""
-    ti = {str(n): i for i, n in enumerate(true_names)}
-    ei = {str(n): i for i, n in enumerate(est_names)}
-    common = tuple(n for n in ti if n in ei)
-    if not common:
-        raise ValueError("the estimated and true joints have no joint names in common")
-    T = np.asarray(true, dtype=np.float64)[:, [ti[n] for n in common]]
-    E = np.asarray(est, dtype=np.float64)[:, [ei[n] for n in common]]
-    if T.shape[0] != E.shape[0]:
-        raise ValueError(f"{E.shape[0]} estimated frames for {T.shape[0]} true ones")
-    idx = {n: i for i, n in enumerate(common)}
-    E_cmp = E
-    if remove_offset:
-        R = body_frames(T, idx)  # (F, 3, 3)
-        local = np.einsum("fji,fkj->fki", R, E - T)  # R^T (e - t) per joint
-        E_cmp = E - np.einsum("fij,kj->fki", R, local.mean(axis=0))
-    per_joint = np.linalg.norm(E_cmp - T, axis=2)
-    facing = np.zeros(T.shape[0], dtype=bool)
-    for a, b in LATERAL_PAIRS:
-        if a in idx and b in idx:
-            facing |= ((E[:, idx[b]] - E[:, idx[a]]) * (T[:, idx[b]] - T[:, idx[a]])).sum(axis=1) < 0
-    limb = np.zeros(T.shape[0], dtype=bool)
+def _reversed(est: np.ndarray, true: np.ndarray, index_e: dict, index_t: dict, left: str, right: str) -> np.ndarray:
+    a = est[:, index_e[left]] - est[:, index_e[right]]
+    b = true[:, index_t[left]] - true[:, index_t[right]]
+    return (a * b).sum(axis=1) < 0.0
+
+
+def joint_accuracy(est: np.ndarray, est_names, true: np.ndarray, true_names, mode: str) -> JointAccuracy:
+    """Joint error and swapped frames of estimated joints ``est`` (F, J, 3) named ``est_names`` against
+    the truth ``true`` (F, K, 3) named ``true_names`` (``mode``: module doc). Needs pelvis, neck and both
+    shoulders and hips among the common names."""
+    if mode not in MODES:
+        raise ValueError(f"unknown joint comparison {mode!r}; expected one of {', '.join(MODES)}")
+    est_names, true_names = [str(n) for n in est_names], [str(n) for n in true_names]
+    if est.shape[0] != true.shape[0]:
+        raise ValueError(f"the track has {est.shape[0]} frames, the truth {true.shape[0]}")
+    common = [n for n in true_names if n in est_names]
+    needed = {"pelvis", "neck", "shoulder_l", "shoulder_r", "hip_l", "hip_r"}
+    if not needed <= set(common):
+        raise ValueError(f"joints {', '.join(sorted(needed - set(common)))} are not in both the track and the truth")
+    ie, it = {n: i for i, n in enumerate(est_names)}, {n: i for i, n in enumerate(true_names)}
+    e = np.asarray(est, dtype=np.float64)[:, [ie[n] for n in common]]
+    t = np.asarray(true, dtype=np.float64)[:, [it[n] for n in common]]
+    ok = np.isfinite(e).all(axis=(1, 2))
+    d = e - t
+    index = {n: i for i, n in enumerate(common)}
+    if mode == "offset":
+        B = body_frames(np.asarray(true, dtype=np.float64), it)
+        local = np.einsum("fki,fjk->fji", B, d)  # B^T d per joint
+        local -= np.nanmean(np.where(ok[:, None, None], local, np.nan), axis=0)
+        d = local
+    err = np.linalg.norm(d, axis=2) * 1000.0  # (F, J) mm
+    err[~ok] = np.nan
+    per_frame = np.full(len(ok), np.nan)
+    per_frame[ok] = err[ok].mean(axis=1)
+    good = per_frame[ok]
+    sh = _reversed(np.asarray(est, float), np.asarray(true, float), ie, it, "shoulder_l", "shoulder_r") & ok
+    hp = _reversed(np.asarray(est, float), np.asarray(true, float), ie, it, "hip_l", "hip_r") & ok
+    swapped = sh | hp
+    compared = t + (np.einsum("fij,fkj->fki", body_frames(np.asarray(true, dtype=np.float64), it), d) if mode == "offset" else d)
+    limbs = np.zeros(len(ok), dtype=bool)
     for a, b in LIMB_PAIRS:
-        if a in idx and b in idx:
-            ea, eb, ta, tb = E_cmp[:, idx[a]], E_cmp[:, idx[b]], T[:, idx[a]], T[:, idx[b]]
+        if a in index and b in index:
+            ea, eb, ta, tb = compared[:, index[a]], compared[:, index[b]], t[:, index[a]], t[:, index[b]]
             straight = np.linalg.norm(ea - ta, axis=1) + np.linalg.norm(eb - tb, axis=1)
             crossed = np.linalg.norm(ea - tb, axis=1) + np.linalg.norm(eb - ta, axis=1)
-            limb |= crossed < straight - limb_margin_m
-    return JointAccuracy(per_joint.mean(axis=1), per_joint, facing, limb, common)
+            limbs |= crossed < straight - LIMB_MARGIN_M
+    limbs &= ok
+    return JointAccuracy(
+        mode=mode, joints=tuple(common), per_frame_mm=per_frame,
+        mean_mm=float(good.mean()) if good.size else float("nan"),
+        p95_mm=float(np.percentile(good, 95)) if good.size else float("nan"),
+        max_mm=float(good.max()) if good.size else float("nan"),
+        per_joint_mm={n: float(err[ok, j].mean()) if ok.any() else float("nan") for j, n in enumerate(common)},
+        shoulders_swapped=sh, hips_swapped=hp, swapped=swapped, swapped_frames=int(swapped.sum()),
+        limbs_swapped=limbs, limb_swapped_frames=int(limbs.sum()))
