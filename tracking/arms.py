@@ -18,18 +18,24 @@ from .fit import Fitter
 
 
 def recheck_arms(fitter: Fitter, model: BodyModel, views, sils, cams, res, memory, shape_on: bool,
-                 history: collections.deque, rise: float, iterations: int, screen: int):
+                 history: collections.deque, rise: float, iterations: int, screen: int, outside: float = 1.0):
     """``res``, or a refit from one arm placed another way (``search_arms``) when that explains the
     silhouettes clearly better: brings back an arm the fit has left hidden in front of or behind the body,
-    where the contour terms no longer see it. The search runs only when the ``silhouette_mismatch`` of
+    where the contour terms no longer see it. Every arm is searched when the ``silhouette_mismatch`` of
     ``res`` exceeds ``rise`` times the lowest of the recent checks in ``history`` (which gets this
-    check's outcome), so a frame that is explained as well as the recent ones costs one rasterisation;
-    each variant is fitted for ``screen`` steps, the best per arm for the rest of ``iterations``."""
+    check's outcome); otherwise an arm is searched alone when more than ``outside`` of its drawn pixels
+    lie outside the observed silhouettes (``arms_outside``: an arm that has been wrong since the start
+    never makes the mismatch rise). A frame that is explained as well as the recent ones costs two
+    rasterisations per camera; each variant is fitted for ``screen`` steps, the best per arm for the rest
+    of ``iterations``."""
     masks = half_masks(cams, sils)
     score = silhouette_mismatch(fitter, res.params, cams, masks)
-    if history and score > rise * min(history):
+    arms = None
+    if not (history and score > rise * min(history)):
+        arms = [a for a, v in enumerate(arms_outside(fitter, res.params, cams, masks)) if v > outside]
+    if arms is None or arms:
         best, best_score = search_arms(fitter, model, views, cams, masks, res, iterations, gain=0.85, score=score,
-                                       mirror=False, screen=screen)
+                                       mirror=False, screen=screen, arms=arms)
         if best is not res:
             res, score = fitter.fit(views, best.params, memory, shape=shape_on), best_score
     history.append(score)
@@ -37,14 +43,14 @@ def recheck_arms(fitter: Fitter, model: BodyModel, views, sils, cams, res, memor
 
 
 def search_arms(fitter: Fitter, model: BodyModel, views, cams, masks, res, iterations: int | None, gain: float = 1.0,
-                score: float | None = None, mirror: bool = True, screen: int = 0):
-    """With ``mirror``, both arms swung the other way (``mirrored_swing``), then each arm in turn: fit
-    (pose only, ``iterations``; None = the fitter's) from each of its ``arm_variants`` and keep the first
-    result whose ``silhouette_mismatch`` is below ``gain`` times the best so far (``score``: that of
-    ``res``, when known). With ``screen`` > 0 every variant is fitted for ``screen`` steps and only the
-    best-overlapping one for the rest. Returns the best FitResult and its mismatch. An arm swung the wrong
-    way (forward for backward) or hidden in front of the torso is a local minimum of the contour terms,
-    not of the overlap."""
+                score: float | None = None, mirror: bool = True, screen: int = 0, arms: list[int] | None = None):
+    """With ``mirror``, both arms swung the other way (``mirrored_swing``), then each arm in turn (those in
+    ``arms``; None = all): fit (pose only, ``iterations``; None = the fitter's) from each of its
+    ``arm_variants`` and keep the first result whose ``silhouette_mismatch`` is below ``gain`` times the
+    best so far (``score``: that of ``res``, when known). With ``screen`` > 0 every variant is fitted for
+    ``screen`` steps and only the best-overlapping one for the rest. Returns the best FitResult and its
+    mismatch. An arm swung the wrong way (forward for backward) or hidden in front of the torso is a
+    local minimum of the contour terms, not of the overlap."""
     best = res
     best_score = silhouette_mismatch(fitter, res.params, cams, masks) if score is None else score
     if mirror:
@@ -53,7 +59,7 @@ def search_arms(fitter: Fitter, model: BodyModel, views, cams, masks, res, itera
         if sc < gain * best_score:
             best, best_score = r, sc
     rest = max((iterations or fitter.config.iterations) - screen, 1) if screen else iterations
-    for arm in range(len(skeleton_roles(model.asset).arms)):
+    for arm in range(len(skeleton_roles(model.asset).arms)) if arms is None else arms:
         trials = arm_variants(model, best.params, arm)
         if screen:  # a few steps from every variant, the rest only from the one that overlaps best
             fits = [fitter.fit(views, t, None, shape=False, iterations=screen) for t in trials]
@@ -93,6 +99,29 @@ def silhouette_mismatch(fitter: Fitter, params: np.ndarray, cams: list[Camera], 
     return wrong / seen if seen else math.inf
 
 
+def arms_outside(fitter: Fitter, params: np.ndarray, cams: list[Camera], masks: list, scale: float = 0.5) -> np.ndarray:
+    """(n_arms,) per arm of ``skeleton_roles(asset).arms`` the fraction of its drawn pixels (the proxy
+    mesh's triangles skinned mostly to the arm's joints, rasterised in every camera with a mask) that lie
+    outside the observed ``masks`` (as in ``silhouette_mismatch``); 0 for an arm drawn nowhere."""
+    model = fitter.model
+    v = model.skin(model.kinematics(params), fitter.proxy).vertices
+    dominant = fitter.proxy.dominant_joint[fitter.topo.faces]  # (n_faces, 3)
+    chains = skeleton_roles(model.asset).arms
+    faces = [fitter.topo.faces[np.isin(dominant, chain).all(axis=1)] for chain in chains]
+    out, drawn = np.zeros(len(chains)), np.zeros(len(chains))
+    for cam, mask in zip(cams, masks):
+        if mask is None:
+            continue
+        uv, front = cam.project(v)
+        if not front.all():
+            continue
+        for a, f in enumerate(faces):
+            d = rasterise(uv, f, mask.shape, scale=scale) > 0
+            drawn[a] += np.count_nonzero(d)
+            out[a] += np.count_nonzero(d & ~mask)
+    return np.where(drawn > 0, out / np.maximum(drawn, 1), 0.0)
+
+
 def _arm_start(model: BodyModel, params: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The asset pose (J, 3) of ``params``, its shape (t,) and the standing pose (J, 3) of that shape."""
     asset = model.asset
@@ -120,8 +149,10 @@ def mirrored_swing(model: BodyModel, params: np.ndarray) -> np.ndarray:
 
 def arm_variants(model: BodyModel, params: np.ndarray, arm: int) -> list[np.ndarray]:
     """Copies of ``params`` with arm ``arm`` (index into ``skeleton_roles(asset).arms``) hanging as in the
-    standing pose, or its upper arm turned forward, backward, sideways and forward-sideways (radians about
-    the shoulder's local x / z)."""
+    standing pose, reaching forward from it (upper arm about horizontal), or its upper arm turned from
+    where it is forward, backward, sideways and forward-sideways (radians about the shoulder's local x /
+    z). The reaching placement is absolute: an arm held forward that the fit has also turned sideways
+    is not reached by turning it further."""
     asset = model.asset
     chain = skeleton_roles(asset).arms[arm]
     s, elbow = chain[:2]
@@ -129,7 +160,9 @@ def arm_variants(model: BodyModel, params: np.ndarray, arm: int) -> list[np.ndar
     lowers = lowering_sign(asset, None, pose, s, elbow, asset.evaluate(None, pose)[1])
     hanging = pose.copy()
     hanging[list(chain)] = rest[list(chain)]
-    out = [hanging]
+    reaching = hanging.copy()
+    reaching[s, 0] += 1.4
+    out = [hanging, reaching]
     for fwd, side in ((0.8, 0.0), (-0.7, 0.0), (0.0, -0.9), (0.8, -0.6)):
         p = pose.copy()
         p[s, 0] += fwd

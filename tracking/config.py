@@ -36,7 +36,8 @@ class TrackConfig:
     recheck_every: every this many frames the fit's silhouette overlap is checked (0 = never) and, when
         it is worse than ``recheck_rise`` times the best of the last 8 checks, the arms are re-searched:
         each variant fitted for ``recheck_screen`` steps, the best per arm for the rest of
-        ``recheck_iterations``.
+        ``recheck_iterations``; otherwise an arm more than ``recheck_outside`` of whose drawn pixels lie
+        outside the silhouettes is searched alone (1 = never).
     orientation_margin: the front/back test (``orientation.Orientation``): a hypothesis whose silhouette
         mismatch (``arms.silhouette_mismatch``: wrong pixels over observed pixels) is lower than the
         other's by more than this wins at once; closer, a rival window opens.
@@ -82,13 +83,14 @@ class TrackConfig:
     recheck_rise: float = 1.1
     recheck_iterations: int = 5
     recheck_screen: int = 2
+    recheck_outside: float = 0.1
     orientation_margin: float = 0.1
     orientation_window: int = 15
     orientation_evidence: float = 0.3
     orientation_check_every: int = 8
     orientation_iterations: int = 10
     refine: bool = True
-    refine_cutoff_hz: float = 4.0
+    refine_cutoff_hz: float = 8.0
     refine_outlier: float = 2.5
     refine_iterations: int = 3
     velocity: float = 0.8

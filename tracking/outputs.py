@@ -52,8 +52,9 @@ class FrameRecord:
 @dataclass
 class TrackLog:
     """What the frame loop gathers over F frames and C cameras: parameters (F, P) (NaN rows = never
-    tracked), contour error (F, C) px, lost (F,) bool, each frame's shape information (F, t, t) (the
-    data part of its shape normal equations; zero = none) and one ``FrameRecord`` per frame."""
+    tracked), contour error (F, C) px, lost (F,) bool, the shape information after each frame (F, t, t)
+    (``ShapeMemory.info``: the decayed information of the earlier frames plus this frame's; zero = the
+    frame did not inform the shape) and one ``FrameRecord`` per frame."""
 
     params: np.ndarray
     contour_error: np.ndarray

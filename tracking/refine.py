@@ -20,10 +20,12 @@ The global rotation is smoothed in a chart without wrap-around: the heading abou
 (unwrapped, so a turn through 180 degrees or several full turns stays continuous) and the remaining
 tilt as a rotation vector relative to the first tracked frame's.
 
-Shape: one shape for the whole sequence, the per-frame shape estimates pooled by their information
-(the data part of each frame's shape normal equations, ``FitResult.shape_info``):
-``b = (sum_f I_f)^-1 sum_f I_f b_f`` over the frames that informed the shape; the translation is
-corrected so that each frame's root joint stays where the fit put it.
+Shape: one shape for the whole sequence, the per-frame shape estimates pooled by the information each
+stands on: ``b = (sum_f I_f)^-1 sum_f I_f b_f`` over the frames that informed the shape, with ``I_f``
+the shape information after frame ``f`` (``ShapeMemory.info``: this frame's normal equations plus the
+decayed information of the earlier ones), so the first frames, whose estimate stands on little, count
+little, and the converged part of the sequence counts about evenly; the translation is corrected so
+that each frame's root joint stays where the fit put it.
 """
 
 from __future__ import annotations

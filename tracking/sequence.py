@@ -180,7 +180,7 @@ class Tracker:
         checked = config.recheck_every and f % config.recheck_every == 0
         if checked:
             res = recheck_arms(fitter, self.model, views, sils, self.cams, res, memory, shape_on, self.mismatch,
-                               config.recheck_rise, config.recheck_iterations, config.recheck_screen)
+                               config.recheck_rise, config.recheck_iterations, config.recheck_screen, config.recheck_outside)
         turn = self.orientation.step(f, views, sils, res, self.mismatch[-1] if checked else None, self.x)
         self.prev = self.x
         if turn.prev is not None:  # the track switched to its depth reflection
@@ -245,8 +245,8 @@ def _track(seq_dir: Path, out_dir: Path, asset: BodyAsset, config: TrackConfig, 
         res = fr.fit
         if res is not None:
             log.contour_error[f] = res.contour_error
-            if res.shape_info is not None:
-                log.shape_info[f] = res.shape_info
+            if res.shape_info is not None:  # the shape's information so far (this frame's and the memory's)
+                log.shape_info[f] = tracker.memory.info
         log.lost[f] = fr.status == "lost"
         if fr.params is not None:
             log.params[f] = fr.params
