@@ -27,11 +27,12 @@ def recheck_arms(fitter: Fitter, model: BodyModel, views, sils, cams, res, memor
     lie outside the observed silhouettes (``arms_outside``: an arm that has been wrong since the start
     never makes the mismatch rise). A frame that is explained as well as the recent ones costs two
     rasterisations per camera; each variant is fitted for ``screen`` steps, the best per arm for the rest
-    of ``iterations``."""
+    of ``iterations``. Returns the fit and whether the mismatch rose."""
     masks = half_masks(cams, sils)
     score = silhouette_mismatch(fitter, res.params, cams, masks)
     arms = None
-    if not (history and score > rise * min(history)):
+    rose = bool(history) and score > rise * min(history)
+    if not rose:
         arms = [a for a, v in enumerate(arms_outside(fitter, res.params, cams, masks)) if v > outside]
     if arms is None or arms:
         best, best_score = search_arms(fitter, model, views, cams, masks, res, iterations, gain=0.85, score=score,
@@ -39,7 +40,7 @@ def recheck_arms(fitter: Fitter, model: BodyModel, views, sils, cams, res, memor
         if best is not res:
             res, score = fitter.fit(views, best.params, memory, shape=shape_on), best_score
     history.append(score)
-    return res
+    return res, rose
 
 
 def search_arms(fitter: Fitter, model: BodyModel, views, cams, masks, res, iterations: int | None, gain: float = 1.0,

@@ -43,9 +43,10 @@ class TrackConfig:
         other's by more than this wins at once; closer, a rival window opens.
     orientation_window: frames the depth-reflected rival is tracked beside the fit at most (0 = none).
     orientation_evidence: the summed mismatch difference over a window that decides it early.
-    orientation_check_every: every this many frames the reflection of the fit is tested (0 = only at
-        initialisation).
-    orientation_iterations: fit steps of a tested reflection.
+    orientation_check_every: every this many frames (and whenever the arm check finds the overlap worse)
+        the fit's alternatives are tested (0 = only at initialisation and when the overlap got worse).
+    orientation_iterations: fit steps of a test; orientation_screen: of these, the steps every
+        alternative (the reflection, the legs exchanged) gets before the better one gets the rest.
     refine: the offline refinement pass after the last frame (``tracking.refine``: the per-frame fits
         smoothed over the sequence with a constant-acceleration prior and joint limits, robust to single
         bad frames; one shape pooled over the sequence); the files then hold the refined motion, and
@@ -89,6 +90,7 @@ class TrackConfig:
     orientation_evidence: float = 0.3
     orientation_check_every: int = 8
     orientation_iterations: int = 10
+    orientation_screen: int = 3
     refine: bool = True
     refine_cutoff_hz: float = 8.0
     refine_outlier: float = 2.5

@@ -1,27 +1,27 @@
-"""Orientation that cannot silently flip: the front/back (and left/right limb) hypothesis test.
+"""Orientation that cannot silently flip: the front/back and left/right limb hypothesis test.
 
 Why silhouettes leave it open: a camera that looks at the body along its front-back axis sees the same
 outline of the body and of its depth reflection (the body mirrored through its own coronal plane: facing
 the other way, left and right limbs exchanged, every joint still within its limits). Only views from
 the side tell them apart, and only while the pose is not front/back symmetric: a bent knee (knees bend
 one way, so the reflected body must bend its knee the other way relative to the image), feet pointing
-forward, an arm swung forward. A standing start facing (or backing onto) two cameras is the worst case.
+forward, an arm swung forward, the trunk leaning. A standing start facing (or backing onto) two cameras
+is the worst case. Likewise, at the same facing, a stride seen from the front or back leaves open which
+leg is forward: the legs exchanged (``exchange_legs``) is the second hypothesis.
 
-So the tracker keeps both hypotheses (``Orientation``):
+So the tracker keeps the alternatives (``Orientation``, ``HYPOTHESES``):
 
-- at every (re-)initialisation the depth reflection of the fitted start (``reflect``) is fitted too and
-  compared by the silhouette overlap (``arms.silhouette_mismatch``); unless one is clearly better it is
-  kept alive as a rival track for up to ``window`` frames, each frame fitted from its own prediction,
-  and the evidence (the overlap of both, summed over the frames) decides. When the rival wins, the
-  frames of the window are rewritten with its track (offline outputs are then right from frame 0;
-  live use gets the right orientation from the decision on).
-- the limb swap at a fixed facing: the legs' fore/aft angles exchanged (``exchange_legs``, the left leg
-  forward for the right one), tried at the same moments;
-- later (``check_every`` frames, and on every frame whose overlap got worse) the reflection of the
-  current fit is tested by a short fit: clearly better -> the track switches (a swap the tracker had
-  introduced is undone), about equal -> a rival window opens again.
+- at every (re-)initialisation both alternatives of the fitted start are fitted too and the better one
+  is compared with it by the silhouette overlap (``arms.silhouette_mismatch``); unless one is clearly
+  better it is kept alive as a rival track for up to ``orientation_window`` frames, each frame fitted from
+  its own prediction, and the evidence (the difference of the two mismatches, summed over the frames)
+  decides. When the rival wins, the frames of the window are rewritten with its track (offline outputs
+  are then right from the window's first frame; live use gets the right track from the decision on).
+- later (every ``orientation_check_every`` frames, and on every frame whose overlap got worse) the same
+  test runs on the current fit: clearly better -> the track switches (a swap the tracker had introduced
+  is undone), about equal -> a rival window opens again.
 
-Every decision is logged per frame (``Decision``) and lands in ``metrics.json``.
+Every decision is logged per frame (``OrientationRecord``) and lands in ``metrics.json``.
 """
 
 from __future__ import annotations
@@ -105,6 +105,10 @@ def exchange_legs(model: BodyModel, mirror: SkeletonMirror, params: np.ndarray) 
     return np.clip(model.params_from_pose(params[L.translation], out, params[L.shape]), lo, hi)
 
 
+HYPOTHESES = {"reflect": reflect, "legs": exchange_legs}  # the alternatives tested against a fit
+DISTINCT_M = 0.05  # an alternative is tested only when it moves some joint farther than this (m)
+
+
 def _rotvec(R: np.ndarray) -> np.ndarray:
     import cv2
 
@@ -150,10 +154,11 @@ class OrientationRecord:
 
 @dataclass
 class Rival:
-    """The depth-reflected hypothesis tracked beside the track: its parameters now and one frame before,
-    the frame its window started, the summed evidence and its fitted parameters per frame (to rewrite the
-    window when it wins)."""
+    """A hypothesis tracked beside the track: its ``kind`` (a key of ``HYPOTHESES``), its parameters now
+    and one frame before, the frame its window started, the summed evidence and its fitted parameters per
+    frame (to rewrite the window when it wins)."""
 
+    kind: str
     x: np.ndarray
     prev: np.ndarray
     start: int
@@ -189,30 +194,38 @@ class Orientation:
         self.rival: Rival | None = None
 
     # ------------------------------------------------------------- tests
-    def _reflected_fit(self, views, masks, params: np.ndarray, iterations: int) -> tuple[FitResult, float]:
-        r = self.fitter.fit(views, reflect(self.model, self.mirror, params), None, shape=False, iterations=iterations)
-        return r, silhouette_mismatch(self.fitter, r.params, self.cams, masks)
-
     def _test(self, frame: int, views, sils, res: FitResult, score: float | None, prev: np.ndarray | None,
               record: OrientationRecord, at_start: bool) -> Turn:
-        """Fit the reflection of ``res``; switch to it when clearly better, open a rival window when the
-        two are about equal (and none is open), else keep ``res``."""
+        """Fit the hypotheses (``HYPOTHESES``: the reflection of ``res`` and its legs exchanged) for
+        ``orientation_screen`` steps each, the better one for the rest of the test's steps; switch to it
+        when clearly better, open a rival window when the two are about equal (and none is open), else
+        keep ``res``."""
         cfg = self.config
+        fitter = self.fitter
         masks = half_masks(self.cams, sils)
         if score is None:
-            score = silhouette_mismatch(self.fitter, res.params, self.cams, masks)
-        r, rscore = self._reflected_fit(views, masks, res.params, cfg.init_iterations if at_start else cfg.orientation_iterations)
-        record.test = {"kind": "reflect", "kept": _num(score), "rival": _num(rscore)}
+            score = silhouette_mismatch(fitter, res.params, self.cams, masks)
+        n = cfg.init_iterations if at_start else cfg.orientation_iterations
+        screen = min(cfg.orientation_screen, n)
+        here = self.model.kinematics(res.params).pos
+        starts = [(kind, make(self.model, self.mirror, res.params)) for kind, make in HYPOTHESES.items()]
+        starts = [(kind, x) for kind, x in starts  # an alternative that barely moves a joint is none (legs side by side)
+                  if np.linalg.norm(self.model.kinematics(x).pos - here, axis=1).max() > DISTINCT_M]
+        tried = [(kind, fitter.fit(views, x, None, shape=False, iterations=screen)) for kind, x in starts]
+        kind, r = min(tried, key=lambda t: silhouette_mismatch(fitter, t[1].params, self.cams, masks))
+        if n > screen:
+            r = fitter.fit(views, r.params, None, shape=False, iterations=n - screen)
+        rscore = silhouette_mismatch(fitter, r.params, self.cams, masks)
+        record.test = {"kind": kind, "kept": _num(score), "rival": _num(rscore)}
         gain = rscore - score  # > 0: the track explains the silhouettes better
-        if gain < -cfg.orientation_margin:  # the reflection is clearly better
+        if gain < -cfg.orientation_margin:  # the hypothesis is clearly better
             self.rival = None
             record.decision = "switched" if at_start else "corrected"
             return Turn(r, rscore, r.params, {}, record)
         if gain <= cfg.orientation_margin and cfg.orientation_window > 0 and self.rival is None:
-            self.rival = Rival(r.params, r.params if prev is None else reflect(self.model, self.mirror, prev), frame)
-            self.rival.evidence = gain
-            self.rival.history[frame] = r.params
-            record.rival_evidence = self.rival.evidence
+            rival_prev = r.params if prev is None else HYPOTHESES[kind](self.model, self.mirror, prev)
+            self.rival = Rival(kind, r.params, rival_prev, frame, gain, {frame: r.params})
+            record.rival_evidence = gain
         elif at_start:
             record.decision = "kept"
         return Turn(res, score, None, {}, record)
@@ -226,15 +239,16 @@ class Orientation:
         turn.record.facing_deg = self.heading_deg(turn.res.params)
         return turn
 
-    def step(self, frame: int, views, sils, res: FitResult, score: float | None, prev: np.ndarray) -> Turn:
+    def step(self, frame: int, views, sils, res: FitResult, score: float | None, prev: np.ndarray, rose: bool = False) -> Turn:
         """After the fit ``res`` of a tracked frame (``score``: its mismatch when already computed,
-        ``prev``: the previous frame's parameters): advance the rival and decide, or run the periodic
-        test."""
+        ``prev``: the previous frame's parameters, ``rose``: the arm check found the overlap worse than
+        in the recent checks): advance the rival and decide, or run the test (every
+        ``orientation_check_every`` frames and when the overlap rose)."""
         cfg = self.config
         record = OrientationRecord()
         if self.rival is not None:
             turn = self._advance(frame, views, sils, res, score, record)
-        elif cfg.orientation_check_every and frame % cfg.orientation_check_every == 0:
+        elif rose or (cfg.orientation_check_every and frame % cfg.orientation_check_every == 0):
             turn = self._test(frame, views, sils, res, score, prev, record, at_start=False)
         else:
             turn = Turn(res, score, None, {}, record)
@@ -261,7 +275,7 @@ class Orientation:
         rv.history[frame] = r.params
         rv.evidence += rscore - score
         record.rival_evidence = rv.evidence
-        record.test = {"kind": "rival", "kept": _num(score), "rival": _num(rscore)}
+        record.test = {"kind": "rival " + rv.kind, "kept": _num(score), "rival": _num(rscore)}
         over = frame - rv.start + 1 >= cfg.orientation_window
         if rv.evidence > cfg.orientation_evidence or (over and rv.evidence >= 0):
             self.rival = None

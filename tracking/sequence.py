@@ -178,10 +178,11 @@ class Tracker:
         pred = np.clip(pred, fitter.lower, fitter.upper)
         res = fitter.fit(views, pred, memory, shape=shape_on)
         checked = config.recheck_every and f % config.recheck_every == 0
+        rose = False
         if checked:
-            res = recheck_arms(fitter, self.model, views, sils, self.cams, res, memory, shape_on, self.mismatch,
+            res, rose = recheck_arms(fitter, self.model, views, sils, self.cams, res, memory, shape_on, self.mismatch,
                                config.recheck_rise, config.recheck_iterations, config.recheck_screen, config.recheck_outside)
-        turn = self.orientation.step(f, views, sils, res, self.mismatch[-1] if checked else None, self.x)
+        turn = self.orientation.step(f, views, sils, res, self.mismatch[-1] if checked else None, self.x, rose)
         self.prev = self.x
         if turn.prev is not None:  # the track switched to its depth reflection
             self.prev = turn.prev
