@@ -146,4 +146,4 @@ def test_walk_that_starts_with_the_back_to_the_cameras(asset, tmp_path, seed):
     metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
     first = metrics["per_frame"][0]["orientation"]
     assert first["test"]["kind"] == "reflect" and first["facing_deg"] is not None
-    assert set(metrics["refine"]) >= {"ms_per_frame", "overridden_frames", "joint_change_mm_mean", "stature_m_pooled"}
+    assert set(metrics["refine"]) >= {"ms_per_frame", "overridden_frames", "joint_change_mm_mean", "stature_m_sequence"}

@@ -1,5 +1,5 @@
 """The offline refinement pass (tracking/refine.py): smoothing with outliers, joint limits, turns through
-180 degrees, lost frames, and the pooled shape."""
+180 degrees, lost frames, and one shape for the sequence."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 from formats import load_asset, rodrigues
 from tracking.body import BodyModel
 from tracking.orientation import rest_forward
-from tracking.refine import pooled_shape, refine, smooth, smoothing_weight
+from tracking.refine import refine, smooth, smoothing_weight
 
 UP = np.array([0.0, 0.0, 1.0])
 
@@ -98,18 +98,19 @@ def test_smoother_is_a_low_pass_filter_and_keeps_linear_motion():
     assert gain[0] > 0.97 and abs(gain[1] - 0.5 ** 0.5) < 0.01 and gain[2] < 0.15, gain  # half power at the cut-off
 
 
-def test_pooled_shape_weights_frames_by_their_information():
-    rng = np.random.default_rng(0)
-    t, F = 4, 40
-    b_true = rng.normal(size=t)
-    infos = np.zeros((F, t, t))
-    shapes = np.zeros((F, t))
-    for f in range(F):
-        A = rng.normal(size=(t, t))
-        infos[f] = A @ A.T * (0.1 if f % 2 else 10.0)  # every other frame sees the shape poorly
-        shapes[f] = b_true + rng.multivariate_normal(np.zeros(t), np.linalg.inv(infos[f]))
-    used = np.ones(F, dtype=bool)
-    b = pooled_shape(shapes, infos, used)
-    assert np.linalg.norm(b - b_true) < 0.5 * np.linalg.norm(shapes[-1] - b_true)
-    assert np.linalg.norm(b - b_true) < np.linalg.norm(shapes.mean(axis=0) - b_true)
-    assert pooled_shape(shapes, np.zeros_like(infos), used) is None
+def test_one_shape_for_the_sequence_with_the_root_joints_kept(model):
+    """Every frame gets the final shape estimate; each frame's root joint stays where its fit put it."""
+    L = model.layout
+    true = _true_motion(model, F=30)
+    rng = np.random.default_rng(1)
+    z = true.copy()
+    z[:, L.shape] = np.linspace(0.0, 1.0, 30)[:, None] * rng.normal(size=model.n_shape)  # converging over the frames
+    info = np.zeros((30, model.n_shape, model.n_shape))
+    info[:25] = np.eye(model.n_shape)  # the last five frames did not inform the shape
+    out = refine(model, z, ["tracked"] * 30, info, 30.0, UP, rest_forward(model), cutoff_hz=8.0, outlier=2.5, iterations=3)
+    assert np.allclose(out.shape, z[24, L.shape]) and np.allclose(out.params[:, L.shape], z[24, L.shape])
+    none = refine(model, z, ["tracked"] * 30, np.zeros_like(info), 30.0, UP, rest_forward(model), 8.0, 2.5, 3)
+    assert none.shape is None and np.allclose(none.params[:, L.shape], z[:, L.shape])
+    root = np.stack([model.kinematics(p).pos[model.root] for p in out.params])
+    root_per_frame_shapes = np.stack([model.kinematics(p).pos[model.root] for p in none.params])
+    assert np.abs(root - root_per_frame_shapes).max() < 1e-4  # the same root joints, whatever the shape

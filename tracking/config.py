@@ -49,7 +49,7 @@ class TrackConfig:
         alternative (the reflection, the legs exchanged) gets before the better one gets the rest.
     refine: the offline refinement pass after the last frame (``tracking.refine``: the per-frame fits
         smoothed over the sequence with a constant-acceleration prior and joint limits, robust to single
-        bad frames; one shape pooled over the sequence); the files then hold the refined motion, and
+        bad frames; one shape, the final estimate, for every frame); the files then hold the refined motion, and
         ``track.npz`` the per-frame fits as ``raw_*``. Off: the per-frame results as a live tracker has them.
     refine_cutoff_hz: half-power frequency of the refinement's smoothing (Hz at the capture rate).
     refine_outlier: scale of the refinement's Cauchy weights (robust standard deviations).

@@ -108,7 +108,7 @@ class RefineEffect:
     """What the refinement pass (``tracking.refine``) changed: its CPU ms per frame, the smoother's
     cut-off (Hz), the frames where some pose parameter's fit was overridden (robust weight < 0.5), how
     far it moved the joints (mm; mean and max over frames of each frame's largest joint move, and per
-    frame) and the stature of the pooled shape against the last frame's (m)."""
+    frame) and the stature of the sequence's shape against the last frame's (m)."""
 
     ms_per_frame: float
     cutoff_hz: float
@@ -116,7 +116,7 @@ class RefineEffect:
     joint_change_mm_mean: float
     joint_change_mm_max: float
     joint_change_mm_per_frame: list[float]
-    stature_m_pooled: float | None
+    stature_m_sequence: float | None
     stature_m_last_frame: float | None
 
 
@@ -124,7 +124,7 @@ class RefineEffect:
 class TrackSummary:
     """The outcome of tracking one sequence, as ``metrics.json`` holds it (``to_json``; ``out_dir`` is not
     written). fps: tracker frames per second (median frame time); stature_m: the last estimate (m; with
-    the refinement, that of the pooled shape); shape: the final shape (sigma) or None when never
+    the refinement, that of the sequence's shape); shape: the final shape (sigma) or None when never
     tracked; outputs: files written to ``out_dir``; refine: the refinement's effect (None = off)."""
 
     sequence: str
@@ -199,7 +199,7 @@ def write_outputs(out_dir: Path, seq_dir: Path, asset: BodyAsset, model: BodyMod
                      "raw_joint_angles": raw[:, L.angles], "raw_shape": raw[:, L.shape], "raw_pose": raw_poses,
                      "raw_joints": raw_joints}
             summary.refine = _refine_effect(asset, model, config, refined, joints, raw_joints, raw)
-            summary.stature_m = summary.refine.stature_m_pooled or summary.stature_m
+            summary.stature_m = summary.refine.stature_m_sequence or summary.stature_m
             summary.shape = [float(v) for v in final[-1, L.shape]]
         translation, shapes = final[:, L.translation], final[:, L.shape]
         with atomic_path(out_dir / "track.npz", overwrite) as tmp:
@@ -245,7 +245,7 @@ def _refine_effect(asset: BodyAsset, model: BodyModel, config: TrackConfig, refi
         ms_per_frame=num(1000.0 * refined.seconds / max(len(raw), 1)), cutoff_hz=config.refine_cutoff_hz,
         overridden_frames=refined.overridden_frames(), joint_change_mm_mean=num(move.mean()),
         joint_change_mm_max=num(move.max()), joint_change_mm_per_frame=[num(v) for v in move],
-        stature_m_pooled=num(stature(asset, refined.shape)) if refined.shape is not None else None,
+        stature_m_sequence=num(stature(asset, refined.shape)) if refined.shape is not None else None,
         stature_m_last_frame=num(stature(asset, raw[-1, L.shape])))
 
 

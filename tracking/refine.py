@@ -1,6 +1,6 @@
 """The offline refinement pass (``TrackConfig.refine``, on by default for files; ``--no-refine`` for the
 per-frame results as a live tracker has them): the per-frame solutions smoothed over the whole sequence,
-and the shape pooled over it.
+and one shape for all of it.
 
 Pose (translation, global rotation, joint angles): per parameter the trajectory ``s`` (F,) minimising
 
@@ -20,12 +20,13 @@ The global rotation is smoothed in a chart without wrap-around: the heading abou
 (unwrapped, so a turn through 180 degrees or several full turns stays continuous) and the remaining
 tilt as a rotation vector relative to the first tracked frame's.
 
-Shape: one shape for the whole sequence, the per-frame shape estimates pooled by the information each
-stands on: ``b = (sum_f I_f)^-1 sum_f I_f b_f`` over the frames that informed the shape, with ``I_f``
-the shape information after frame ``f`` (``ShapeMemory.info``: this frame's normal equations plus the
-decayed information of the earlier ones), so the first frames, whose estimate stands on little, count
-little, and the converged part of the sequence counts about evenly; the translation is corrected so
-that each frame's root joint stays where the fit put it.
+Shape: one shape for the whole sequence, the tracker's final estimate (that of the last frame that
+informed the shape, which the shape memory has built from the information of the frames before it),
+for every frame; the translation is corrected so that each frame's root joint stays where the fit put
+it. (Pooling the per-frame estimates instead, weighted by each frame's own information or by the
+information accumulated up to it, was measured over the simulated suite
+(``scripts/eval_tracking_suite.py``) and gave statures 0-0.8 mm worse on average than the final estimate
+in 5 of 6 sets: the estimate keeps converging over the sequence, so an average lags behind it.)
 """
 
 from __future__ import annotations
@@ -47,7 +48,7 @@ STATUS_WEIGHT = {"tracked": 1.0, "initialised": 1.0, "poor": 0.25, "lost": 0.0}
 @dataclass(frozen=True)
 class Refined:
     """The refined sequence: parameters (F, P); the robust weight of each frame's fit per pose parameter
-    (F, n_pose) (1 = it agreed with the smooth trajectory, 0 = ignored); the pooled shape (t,) (None =
+    (F, n_pose) (1 = it agreed with the smooth trajectory, 0 = ignored); the sequence's shape (t,) (None =
     no frame informed the shape, the per-frame shapes are kept); CPU seconds of the pass."""
 
     params: np.ndarray
@@ -128,22 +129,17 @@ def from_chart(heading: np.ndarray, tilt: np.ndarray, q0: np.ndarray, up: np.nda
     return Rotation.from_matrix(R).as_rotvec()
 
 
-def pooled_shape(shapes: np.ndarray, infos: np.ndarray, used: np.ndarray) -> np.ndarray | None:
-    """``(sum I_f)^-1 sum I_f b_f`` over the frames ``used`` (F,) bool, shapes (F, t), infos (F, t, t);
-    None when they carry no shape information."""
-    if not used.any():
-        return None
-    I = infos[used].sum(axis=0)
-    if np.trace(I) <= 0:
-        return None
-    g = np.einsum("fij,fj->i", infos[used], shapes[used])
-    return np.linalg.solve(I + 1e-9 * np.trace(I) * np.eye(I.shape[0]), g)
+def final_shape(shapes: np.ndarray, informed: np.ndarray) -> np.ndarray | None:
+    """The shape (t,) of the last frame that ``informed`` (F,) bool the shape, from ``shapes`` (F, t);
+    None when none did."""
+    idx = np.flatnonzero(informed)
+    return shapes[idx[-1]].copy() if idx.size else None
 
 
 def refine(model: BodyModel, params: np.ndarray, status: list[str], shape_info: np.ndarray, fps: float,
            up: np.ndarray, forward: np.ndarray, cutoff_hz: float, outlier: float, iterations: int) -> Refined:
     """Refine the per-frame parameters ``params`` (F, P) (NaN rows: no fit) with the frames' ``status``,
-    their shape information ``shape_info`` (F, t, t) (zero = none), at ``fps``; ``up`` (3,) world up,
+    their shape information ``shape_info`` (F, t, t) (zero = the frame did not inform the shape), at ``fps``; ``up`` (3,) world up,
     ``forward`` (3,) the rest body's facing (``orientation.rest_forward``). See the module docstring."""
     t0 = time.thread_time()
     L = model.layout
@@ -156,7 +152,7 @@ def refine(model: BodyModel, params: np.ndarray, status: list[str], shape_info: 
     last = np.maximum.accumulate(np.where(have, np.arange(F), -1))  # frames without a fit: the last fit's
     z = params[np.where(last >= 0, last, int(np.flatnonzero(have)[0]))]  # (continuous heading for the chart)
     # one shape for the sequence; the root joint stays where each frame's fit put it
-    shape = pooled_shape(z[:, L.shape], shape_info, have & (np.abs(shape_info).sum(axis=(1, 2)) > 0)) if model.n_shape else None
+    shape = final_shape(z[:, L.shape], have & (np.abs(shape_info).sum(axis=(1, 2)) > 0)) if model.n_shape else None
     if shape is not None:
         root_shift = (model.joint_basis[:, model.root].T @ (z[:, L.shape] - shape).T).T  # (F, 3)
         z[:, L.translation] += root_shift

@@ -9,7 +9,7 @@ any frame after the person was lost) is found by ``initialise.initialise``. The 
 (its information accumulates, ``ShapeMemory``) and can be frozen after N frames.
 
 After the last frame, unless ``TrackConfig.refine`` is off, the offline refinement (``refine.refine``:
-the per-frame fits smoothed over the sequence, the shape pooled over it) gives what the files hold.
+the per-frame fits smoothed over the sequence, one shape for all of it) gives what the files hold.
 Outputs in ``out_dir`` (``outputs.write_outputs``; written atomically, never over existing files unless
 ``overwrite``): ``track.npz``, ``metrics.json``, ``motion.bvh``, ``motion.usda``, optional
 ``overlays/<cam>/*.jpg``, ``stature.png`` and, when the run without shape estimation is done too,
