@@ -13,9 +13,11 @@ So the tracker keeps the alternatives (``Orientation``, ``HYPOTHESES``):
 
 - at every (re-)initialisation both alternatives of the fitted start are fitted too and the better one
   is compared with it by the silhouette overlap (``arms.silhouette_mismatch``); unless one is clearly
-  better it is kept alive as a rival track for up to ``orientation_window`` frames, each frame fitted from
-  its own prediction, and the evidence (the difference of the two mismatches, summed over the frames)
-  decides. When the rival wins, the frames of the window are rewritten with its track (offline outputs
+  better, a reflection is kept alive as a rival track for up to ``orientation_window`` frames, each frame
+  fitted from its own prediction, and the evidence (the difference of the two mismatches, summed over
+  the frames) decides (an undecided legs exchange is dropped: in a short stride, where it is undecided,
+  the two are nearly the same body, and tracking it beside the fit doubled the cost of most frames of a
+  walk). When the rival wins, the frames of the window are rewritten with its track (offline outputs
   are then right from the window's first frame; live use gets the right track from the decision on).
 - later (every ``orientation_check_every`` frames, and on every frame whose overlap got worse) the same
   test runs on the current fit: clearly better -> the track switches (a swap the tracker had introduced
@@ -106,7 +108,8 @@ def exchange_legs(model: BodyModel, mirror: SkeletonMirror, params: np.ndarray) 
 
 
 HYPOTHESES = {"reflect": reflect, "legs": exchange_legs}  # the alternatives tested against a fit
-DISTINCT_M = 0.05  # an alternative is tested only when it moves some joint farther than this (m)
+WINDOWED = ("reflect",)  # the alternatives an undecided test keeps alive as a rival (the others: decided at once)
+DISTINCT_M = 0.1  # an alternative is tested only when it moves some joint farther than this (m)
 
 
 def _rotvec(R: np.ndarray) -> np.ndarray:
@@ -222,7 +225,7 @@ class Orientation:
             self.rival = None
             record.decision = "switched" if at_start else "corrected"
             return Turn(r, rscore, r.params, {}, record)
-        if gain <= cfg.orientation_margin and cfg.orientation_window > 0 and self.rival is None:
+        if gain <= cfg.orientation_margin and kind in WINDOWED and cfg.orientation_window > 0 and self.rival is None:
             rival_prev = r.params if prev is None else HYPOTHESES[kind](self.model, self.mirror, prev)
             self.rival = Rival(kind, r.params, rival_prev, frame, gain, {frame: r.params})
             record.rival_evidence = gain
