@@ -81,7 +81,7 @@ class TrackConfig:
     reinit_after: int = 3
     reinit_backoff_max: int = 48
     recheck_every: int = 4
-    recheck_rise: float = 1.1
+    recheck_rise: float = 1.25
     recheck_iterations: int = 5
     recheck_screen: int = 2
     recheck_outside: float = 0.1
