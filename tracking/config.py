@@ -41,6 +41,8 @@ class TrackConfig:
     orientation_margin: the front/back test (``orientation.Orientation``): a hypothesis whose silhouette
         mismatch (``arms.silhouette_mismatch``: wrong pixels over observed pixels) is lower than the
         other's by more than this wins at once; closer, a rival window opens.
+    orientation_legs_margin: the same for the legs exchanged, which is decided at once (no rival window):
+        it replaces the fit when its mismatch is lower by more than this.
     orientation_window: frames the depth-reflected rival is tracked beside the fit at most (0 = none).
     orientation_evidence: the summed mismatch difference over a window that decides it early.
     orientation_check_every: every this many frames (and whenever the arm check finds the overlap worse)
@@ -86,6 +88,7 @@ class TrackConfig:
     recheck_screen: int = 2
     recheck_outside: float = 0.1
     orientation_margin: float = 0.1
+    orientation_legs_margin: float = 0.025
     orientation_window: int = 15
     orientation_evidence: float = 0.3
     orientation_check_every: int = 8

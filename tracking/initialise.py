@@ -149,9 +149,11 @@ def initial_guesses(model: BodyModel, hull: Hull, up: np.ndarray, shape: np.ndar
 def initialise(fitter: Fitter, model: BodyModel, views, sils, cams, up, shape, config: TrackConfig, memory):
     """Best fitted standing-pose start (params, FitResult) for this frame, or None without silhouettes:
     every heading fitted briefly (pose only), then the ``init_candidates`` best of distinct headings each
-    fitted with the shape and its arms searched (``arms.search_arms``), the best of those by silhouette
-    overlap refined. A brief fit's overlap ranks the headings poorly while an arm is raised or swung
-    (the standing start has it hanging), and the two best are often each other's front/back reflection."""
+    fitted with the shape, its arms searched (``arms.search_arms``) and refined; the best of those by
+    silhouette overlap. A brief fit's overlap ranks the headings poorly while an arm is raised or swung
+    (the standing start has it hanging), the two best are often each other's front/back reflection, and
+    before the last refinement two candidates can still tie (dev-studio-2cam: 0.263 / 0.265 after the
+    arm search, 0.271 / 0.214 after it, the second one right)."""
     hull = visual_hull(cams, sils, up)
     if hull is None:
         return None
@@ -167,11 +169,12 @@ def initialise(fitter: Fitter, model: BodyModel, views, sils, cams, up, shape, c
     for _, _, r in brief:  # the best few whose headings differ by more than 30 degrees
         if len(kept) < config.init_candidates and all(_turn_deg(model, r.params, k.params, up) > 30.0 for k in kept):
             kept.append(r)
-    searched = [search_arms(fitter, model, views, cams, masks,
-                            fitter.fit(views, r.params, None, shape=config.shape, iterations=config.init_iterations), n_it)
-                for r in kept]
-    best, _ = min(searched, key=lambda t: t[1])
-    return fitter.fit(views, best.params, memory, shape=config.shape, iterations=config.init_iterations)
+    finished = []
+    for r in kept:
+        r = fitter.fit(views, r.params, None, shape=config.shape, iterations=config.init_iterations)
+        r, _ = search_arms(fitter, model, views, cams, masks, r, n_it)
+        finished.append(fitter.fit(views, r.params, memory, shape=config.shape, iterations=config.init_iterations))
+    return min(finished, key=score)
 
 
 def _turn_deg(model: BodyModel, a: np.ndarray, b: np.ndarray, up: np.ndarray) -> float:

@@ -221,7 +221,8 @@ class Orientation:
         rscore = silhouette_mismatch(fitter, r.params, self.cams, masks)
         record.test = {"kind": kind, "kept": _num(score), "rival": _num(rscore)}
         gain = rscore - score  # > 0: the track explains the silhouettes better
-        if gain < -cfg.orientation_margin:  # the hypothesis is clearly better
+        margin = cfg.orientation_margin if kind in WINDOWED else cfg.orientation_legs_margin
+        if gain < -margin:  # the hypothesis is clearly better
             self.rival = None
             record.decision = "switched" if at_start else "corrected"
             return Turn(r, rscore, r.params, {}, record)
