@@ -142,6 +142,7 @@ def evaluate_run(seq: Path, run_dir: Path, silhouettes: bool = True) -> dict:
         "swapped_frames": acc.swapped_frames,
         "shoulder_swapped_frames": int(acc.shoulders_swapped.sum()),
         "hip_swapped_frames": int(acc.hips_swapped.sum()),
+        "limb_swapped_frames": acc.limb_swapped_frames,
         "model_iou_mean": float(np.nanmean(model_iou)),
         "model_iou_min": float(np.nanmin(model_iou)),
         "reinitialisations": int(sum(s == "initialised" for s in statuses[1:])),
@@ -152,6 +153,13 @@ def evaluate_run(seq: Path, run_dir: Path, silhouettes: bool = True) -> dict:
         "per_frame_joint_mm": [float(v) for v in acc.per_frame_mm],
         "swapped": [int(f) for f in np.flatnonzero(acc.swapped)],
     }
+    if "raw_joints" in tr.files:  # refined: the per-frame fits too
+        raw = joint_accuracy(tr["raw_joints"], tr["joint_names"], gt["joints"][:F], gt["joint_names"], mode)
+        last = metrics["refine"]["stature_m_last_frame"]
+        out.update(raw_joint_error_mm=raw.mean_mm, raw_joint_error_mm_p95=raw.p95_mm, raw_swapped_frames=raw.swapped_frames,
+                   raw_limb_swapped_frames=raw.limb_swapped_frames,
+                   raw_stature_error_mm=None if last is None else 1000.0 * (last - true_stature),
+                   refine_ms_per_frame=metrics["refine"]["ms_per_frame"])
     if silhouettes:
         config = TrackConfig(silhouette=SilhouetteConfig(**metrics["config"]["silhouette"]),
                              background=metrics["config"].get("background", "auto"),

@@ -204,7 +204,19 @@ def aggregate(results: list[dict], mode: str) -> dict:
             "reinitialisations": int(sum(x["reinitialisations"] for x in runs)),
             "sequences_reinitialised": int(sum(x["reinitialisations"] > 0 for x in runs)),
             "fps_median": float(np.median([x["fps"] for x in runs])),
+            "limb_swapped_frames": int(sum(x["limb_swapped_frames"] for x in runs)),
+            "p95_over_mean_worst": float(np.nanmax(p95 / joint)),
+            "sequences_p95_over_2x_mean": int(np.sum(p95 > 2 * joint)),
         }
+        if all("raw_joint_error_mm" in x for x in runs):  # the refinement on: its per-frame fits too
+            raw = np.array([x["raw_joint_error_mm"] for x in runs])
+            raw_stature = np.array([abs(x["raw_stature_error_mm"]) for x in runs])
+            out[key].update(raw_joint_error_mm_mean=float(np.mean(raw)), raw_joint_error_mm_worst=float(np.max(raw)),
+                            raw_joint_error_mm_p95_mean=float(np.mean([x["raw_joint_error_mm_p95"] for x in runs])),
+                            raw_swapped_frames=int(sum(x["raw_swapped_frames"] for x in runs)),
+                            raw_limb_swapped_frames=int(sum(x["raw_limb_swapped_frames"] for x in runs)),
+                            raw_stature_error_mm_mean_abs=float(np.mean(raw_stature)),
+                            refine_ms_per_frame_max=float(max(x["refine_ms_per_frame"] for x in runs)))
     return out
 
 
@@ -219,6 +231,15 @@ def print_sets(sets: dict, mode: str) -> None:
               f"({s['sequences_with_swaps']:2d}) | {s['silhouette_iou_median']:.3f} {s['silhouette_iou_worst']:.3f} | "
               f"{s['model_iou_mean']:.3f} | {s['reinitialisations']:3d} ({s['sequences_reinitialised']:2d}) | {s['fps_median']:5.1f}",
               flush=True)
+    for key, s in sets.items():
+        line = (f"[{mode}] {key:14s} limb-swapped frames {s['limb_swapped_frames']} | p95 / mean worst {s['p95_over_mean_worst']:.2f} "
+                f"(sequences over 2x: {s['sequences_p95_over_2x_mean']})")
+        if "raw_joint_error_mm_mean" in s:
+            line += (f" | per-frame fits (before the refinement): joints {s['raw_joint_error_mm_mean']:.1f} mm mean, "
+                     f"{s['raw_joint_error_mm_worst']:.1f} worst, p95 {s['raw_joint_error_mm_p95_mean']:.1f} | swapped "
+                     f"{s['raw_swapped_frames']}, limb-swapped {s['raw_limb_swapped_frames']} | stature |mm| "
+                     f"{s['raw_stature_error_mm_mean_abs']:.1f} | refinement <= {s['refine_ms_per_frame_max']:.2f} ms/frame")
+        print(line, flush=True)
 
 
 def track_configs(overrides: list[str], modes: list[str]) -> tuple:

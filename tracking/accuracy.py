@@ -13,6 +13,11 @@ names of ``../shared/sequences`` too). Two ways, as ``../shared/sequences/README
 A frame is **swapped** when the estimated shoulder or hip left -> right vector points against the
 truth's (more than 90 degrees apart): the body is tracked facing backwards (front/back) or with its
 sides exchanged (left/right, a mirror image), which the outline and the surface error barely show.
+A frame has a **limb swap** when, for a left/right pair of limb joints (elbows, wrists, knees,
+ankles), the crossed assignment (the estimated left one at the true right one and vice versa) is closer
+than the straight one by more than ``LIMB_MARGIN_M`` summed over the pair, on the compared (offset-free)
+positions: an arm swung forward for backward, or the legs crossed, with the body facing the right way.
+It is not a swap by the definition above (the shoulders and hips are right), and is counted apart.
 Arrays: joints (F, J, 3) metres; frames where the estimate is missing (NaN) are left out.
 """
 
@@ -23,6 +28,8 @@ from dataclasses import dataclass
 import numpy as np
 
 MODES = ("exact", "offset")
+LIMB_PAIRS = (("elbow_l", "elbow_r"), ("wrist_l", "wrist_r"), ("knee_l", "knee_r"), ("ankle_l", "ankle_r"))
+LIMB_MARGIN_M = 0.1
 
 
 @dataclass(frozen=True)
@@ -32,7 +39,8 @@ class JointAccuracy:
     mode: ``exact`` | ``offset`` (module doc); joints: the names compared; per_frame_mm (F,): mean over
     the joints per frame (NaN where the estimate is missing); mean_mm, p95_mm, max_mm: over the frames;
     per_joint_mm: mean over the frames per joint; shoulders_swapped, hips_swapped (F,) bool per frame;
-    swapped (F,) bool (either); swapped_frames: their count.
+    swapped (F,) bool (either); swapped_frames: their count; limbs_swapped (F,) bool: a limb swap (module
+    doc); limb_swapped_frames: their count.
     """
 
     mode: str
@@ -46,12 +54,15 @@ class JointAccuracy:
     hips_swapped: np.ndarray
     swapped: np.ndarray
     swapped_frames: int
+    limbs_swapped: np.ndarray
+    limb_swapped_frames: int
 
     def to_json(self) -> dict:
         return {"mode": self.mode, "joints": list(self.joints), "mean_mm": self.mean_mm, "p95_mm": self.p95_mm,
                 "max_mm": self.max_mm, "per_joint_mm": self.per_joint_mm, "swapped_frames": self.swapped_frames,
                 "shoulder_swapped_frames": int(self.shoulders_swapped.sum()), "hip_swapped_frames": int(self.hips_swapped.sum()),
                 "swapped": [int(f) for f in np.flatnonzero(self.swapped)],
+                "limb_swapped_frames": self.limb_swapped_frames, "limbs_swapped": [int(f) for f in np.flatnonzero(self.limbs_swapped)],
                 "per_frame_mm": [None if not np.isfinite(v) else round(float(v), 2) for v in self.per_frame_mm]}
 
 
@@ -90,6 +101,7 @@ def joint_accuracy(est: np.ndarray, est_names, true: np.ndarray, true_names, mod
     t = np.asarray(true, dtype=np.float64)[:, [it[n] for n in common]]
     ok = np.isfinite(e).all(axis=(1, 2))
     d = e - t
+    index = {n: i for i, n in enumerate(common)}
     if mode == "offset":
         B = body_frames(np.asarray(true, dtype=np.float64), it)
         local = np.einsum("fki,fjk->fji", B, d)  # B^T d per joint
@@ -103,10 +115,20 @@ def joint_accuracy(est: np.ndarray, est_names, true: np.ndarray, true_names, mod
     sh = _reversed(np.asarray(est, float), np.asarray(true, float), ie, it, "shoulder_l", "shoulder_r") & ok
     hp = _reversed(np.asarray(est, float), np.asarray(true, float), ie, it, "hip_l", "hip_r") & ok
     swapped = sh | hp
+    compared = t + (np.einsum("fij,fkj->fki", body_frames(np.asarray(true, dtype=np.float64), it), d) if mode == "offset" else d)
+    limbs = np.zeros(len(ok), dtype=bool)
+    for a, b in LIMB_PAIRS:
+        if a in index and b in index:
+            ea, eb, ta, tb = compared[:, index[a]], compared[:, index[b]], t[:, index[a]], t[:, index[b]]
+            straight = np.linalg.norm(ea - ta, axis=1) + np.linalg.norm(eb - tb, axis=1)
+            crossed = np.linalg.norm(ea - tb, axis=1) + np.linalg.norm(eb - ta, axis=1)
+            limbs |= crossed < straight - LIMB_MARGIN_M
+    limbs &= ok
     return JointAccuracy(
         mode=mode, joints=tuple(common), per_frame_mm=per_frame,
         mean_mm=float(good.mean()) if good.size else float("nan"),
         p95_mm=float(np.percentile(good, 95)) if good.size else float("nan"),
         max_mm=float(good.max()) if good.size else float("nan"),
         per_joint_mm={n: float(err[ok, j].mean()) if ok.any() else float("nan") for j, n in enumerate(common)},
-        shoulders_swapped=sh, hips_swapped=hp, swapped=swapped, swapped_frames=int(swapped.sum()))
+        shoulders_swapped=sh, hips_swapped=hp, swapped=swapped, swapped_frames=int(swapped.sum()),
+        limbs_swapped=limbs, limb_swapped_frames=int(limbs.sum()))
