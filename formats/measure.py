@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .sections import MeshSections, hull_perimeter, plane_basis, unit
+from .sections import MeshSections, PlaneCuts, hull_perimeter, plane_basis, segment_distance, unit
 
 # name -> (group, definition); metres except volume (litres). The order is the column order of measurements.csv.
 DEFINITIONS: dict[str, tuple[str, str]] = {
@@ -52,6 +52,9 @@ PARAMETERS = {
     "neck_fraction": 0.25,  # of the way from the neck base midpoint to the vertex
     "thigh_below_crotch_m": 0.03,
 }
+# girths on a dense scan (measurements(..., surface=)): its section points within tolerance_m of the closed
+# mesh's loop count; the loop's own points stay where no scan point lies within gap_m (a hole in the scan)
+SURFACE = {"tolerance_m": 0.006, "gap_m": 0.01}
 REQUIRED_LANDMARKS = ("cervicale", "suprasternale", "omphalion", "acromion_l", "acromion_r", "radiale_l",
                       "radiale_r", "stylion_l", "stylion_r", "asis_l", "asis_r", "trochanterion_l", "trochanterion_r",
                       "vertex")
@@ -86,26 +89,51 @@ def heading_transform(landmarks: dict[str, np.ndarray]) -> tuple[np.ndarray, np.
 
 
 def _girth(sections: MeshSections, v: np.ndarray, origin: np.ndarray, normal: np.ndarray, hint: np.ndarray,
-           keep_x: tuple[float, float] | None = None) -> float:
+           keep_x: tuple[float, float] | None = None, surface: _Surface | None = None) -> float:
     """Convex girth (m) of the section loop ``hint`` selects; ``keep_x`` (sign, x0): only its points with
-    ``sign * (x - x0) >= 0`` (one thigh of two that touch)."""
+    ``sign * (x - x0) >= 0`` (one thigh of two that touch). With ``surface`` (a dense scan of the same body)
+    the loop's points are replaced by the scan's section points within ``SURFACE["tolerance_m"]`` of the
+    loop, except where the scan has none within ``SURFACE["gap_m"]`` (its holes)."""
     normal = unit(np.asarray(normal, np.float64))
     try:
         loop = sections.loop(v, origin, normal, hint)
     except ValueError:
         return float("nan")
+    e1, e2 = plane_basis(normal)
     pts = loop.points_2d
+    if surface is not None:
+        cut = surface.points(origin, normal) - origin
+        cut = np.stack([cut @ e1, cut @ e2], axis=1)
+        near = cut[segment_distance(cut, loop.points_2d, loop.ends_2d) < SURFACE["tolerance_m"]]
+        if len(near):
+            gap = np.sqrt(((pts[:, None, :] - near[None]) ** 2).sum(axis=2)).min(axis=1) > SURFACE["gap_m"]
+            pts = np.vstack([near, pts[gap]])
     if keep_x is not None:
-        e1, e2 = plane_basis(normal)
         x = origin[0] + pts[:, 0] * e1[0] + pts[:, 1] * e2[0]
         pts = pts[keep_x[0] * (x - keep_x[1]) >= 0]
     return hull_perimeter(pts)
 
 
-def measurements(vertices: np.ndarray, landmarks: dict[str, np.ndarray], sections: MeshSections) -> dict[str, float]:
+class _Surface:
+    """A dense surface (``PlaneCuts``, in the measured mesh's input frame) seen in the measurement frame
+    ``x @ rot.T + shift``: planes are turned back into its frame, the crossings forward."""
+
+    def __init__(self, cuts: PlaneCuts, rot: np.ndarray, shift: np.ndarray):
+        self.cuts, self.rot, self.shift = cuts, rot, shift
+
+    def points(self, origin: np.ndarray, normal: np.ndarray) -> np.ndarray:
+        return self.cuts.points((origin - self.shift) @ self.rot, normal @ self.rot) @ self.rot.T + self.shift
+
+
+def measurements(vertices: np.ndarray, landmarks: dict[str, np.ndarray], sections: MeshSections,
+                 surface: PlaneCuts | None = None) -> dict[str, float]:
     """Every measurement of :data:`DEFINITIONS` of one closed mesh (k, 3) (metres, +Z up, any heading) with
-    its landmarks {name: (3,)}; metres, volume in litres; NaN where a section misses the body."""
+    its landmarks {name: (3,)}; metres, volume in litres; NaN where a section misses the body.
+
+    ``surface``: the dense scan the closed mesh was fitted to (same frame), where the girths are taken
+    (``_girth``; the closed mesh selects the loop and bridges the scan's holes); None measures the mesh alone."""
     rot, shift = heading_transform(landmarks)
+    dense = _Surface(surface, rot, shift) if surface is not None else None
     v = np.asarray(vertices, np.float64) @ rot.T + shift
     L = {n: np.asarray(p, np.float64) @ rot.T + shift for n, p in landmarks.items()}
     P = PARAMETERS
@@ -115,7 +143,7 @@ def measurements(vertices: np.ndarray, landmarks: dict[str, np.ndarray], section
     back = mid_asis + np.array([0.0, P["torso_hint_back_m"], 0.0])
 
     def torso(z: float, hint: np.ndarray) -> float:
-        return _girth(sections, v, np.array([0.0, 0.0, z]), up, np.array([hint[0], hint[1], z]))
+        return _girth(sections, v, np.array([0.0, 0.0, z]), up, np.array([hint[0], hint[1], z]), surface=dense)
 
     z_omph, z_sup = L["omphalion"][2], L["suprasternale"][2]
     troch_z = np.mean([L[f"trochanterion_{s}"][2] for s in "lr"])
@@ -126,11 +154,11 @@ def measurements(vertices: np.ndarray, landmarks: dict[str, np.ndarray], section
     thighs, arms = [], []
     for side, sign in (("l", 1.0), ("r", -1.0)):
         mid = (L[f"acromion_{side}"] + L[f"radiale_{side}"]) / 2.0
-        arms.append(_girth(sections, v, mid, L[f"radiale_{side}"] - L[f"acromion_{side}"], mid))
+        arms.append(_girth(sections, v, mid, L[f"radiale_{side}"] - L[f"acromion_{side}"], mid, surface=dense))
         if crotch is not None:
             z = crotch[2] - P["thigh_below_crotch_m"]
             hint = np.append((crotch[:2] + L[f"trochanterion_{side}"][:2]) / 2.0, z)
-            thighs.append(_girth(sections, v, np.array([0.0, 0.0, z]), up, hint, (sign, crotch[0])))
+            thighs.append(_girth(sections, v, np.array([0.0, 0.0, z]), up, hint, (sign, crotch[0]), dense))
     tri = v[sections.faces]
     volume = float(np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6.0)
     return {
@@ -140,7 +168,7 @@ def measurements(vertices: np.ndarray, landmarks: dict[str, np.ndarray], section
         "biacromial_breadth": float(np.linalg.norm(L["acromion_l"] - L["acromion_r"])),
         "arm_length": float(np.mean([np.linalg.norm(L[f"acromion_{s}"] - L[f"radiale_{s}"])
                                      + np.linalg.norm(L[f"radiale_{s}"] - L[f"stylion_{s}"]) for s in "lr"])),
-        "neck_girth": _girth(sections, v, neck_origin, neck_axis, neck_origin),
+        "neck_girth": _girth(sections, v, neck_origin, neck_axis, neck_origin, surface=dense),
         "chest_girth": torso(z_omph + P["chest_fraction"] * (z_sup - z_omph), neck_base[:2]),
         "waist_girth": torso(z_omph, back),
         "hip_girth": torso((mid_asis[2] + troch_z) / 2.0, back),

@@ -139,11 +139,41 @@ class MeshSections:
         else:
             c = mid[mine].mean(axis=0)
         return SectionLoop(centroid=origin + c[0] * e1 + c[1] * e2, area=float(abs(area[best])),
-                           points_2d=p2[mine], perimeter=float(np.linalg.norm(q2[mine] - p2[mine], axis=1).sum()))
+                           points_2d=p2[mine], perimeter=float(np.linalg.norm(q2[mine] - p2[mine], axis=1).sum()),
+                           ends_2d=q2[mine])
 
     def centroid(self, vertices: np.ndarray, origin: np.ndarray, normal: np.ndarray, hint: np.ndarray) -> np.ndarray:
         """Area centroid (3,) of the cross-section loop that ``hint`` selects (see :meth:`loop`)."""
         return self.loop(vertices, origin, normal, hint).centroid
+
+
+class PlaneCuts:
+    """Where the edges of a dense, possibly open triangle mesh (a scan, with holes) cross a plane: points
+    only, no loops -- the surface a section of a closed mesh of the same body is measured on
+    (``formats.measure``). ``vertices`` (n, 3), ``faces`` (m, 3); each interior edge is counted twice
+    (harmless for hulls and distances, and no sort of the 3m edges is needed)."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
+        self.vertices = np.asarray(vertices, np.float64)
+        self.edges = np.asarray(faces, np.int64)[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+
+    def points(self, origin: np.ndarray, normal: np.ndarray) -> np.ndarray:
+        """(p, 3) the crossings of the plane (origin (3,), unit normal (3,)) with the mesh's edges."""
+        d = (self.vertices - origin) @ normal
+        d[d == 0.0] = 1e-12
+        da, db = d[self.edges[:, 0]], d[self.edges[:, 1]]
+        cut = (da > 0) != (db > 0)
+        a, b = self.edges[cut, 0], self.edges[cut, 1]
+        t = (da[cut] / (da[cut] - db[cut]))[:, None]
+        return self.vertices[a] + t * (self.vertices[b] - self.vertices[a])
+
+
+def segment_distance(points: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """(p,) distance of each 2-D point (p, 2) to the nearest of the segments starts (s, 2) -> ends (s, 2)."""
+    d = ends - starts
+    rel = points[:, None, :] - starts[None]  # (p, s, 2)
+    t = np.clip(np.einsum("psx,sx->ps", rel, d) / np.maximum(np.einsum("sx,sx->s", d, d), 1e-30), 0.0, 1.0)
+    return np.sqrt(((rel - t[:, :, None] * d[None]) ** 2).sum(axis=2)).min(axis=1)
 
 
 def _cycle_labels(src: np.ndarray, dst: np.ndarray, n: int) -> np.ndarray:
@@ -165,13 +195,15 @@ def _cycle_labels(src: np.ndarray, dst: np.ndarray, n: int) -> np.ndarray:
 
 @dataclass(frozen=True)
 class SectionLoop:
-    """One closed cross-section loop: area centroid (3,), area (m^2), perimeter (m) and its points in the
-    plane's 2-D coordinates (s, 2) (for a convex-hull "tape measure" girth)."""
+    """One closed cross-section loop: area centroid (3,), area (m^2), perimeter (m) and its segments in the
+    plane's 2-D coordinates, start points (s, 2) (for a convex-hull "tape measure" girth) and end points
+    ``ends_2d`` (s, 2)."""
 
     centroid: np.ndarray
     area: float
     perimeter: float
     points_2d: np.ndarray
+    ends_2d: np.ndarray
 
     @property
     def girth(self) -> float:

@@ -48,10 +48,11 @@ from scipy.spatial import cKDTree
 from formats.asset import BodyAsset, rodrigues
 from formats.jacobian import PosedJacobians
 from formats.measure import measurements
-from formats.sections import MeshSections
+from formats.sections import MeshSections, PlaneCuts
 
 from . import geometry
 from .io import ScanFrame, clean_mesh, load_mesh, surface_frames
+from .extremal import extremal_landmarks
 from .registration import MM, RegistrationConfig, Scan, fit_surface, fit_warp, project_onto_scan, qa_metrics, qa_problems
 from .template import Template
 
@@ -110,6 +111,7 @@ class FitConfig:
     second_warp: bool = True
     second_warp_start_mm: float = 20.0
     second_warp_iterations: int = 5
+    extremal_radius_mm: float = 50.0  # hand and toe tips: the scan's extreme point within this (0 = off)
     # quality flags
     explained_mm: float = 20.0  # a scan point within this of the model fit counts as explained
     qa_min_explained: float = 0.93
@@ -634,7 +636,8 @@ def fit_scan(asset: BodyAsset, scan_path: str | Path, config: FitConfig = FitCon
     reg_qa, _ = qa_metrics(template, vertices, warped, bare, filled, config.threads)
     landmarks_fit = template.landmarks_of(vertices)
     problems = _problems(model_qa, reg_qa, state, reg_config, config)
-    values = measurements(vertices, dict(zip(template.landmark_names, landmarks_fit)), model.sections)
+    values = measurements(vertices, dict(zip(template.landmark_names, landmarks_fit)), model.sections,
+                          PlaneCuts(target.vertices, scan.faces))
     clock.lap("qa")
     qa = {
         "model_fit": model_qa, "registration": reg_qa, "search": log, "refinement": refinement,
@@ -662,10 +665,22 @@ def _refine(model: _Model, template: Template, scan: Scan, target: _Target, reg_
     held = np.ones(len(model_lm), bool) if given_landmarks else _reliable(model_v, faces, model_lm, target, config)
     warped, warp_info = fit_warp(template, scan, reg_config, (model_lm[held], scan.landmarks[held]))
     warp_info["held_landmarks"] = [n for n, h in zip(template.landmark_names, held) if h]
-    if config.second_warp and not held.all():
+    moved = False
+    if config.second_warp and not given_landmarks:
         # the landmarks found by the first warp, all held: a spline through them stretches what the model
-        # left short (a foot) evenly, where the first warp's control points stretch it unevenly
+        # left short (a foot) evenly, where the first warp's control points stretch it unevenly; the hand and
+        # toe tips are first moved to the scan's end of the hand / foot (shapemodel.extremal)
         second = scan.query.closest(template.landmarks_of(warped)).points
+        if config.extremal_radius_mm > 0:
+            nearest = cKDTree(warped)
+            names = list(REGIONS)
+            second, shifts = extremal_landmarks(
+                list(template.landmark_names), second, target.vertices, target.tree,
+                lambda pts: np.array(names + [""])[model.region[nearest.query(pts, k=1)[1]]],
+                config.extremal_radius_mm * MM)
+            warp_info["extremal_shift_mm"] = {n: round(d / MM, 2) for n, d in shifts.items()}
+            moved = any(d > 0 for d in shifts.values())
+    if config.second_warp and not given_landmarks and (moved or not held.all()):
         warped, warp_info["second"] = fit_warp(template, scan, replace(
             reg_config, start_distance_mm=config.second_warp_start_mm, max_iterations=config.second_warp_iterations),
             (model_lm, second))
