@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .sections import MeshSections, PlaneCuts, hull_perimeter, plane_basis, segment_distance, unit
+from .sections import DenseSurface, MeshSections, hull_perimeter, plane_basis, segment_distance, unit
 
 # name -> (group, definition); metres except volume (litres). The order is the column order of measurements.csv.
 DEFINITIONS: dict[str, tuple[str, str]] = {
@@ -52,9 +52,10 @@ PARAMETERS = {
     "neck_fraction": 0.25,  # of the way from the neck base midpoint to the vertex
     "thigh_below_crotch_m": 0.03,
 }
-# girths on a dense scan (measurements(..., surface=)): its section points within tolerance_m of the closed
-# mesh's loop count; the loop's own points stay where no scan point lies within gap_m (a hole in the scan)
-SURFACE = {"tolerance_m": 0.006, "gap_m": 0.01}
+# measuring on a dense scan (measurements(..., surface=)): a girth takes the scan's section points within
+# tolerance_m of the closed mesh's loop, and the loop's own points where no scan point lies within gap_m (a
+# hole in the scan); the crotch is the scan's where its hit lies within crotch_m of the closed mesh's
+SURFACE = {"tolerance_m": 0.006, "gap_m": 0.01, "crotch_m": 0.02}
 REQUIRED_LANDMARKS = ("cervicale", "suprasternale", "omphalion", "acromion_l", "acromion_r", "radiale_l",
                       "radiale_r", "stylion_l", "stylion_r", "asis_l", "asis_r", "trochanterion_l", "trochanterion_r",
                       "vertex")
@@ -104,7 +105,9 @@ def _girth(sections: MeshSections, v: np.ndarray, origin: np.ndarray, normal: np
     if surface is not None:
         cut = surface.points(origin, normal) - origin
         cut = np.stack([cut @ e1, cut @ e2], axis=1)
-        near = cut[segment_distance(cut, loop.points_2d, loop.ends_2d) < SURFACE["tolerance_m"]]
+        tol = SURFACE["tolerance_m"]
+        cut = cut[((cut >= pts.min(axis=0) - tol) & (cut <= pts.max(axis=0) + tol)).all(axis=1)]  # the loop's box
+        near = cut[segment_distance(cut, loop.points_2d, loop.ends_2d) < tol]
         if len(near):
             gap = np.sqrt(((pts[:, None, :] - near[None]) ** 2).sum(axis=2)).min(axis=1) > SURFACE["gap_m"]
             pts = np.vstack([near, pts[gap]])
@@ -115,23 +118,31 @@ def _girth(sections: MeshSections, v: np.ndarray, origin: np.ndarray, normal: np
 
 
 class _Surface:
-    """A dense surface (``PlaneCuts``, in the measured mesh's input frame) seen in the measurement frame
-    ``x @ rot.T + shift``: planes are turned back into its frame, the crossings forward."""
+    """A dense surface (``DenseSurface``, in the measured mesh's input frame) seen in the measurement frame
+    ``x @ rot.T + shift`` (a turn about +Z and a horizontal shift): planes and vertical rays are turned back
+    into its frame, what they find forward."""
 
-    def __init__(self, cuts: PlaneCuts, rot: np.ndarray, shift: np.ndarray):
-        self.cuts, self.rot, self.shift = cuts, rot, shift
+    def __init__(self, surface: DenseSurface, rot: np.ndarray, shift: np.ndarray):
+        self.surface, self.rot, self.shift = surface, rot, shift
 
     def points(self, origin: np.ndarray, normal: np.ndarray) -> np.ndarray:
-        return self.cuts.points((origin - self.shift) @ self.rot, normal @ self.rot) @ self.rot.T + self.shift
+        return self.surface.points((origin - self.shift) @ self.rot, normal @ self.rot) @ self.rot.T + self.shift
+
+    def crotch(self, xy: np.ndarray) -> np.ndarray | None:
+        back = (np.append(xy, 0.0) - self.shift) @ self.rot
+        hit = crotch_point(self.surface.vertices, self.surface.faces_over(back[:2]), back[:2])
+        return None if hit is None else np.array([xy[0], xy[1], hit[2]])
 
 
 def measurements(vertices: np.ndarray, landmarks: dict[str, np.ndarray], sections: MeshSections,
-                 surface: PlaneCuts | None = None) -> dict[str, float]:
+                 surface: DenseSurface | None = None) -> dict[str, float]:
     """Every measurement of :data:`DEFINITIONS` of one closed mesh (k, 3) (metres, +Z up, any heading) with
     its landmarks {name: (3,)}; metres, volume in litres; NaN where a section misses the body.
 
-    ``surface``: the dense scan the closed mesh was fitted to (same frame), where the girths are taken
-    (``_girth``; the closed mesh selects the loop and bridges the scan's holes); None measures the mesh alone."""
+    ``surface``: the dense scan the closed mesh was fitted to (same frame), where the girths and the crotch
+    point are taken (``_girth``; the closed mesh selects the loop and bridges the scan's holes; the crotch is
+    the closed mesh's where the scan's ray misses or hits more than ``SURFACE["crotch_m"]`` away from it);
+    the landmarks, the floor, stature and volume stay the closed mesh's. None measures the mesh alone."""
     rot, shift = heading_transform(landmarks)
     dense = _Surface(surface, rot, shift) if surface is not None else None
     v = np.asarray(vertices, np.float64) @ rot.T + shift
@@ -150,7 +161,12 @@ def measurements(vertices: np.ndarray, landmarks: dict[str, np.ndarray], section
     neck_base = (L["cervicale"] + L["suprasternale"]) / 2.0
     neck_axis = L["vertex"] - neck_base
     neck_origin = neck_base + P["neck_fraction"] * neck_axis
-    crotch = crotch_point(v, sections.faces, (L["trochanterion_l"][:2] + L["trochanterion_r"][:2]) / 2.0)
+    below = (L["trochanterion_l"][:2] + L["trochanterion_r"][:2]) / 2.0
+    crotch = crotch_point(v, sections.faces, below)
+    if dense is not None and crotch is not None:  # the scan's crotch, unless a hole there lets the ray through
+        on_scan = dense.crotch(below)
+        if on_scan is not None and abs(on_scan[2] - crotch[2]) < SURFACE["crotch_m"]:
+            crotch = on_scan
     thighs, arms = [], []
     for side, sign in (("l", 1.0), ("r", -1.0)):
         mid = (L[f"acromion_{side}"] + L[f"radiale_{side}"]) / 2.0

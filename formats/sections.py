@@ -25,7 +25,15 @@ def plane_basis(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def hull_perimeter(points_2d: np.ndarray) -> float:
     """Perimeter of the convex hull of 2-D points (s, 2) (Andrew's monotone chain); NaN for fewer than 3."""
-    pts = np.unique(np.asarray(points_2d, np.float64), axis=0)  # sorted by x, then y
+    pts = np.asarray(points_2d, np.float64)
+    if len(pts) > 64:  # drop the points strictly inside the octagon of the 8 extreme points (Akl-Toussaint)
+        d = np.array([[1, 0], [1, 1], [0, 1], [-1, 1], [-1, 0], [-1, -1], [0, -1], [1, -1]], np.float64)
+        ext = pts[np.argmax(pts @ d.T, axis=0)]  # (8, 2) counter-clockwise
+        edge = np.roll(ext, -1, axis=0) - ext
+        side = edge[:, 0] * (pts[:, None, 1] - ext[:, 1]) - edge[:, 1] * (pts[:, None, 0] - ext[:, 0])  # (s, 8)
+        deg = np.abs(edge).sum(axis=1) == 0  # repeated extreme points
+        pts = pts[~((side > 0) | deg).all(axis=1)]
+    pts = np.unique(pts, axis=0)  # sorted by x, then y
     if len(pts) < 3:
         return float("nan")
 
@@ -147,24 +155,35 @@ class MeshSections:
         return self.loop(vertices, origin, normal, hint).centroid
 
 
-class PlaneCuts:
-    """Where the edges of a dense, possibly open triangle mesh (a scan, with holes) cross a plane: points
-    only, no loops -- the surface a section of a closed mesh of the same body is measured on
-    (``formats.measure``). ``vertices`` (n, 3), ``faces`` (m, 3); each interior edge is counted twice
-    (harmless for hulls and distances, and no sort of the 3m edges is needed)."""
+class DenseSurface:
+    """A dense, possibly open triangle mesh (a scan, with holes): where its edges cross a plane (points only,
+    no loops) -- the surface a section of a closed mesh of the same body is measured on
+    (``formats.measure``). ``vertices`` (n, 3), ``faces`` (m, 3). Each edge is taken once, from the face
+    that runs it in increasing vertex order (every interior edge of a consistently oriented mesh has one;
+    a rim edge may be left out, which only drops one crossing point at a hole's rim)."""
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray):
         self.vertices = np.asarray(vertices, np.float64)
-        self.edges = np.asarray(faces, np.int64)[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+        self.faces = np.asarray(faces, np.int64)
+        e = self.faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+        once = e[e[:, 0] < e[:, 1]]
+        self._a, self._b = (np.ascontiguousarray(once[:, k], dtype=np.intp) for k in (0, 1))
+        # the longest horizontal extent of an edge: a triangle over a point has all its corners this near it
+        self.reach_xy = float(np.abs(self.vertices[e[:, 0], :2] - self.vertices[e[:, 1], :2]).max()) if len(e) else 0.0
+
+    def faces_over(self, xy: np.ndarray) -> np.ndarray:
+        """(f, 3) the faces that may lie over (or under) the point ``xy`` (2,): all corners within reach."""
+        near = (np.abs(self.vertices[:, :2] - xy) <= self.reach_xy).all(axis=1)
+        return self.faces[near[self.faces].all(axis=1)]
 
     def points(self, origin: np.ndarray, normal: np.ndarray) -> np.ndarray:
         """(p, 3) the crossings of the plane (origin (3,), unit normal (3,)) with the mesh's edges."""
-        d = (self.vertices - origin) @ normal
+        d = self.vertices @ normal - origin @ normal
         d[d == 0.0] = 1e-12
-        da, db = d[self.edges[:, 0]], d[self.edges[:, 1]]
-        cut = (da > 0) != (db > 0)
-        a, b = self.edges[cut, 0], self.edges[cut, 1]
-        t = (da[cut] / (da[cut] - db[cut]))[:, None]
+        side = d > 0
+        cut = np.flatnonzero(np.take(side, self._a) ^ np.take(side, self._b))
+        a, b = self._a[cut], self._b[cut]
+        t = (d[a] / (d[a] - d[b]))[:, None]
         return self.vertices[a] + t * (self.vertices[b] - self.vertices[a])
 
 

@@ -48,7 +48,7 @@ from scipy.spatial import cKDTree
 from formats.asset import BodyAsset, rodrigues
 from formats.jacobian import PosedJacobians
 from formats.measure import measurements
-from formats.sections import MeshSections, PlaneCuts
+from formats.sections import MeshSections, DenseSurface
 
 from . import geometry
 from .io import ScanFrame, clean_mesh, load_mesh, surface_frames
@@ -637,7 +637,7 @@ def fit_scan(asset: BodyAsset, scan_path: str | Path, config: FitConfig = FitCon
     landmarks_fit = template.landmarks_of(vertices)
     problems = _problems(model_qa, reg_qa, state, reg_config, config)
     values = measurements(vertices, dict(zip(template.landmark_names, landmarks_fit)), model.sections,
-                          PlaneCuts(target.vertices, scan.faces))
+                          DenseSurface(target.vertices, scan.faces))
     clock.lap("qa")
     qa = {
         "model_fit": model_qa, "registration": reg_qa, "search": log, "refinement": refinement,
@@ -658,29 +658,27 @@ def fit_scan(asset: BodyAsset, scan_path: str | Path, config: FitConfig = FitCon
 def _refine(model: _Model, template: Template, scan: Scan, target: _Target, reg_config: RegistrationConfig,
             config: FitConfig, given_landmarks: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """The registration's stages from the model fit: spline + control points holding the landmarks the fit
-    explains (all of a landmark file's), then -- with every landmark found by that first warp -- a second
-    warp, normal projection and the surface fit. Returns (vertices, warped, filled (k,), info)."""
+    explains (all of a landmark file's) and the hand and toe tips found on the scan (``extremal``), then --
+    with every landmark found by that first warp -- a second warp, normal projection and the surface fit.
+    Returns (vertices, warped, filled (k,), info)."""
     model_v, faces = template.vertices, template.faces
     model_lm = template.landmark_positions
     held = np.ones(len(model_lm), bool) if given_landmarks else _reliable(model_v, faces, model_lm, target, config)
-    warped, warp_info = fit_warp(template, scan, reg_config, (model_lm[held], scan.landmarks[held]))
+    pins, moved = scan.landmarks, {}
+    if not given_landmarks and config.extremal_radius_mm > 0:
+        # the hand and toe tips at the scan's end of the hand / foot (shapemodel.extremal), held
+        nearest, regions = cKDTree(model_v), np.array(list(REGIONS) + [""])
+        pins, moved = extremal_landmarks(list(template.landmark_names), pins, target.vertices, target.tree,
+                                         lambda pts: regions[model.region[nearest.query(pts, k=1)[1]]],
+                                         config.extremal_radius_mm * MM)
+        held = held | np.isin(template.landmark_names, [n for n, d in moved.items() if d > 0])
+    warped, warp_info = fit_warp(template, scan, reg_config, (model_lm[held], pins[held]))
     warp_info["held_landmarks"] = [n for n, h in zip(template.landmark_names, held) if h]
-    moved = False
-    if config.second_warp and not given_landmarks:
+    warp_info["extremal_shift_mm"] = {n: round(d / MM, 2) for n, d in moved.items()}
+    if config.second_warp and not held.all():
         # the landmarks found by the first warp, all held: a spline through them stretches what the model
-        # left short (a foot) evenly, where the first warp's control points stretch it unevenly; the hand and
-        # toe tips are first moved to the scan's end of the hand / foot (shapemodel.extremal)
+        # left short (a foot) evenly, where the first warp's control points stretch it unevenly
         second = scan.query.closest(template.landmarks_of(warped)).points
-        if config.extremal_radius_mm > 0:
-            nearest = cKDTree(warped)
-            names = list(REGIONS)
-            second, shifts = extremal_landmarks(
-                list(template.landmark_names), second, target.vertices, target.tree,
-                lambda pts: np.array(names + [""])[model.region[nearest.query(pts, k=1)[1]]],
-                config.extremal_radius_mm * MM)
-            warp_info["extremal_shift_mm"] = {n: round(d / MM, 2) for n, d in shifts.items()}
-            moved = any(d > 0 for d in shifts.values())
-    if config.second_warp and not given_landmarks and (moved or not held.all()):
         warped, warp_info["second"] = fit_warp(template, scan, replace(
             reg_config, start_distance_mm=config.second_warp_start_mm, max_iterations=config.second_warp_iterations),
             (model_lm, second))
