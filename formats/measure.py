@@ -70,7 +70,7 @@ def crotch_point(vertices: np.ndarray, faces: np.ndarray, xy: np.ndarray) -> np.
     with np.errstate(divide="ignore", invalid="ignore"):
         w1 = ((xy[0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (xy[1] - a[:, 1]) * (c[:, 0] - a[:, 0])) / normal_z
         w2 = ((b[:, 0] - a[:, 0]) * (xy[1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (xy[0] - a[:, 0])) / normal_z
-    inside = down & (w1 >= 0) & (w2 >= 0) & (w1 + w2 <= 1)
+        inside = down & (w1 >= 0) & (w2 >= 0) & (w1 + w2 <= 1)
     if not inside.any():
         return None
     z = (a[:, 2] + w1 * (b[:, 2] - a[:, 2]) + w2 * (c[:, 2] - a[:, 2]))[inside]

@@ -2,7 +2,8 @@
 """Benchmark ``statbody fit`` out of sample against the dev set's ground truth (a benchmark: reads gt/).
 
     python scripts/bench_fit.py [--data ../shared/bodyscans/dev] [--work build/bench_fit] [--workers 2]
-                                [--train 0-19] [--test 20-29] [--skip invariance scaling bad synth] [--json F]
+                                [--train 0-19] [--test 20-29] [--skip invariance scaling bad synth landmarks]
+                                [--synth 6] [--synth-seeds 11 ...] [--fit-options JSON] [--json F]
 
 1. A model is built from the training scans with their landmark files (``shapemodel.build``, into
    WORK/model; reused when it is there).
@@ -16,17 +17,19 @@
    truth), for the fit and for the baseline; scan -> registration mean; the measurements of
    ``formats.measure`` on the fit vs the same definitions on the ground-truth mesh with its landmark
    vertices: mean error and the 95 % confidence interval of the mean (t distribution) against the
-   ISO 20685-1 maximum allowable errors, beside the baseline's and a perfect registration's (the truth
-   resampled at the asset's vertices: what the asset's resolution alone costs); CPU seconds per scan
-   (loading included, one core each).
+   ISO 20685-1 maximum allowable errors, beside the baseline's (measured like the fit's: on the scan's
+   surface) and a perfect registration's (the truth resampled at the asset's vertices, with the scan's
+   surface and alone: what the asset's resolution costs); CPU seconds per scan (loading included, one core each).
 4. ``invariance``: the test scans turned by random headings about the vertical, written in metres and y-up,
    fitted again: the landmarks mapped back must agree within 2 mm.
    ``scaling``: wall time of 2, 4 and 8 scans with 1 and 2 workers (fresh folders, no cache).
    ``bad``: a cube, a sphere, two bodies side by side and a body cut at the waist must be flagged.
-   ``synth``: ``statbody synth scans`` made from the model (other seed, larger posture changes) fitted
-   and compared with their ground truth (landmarks, heading).
+   ``synth``: ``statbody synth scans`` made from the model (other seeds, larger posture changes, any heading,
+   the simulator's occlusion holes) fitted and compared with their ground truth (landmarks per name,
+   heading, measurements against the true surface).
    ``landmarks``: the test scans fitted with ``--use-landmarks`` (their true landmark files), and
    ``register`` run with the landmark files ``fit`` wrote (how much of the gap to register is the landmarks).
+   ``--fit-options`` sets FitConfig options for every fit (to measure an option against the default).
 
 Prints the results and the issue's targets met or missed; ``--json`` writes everything.
 """
@@ -50,7 +53,7 @@ from formats.atomic import write_json  # noqa: E402
 from formats import measure  # noqa: E402
 from shapemodel.geometry import SurfaceQuery, points_on_faces  # noqa: E402
 from shapemodel.io import ScanFrame, load_mesh, mesh_bytes  # noqa: E402
-from formats.sections import MeshSections  # noqa: E402
+from formats.sections import DenseSurface, MeshSections  # noqa: E402
 
 TARGETS = {"landmark_median_mm": 8.0, "landmark_p95_mm": 20.0, "scan_to_registration_mm": 1.0, "cpu_s": 5.0,
            "invariance_mm": 2.0}
@@ -127,10 +130,11 @@ def correspondence(data: Path, template_ply: Path, reference: str, registrations
     return out
 
 
-def topology_floor(data: Path, template_ply: Path, reference: str, ids: list[str], frame: ScanFrame, asset) -> dict:
+def topology_floor(data: Path, template_ply: Path, reference: str, ids: list[str], frame: ScanFrame, asset,
+                   surfaces: dict | None = None) -> dict:
     """{measurement: [error per scan]} of a perfect registration: each scan's truth resampled at the asset's
-    vertices (the template's points on it), measured, minus the truth measured: what the asset's resolution
-    alone costs (lengths in mm, volume in L)."""
+    vertices (the template's points on it), measured (on the scan's surface ``surfaces[id]`` when given, as
+    ``fit`` measures), minus the truth measured: what the asset's resolution costs (lengths in mm, volume in L)."""
     import trimesh
 
     template = np.asarray(trimesh.load(template_ply, process=False).vertices, np.float64)
@@ -143,9 +147,32 @@ def topology_floor(data: Path, template_ply: Path, reference: str, ids: list[str
         resampled = points_on_faces(gt["canonical"], gt["faces"], hits.face_ids, hits.barycentrics)
         marks = dict(zip(gt["names"], gt["landmarks_canonical"]))
         full = measure.measurements(gt["canonical"], marks, MeshSections(gt["faces"]))
-        coarse = measure.measurements(resampled, marks, sections)
+        coarse = measure.measurements(resampled, marks, sections, surfaces[sid] if surfaces else None)
         for name in measure.DEFINITIONS:
             out.setdefault(name, []).append((1.0 if measure.GROUPS[name] == "volume" else 1000.0) * (coarse[name] - full[name]))
+    return out
+
+
+def scan_surface(path: Path, frame: ScanFrame) -> DenseSurface:
+    """A scan cleaned as ``fit`` cleans it, canonical (metres, +Z up): the surface ``fit`` measures girths on."""
+    from shapemodel.io import clean_mesh
+
+    v, f = load_mesh(path)
+    v, f, _ = clean_mesh(v, f, 0.01, source=str(path))
+    return DenseSurface(frame.to_canonical(v), f)
+
+
+def error_table(errs: dict) -> dict:
+    """{measurement: mean, sd, 95 % CI of the mean error, ISO 20685-1 allowance and whether the CI is within}."""
+    out = {}
+    for name, e in errs.items():
+        group = measure.GROUPS[name]
+        mean, sd, lo, hi = ci95(np.array(e))
+        tol = measure.ISO_20685_MAX_ERROR_MM.get(group)
+        unit = "L" if group == "volume" else "mm"
+        out[name] = {"group": group, "unit": unit, "mean": round(mean, 2), "sd": round(sd, 2),
+                     "ci95": [round(lo, 2), round(hi, 2)], "iso_max_mm": tol,
+                     "ci_within_iso": bool(-tol <= lo and hi <= tol) if tol is not None else None}
     return out
 
 
@@ -180,7 +207,7 @@ def fit_set(scans, out: Path, asset, workers: int, config=None):
     return fit_scans(scans, out, asset, config or FitConfig(), make_mapper(workers), progress=False)
 
 
-def evaluate(data: Path, model_dir: Path, test: list[str], work: Path, workers: int, log) -> dict:
+def evaluate(data: Path, model_dir: Path, test: list[str], work: Path, workers: int, log, config=None) -> dict:
     import trimesh
 
     from shapemodel.batch import TemplateChoice, register_dir
@@ -193,7 +220,7 @@ def evaluate(data: Path, model_dir: Path, test: list[str], work: Path, workers: 
     frame = ScanFrame(manifest.get("units", "mm"), manifest.get("up", "z"))
     bare = link_set(data, test, work / "bare", landmarks=False)
     t0 = time.perf_counter()
-    run = fit_set(bare, work / "fit", asset, workers)
+    run = fit_set(bare, work / "fit", asset, workers, config)
     fit_wall = time.perf_counter() - t0
     log(f"fit: {len(run.results)} fitted, {len(run.flagged)} flagged, {len(run.errors)} errors, {fit_wall:.0f} s")
     labelled = link_set(data, test, work / "labelled", landmarks=True)
@@ -205,9 +232,11 @@ def evaluate(data: Path, model_dir: Path, test: list[str], work: Path, workers: 
     reference = json.loads((model_dir / "metrics.json").read_text())["registration"]["template"]["chosen"]["id"]
 
     sections_asset = MeshSections(asset.faces)
+    surfaces: dict[str, DenseSurface] = {}
     per_scan, lm_err, meas_fit, meas_reg, headings, swapped, reg_lm_err = {}, [], {}, {}, [], [], []
     fitted = {s: r for s, r in run.results.items()}
     for sid in test:
+        surface = surfaces[sid] = scan_surface(data / "scans" / f"{sid}.ply", frame)
         r = fitted.get(sid)
         if r is None:
             per_scan[sid] = {"error": run.errors.get(sid)}
@@ -224,7 +253,7 @@ def evaluate(data: Path, model_dir: Path, test: list[str], work: Path, workers: 
         if rr is not None:
             reg_lm_err.append(np.linalg.norm(asset.landmarks_of(rr.vertices) - gt["landmarks"], axis=1))
         reg_m = measure.measurements(rr.vertices_canonical, dict(zip(names, asset.landmarks_of(rr.vertices_canonical))),
-                                     sections_asset) if rr is not None else None
+                                     sections_asset, surface) if rr is not None else None
         for name in measure.DEFINITIONS:
             k = 1.0 if measure.GROUPS[name] == "volume" else 1000.0  # litres, mm
             meas_fit.setdefault(name, []).append(k * (r.measurements[name] - true_m[name]))
@@ -252,18 +281,6 @@ def evaluate(data: Path, model_dir: Path, test: list[str], work: Path, workers: 
         per_scan[sid]["correspondence_median_mm"] = round(float(np.median(ce_fit[sid])), 2)
         per_scan[sid]["register_correspondence_median_mm"] = round(float(np.median(ce_reg[sid])), 2)
 
-    def table(errs: dict) -> dict:
-        out = {}
-        for name, e in errs.items():
-            group = measure.GROUPS[name]
-            mean, sd, lo, hi = ci95(np.array(e))
-            tol = measure.ISO_20685_MAX_ERROR_MM.get(group)
-            unit = "L" if group == "volume" else "mm"
-            out[name] = {"group": group, "unit": unit, "mean": round(mean, 2), "sd": round(sd, 2),
-                         "ci95": [round(lo, 2), round(hi, 2)], "iso_max_mm": tol,
-                         "ci_within_iso": bool(-tol <= lo and hi <= tol) if tol is not None else None}
-        return out
-
     cpu = [r.qa["cpu_time_s"] for r in fitted.values()]
     return {
         "model": str(model_dir), "reference": reference, "test_scans": test,
@@ -278,9 +295,11 @@ def evaluate(data: Path, model_dir: Path, test: list[str], work: Path, workers: 
                                                              if "scan_to_registration_mm" in p])), 4),
         "register_scan_to_registration_mean_mm": round(float(np.mean(
             [r.qa["scan_to_registration_mm"]["mean"] for r in reg.results.values()])), 4),
-        "measurements_fit_minus_truth": table(meas_fit),
-        "measurements_register_minus_truth": table(meas_reg),
-        "measurements_perfect_registration_minus_truth": table(topology_floor(
+        "measurements_fit_minus_truth": error_table(meas_fit),
+        "measurements_register_minus_truth": error_table(meas_reg),
+        "measurements_perfect_registration_minus_truth": error_table(topology_floor(
+            data, model_dir / "template.ply", reference, test, frame, asset, surfaces)),
+        "measurements_perfect_registration_alone_minus_truth": error_table(topology_floor(
             data, model_dir / "template.ply", reference, test, frame, asset)),
         "cpu_time_per_scan_s": {"median": round(float(np.median(cpu)), 3), "max": round(float(np.max(cpu)), 3)},
         "fit_wall_time_s": round(fit_wall, 1), "workers": workers,
@@ -288,7 +307,7 @@ def evaluate(data: Path, model_dir: Path, test: list[str], work: Path, workers: 
     }
 
 
-def landmark_parts(data: Path, model_dir: Path, test: list[str], work: Path, workers: int) -> dict:
+def landmark_parts(data: Path, model_dir: Path, test: list[str], work: Path, workers: int, options=None) -> dict:
     """``--use-landmarks`` fits of the labelled test scans, and ``register`` with the fit's landmark files."""
     import trimesh
 
@@ -298,7 +317,7 @@ def landmark_parts(data: Path, model_dir: Path, test: list[str], work: Path, wor
     from statbody.jobs import make_mapper
 
     asset = formats.load_asset(model_dir / "body.npz")
-    run = fit_set(work / "labelled", work / "fit_with_landmarks", asset, workers, FitConfig(use_landmarks=True))
+    run = fit_set(work / "labelled", work / "fit_with_landmarks", asset, workers, FitConfig(**{**(options or {}), "use_landmarks": True}))
     errs = [np.linalg.norm(r.landmarks - truth(data, sid, ScanFrame("mm", "z"))["landmarks"], axis=1)
             for sid, r in run.results.items()]
     mixed = work / "fitted_landmarks"
@@ -327,7 +346,8 @@ def write_scan(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
     path.write_bytes(mesh_bytes(vertices, faces))
 
 
-def invariance(data: Path, model_dir: Path, test: list[str], work: Path, workers: int, fit_dir: Path, seed: int = 7) -> dict:
+def invariance(data: Path, model_dir: Path, test: list[str], work: Path, workers: int, fit_dir: Path, seed: int = 7,
+               config=None) -> dict:
     """Fit the test scans turned by random headings, in metres and y-up; landmarks back in the original frame."""
     asset = formats.load_asset(model_dir / "body.npz")
     original = json.loads((fit_dir / "metrics.json").read_text())["scans"]
@@ -345,7 +365,7 @@ def invariance(data: Path, model_dir: Path, test: list[str], work: Path, workers
         rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
         write_scan(root / f"{sid}.ply", dst.from_canonical(src.to_canonical(v) @ rz.T), f)
         turns[sid] = rz
-    run = fit_set(root, work / "turned_fit", asset, workers)
+    run = fit_set(root, work / "turned_fit", asset, workers, config)
     diffs, per = [], {}
     for sid, r in run.results.items():
         back = src.from_canonical(dst.to_canonical(r.landmarks) @ turns[sid])  # -> original scan frame (mm)
@@ -361,7 +381,7 @@ def invariance(data: Path, model_dir: Path, test: list[str], work: Path, workers
             "p95_mm": round(float(np.percentile(d, 95)), 3), "median_mm": round(float(np.median(d)), 3), "per_scan": per}
 
 
-def scaling(data: Path, model_dir: Path, test: list[str], work: Path, sizes=(2, 4, 8), workers=(1, 2)) -> dict:
+def scaling(data: Path, model_dir: Path, test: list[str], work: Path, sizes=(2, 4, 8), workers=(1, 2), config=None) -> dict:
     """Wall time of fitting n scans with w workers (fresh output folders, nothing cached)."""
     asset = formats.load_asset(model_dir / "body.npz")
     pool = (test * ((max(sizes) + len(test) - 1) // len(test)))[: max(sizes)]
@@ -370,7 +390,7 @@ def scaling(data: Path, model_dir: Path, test: list[str], work: Path, sizes=(2, 
         scans = {f"s{i:02d}": data / "scans" / f"{sid}.ply" for i, sid in enumerate(pool[:n])}
         for w in workers:
             t0 = time.perf_counter()
-            fit_set(scans, work / f"scale_{n}_{w}", asset, w)
+            fit_set(scans, work / f"scale_{n}_{w}", asset, w, config)
             rows.append({"scans": n, "workers": w, "wall_s": round(time.perf_counter() - t0, 2)})
     base = {w: next(r["wall_s"] for r in rows if r["workers"] == w and r["scans"] == sizes[0]) for w in workers}
     for r in rows:
@@ -379,7 +399,7 @@ def scaling(data: Path, model_dir: Path, test: list[str], work: Path, sizes=(2, 
     return {"rows": rows, "note": "wall time includes starting the worker processes (a few seconds each, spawn)"}
 
 
-def bad_inputs(model_dir: Path, data: Path, work: Path, sid: str) -> dict:
+def bad_inputs(model_dir: Path, data: Path, work: Path, sid: str, config=None) -> dict:
     """A cube, a sphere, two bodies side by side and a body cut at the waist: each must be flagged."""
     import trimesh
 
@@ -399,7 +419,7 @@ def bad_inputs(model_dir: Path, data: Path, work: Path, sid: str) -> dict:
     for name, (vv, ff) in {"cube": (cube.vertices, cube.faces), "sphere": (sphere.vertices, sphere.faces),
                            "two_people": two, "upper_half": upper}.items():
         write_scan(root / f"{name}.ply", np.asarray(vv), np.asarray(ff))
-    run = fit_set(root, work / "bad_fit", formats.load_asset(model_dir / "body.npz"), 1)
+    run = fit_set(root, work / "bad_fit", formats.load_asset(model_dir / "body.npz"), 1, config)
     out = {}
     for name in ("cube", "sphere", "two_people", "upper_half"):
         r = run.results.get(name)
@@ -407,35 +427,47 @@ def bad_inputs(model_dir: Path, data: Path, work: Path, sid: str) -> dict:
     return out
 
 
-def synthetic(model_dir: Path, work: Path, n: int, workers: int, seed: int = 11, posture_deg: float = 10.0) -> dict:
-    """``statbody synth scans`` from the model (other seed, larger posture changes), fitted and compared."""
-    from shapemodel.synthetic_scans import ScanSimConfig, simulate_scans
+def synthetic(model_dir: Path, work: Path, n: int, workers: int, seeds=(11,), posture_deg: float = 10.0,
+              config=None) -> dict:
+    """``statbody synth scans`` from the model (other seeds, larger posture changes, any heading, the
+    simulator's occlusion holes), fitted and compared with their truth: landmarks (per name), heading, and
+    the measurements against the same definitions on the true surface (the noiseless body refined as the
+    simulator refines it, ``synthetic_scans.butterfly``) with the true landmarks."""
+    from shapemodel.synthetic_scans import ScanSimConfig, butterfly, simulate_scans
     from statbody.jobs import make_mapper
 
     asset = formats.load_asset(model_dir / "body.npz")
     names = [str(x) for x in asset.landmark_names]
-    root = work / "synth"
-    if root.exists():
-        shutil.rmtree(root)
-    simulate_scans(asset, root, ScanSimConfig(n=n, seed=seed, posture_deg=posture_deg, yaw_deg=180.0),
-                   mapper=make_mapper(workers), progress=False)
-    bare = root / "bare"
-    bare.mkdir()
-    for p in (root / "scans").glob("*.ply"):
-        shutil.copy(p, bare / p.name)
-    run = fit_set(bare, work / "synth_fit", asset, workers)
-    errs, headings, swapped = [], [], []
+    scans, gts = {}, {}
+    for seed in seeds:
+        root = work / f"synth_{seed}"
+        if root.exists():
+            shutil.rmtree(root)
+        simulate_scans(asset, root, ScanSimConfig(n=n, seed=seed, posture_deg=posture_deg, yaw_deg=180.0),
+                       mapper=make_mapper(workers), progress=False)
+        for p in sorted((root / "scans").glob("*.ply")):
+            scans[f"s{seed}_{p.stem}"] = p  # the scan alone: fit_set reads no landmark file for a dict of paths
+            gts[f"s{seed}_{p.stem}"] = root / "gt" / f"{p.stem}.npz"
+    run = fit_set(scans, work / "synth_fit", asset, workers, config)
+    frame = ScanFrame("mm", "z")
+    errs, headings, swapped, meas = [], [], [], {}
     for sid, r in run.results.items():
-        with np.load(root / "gt" / f"{sid}.npz", allow_pickle=False) as z:
+        with np.load(gts[sid], allow_pickle=False) as z:
             true_lm = z["landmarks"].astype(np.float64)
+            dense_v, dense_f = butterfly(frame.to_canonical(z["vertices"].astype(np.float64)), z["faces"].astype(np.int64))
         errs.append(np.linalg.norm(r.landmarks - true_lm, axis=1))
-        frame = ScanFrame("mm", "z")
         angle, lr = swaps(frame.to_canonical(r.landmarks), frame.to_canonical(true_lm), names)
         headings.append(angle)
         swapped.append(lr)
+        true_m = measure.measurements(dense_v, dict(zip(names, frame.to_canonical(true_lm))), MeshSections(dense_f))
+        for name in measure.DEFINITIONS:
+            meas.setdefault(name, []).append((1.0 if measure.GROUPS[name] == "volume" else 1000.0)
+                                             * (r.measurements[name] - true_m[name]))
     e = np.concatenate(errs)
-    return {"scans": n, "seed": seed, "posture_deg": posture_deg, "yaw_deg": 180.0, "fitted": len(run.results),
-            "flagged": run.flagged, "errors": run.errors, "landmarks_mm": stats(e),
+    return {"scans": len(scans), "seeds": list(seeds), "posture_deg": posture_deg, "yaw_deg": 180.0,
+            "fitted": len(run.results), "flagged": run.flagged, "errors": run.errors, "landmarks_mm": stats(e),
+            "landmark_median_by_name_mm": {n: round(float(np.median([x[i] for x in errs])), 2) for i, n in enumerate(names)},
+            "measurements_fit_minus_truth": error_table(meas),
             "heading_swaps": int(sum(h > 90 for h in headings)), "left_right_swaps": int(sum(swapped)),
             "heading_error_deg_max": round(max(headings), 2)}
 
@@ -478,15 +510,16 @@ def print_report(res: dict) -> None:
     print(f"CPU per scan: median {e['cpu_time_per_scan_s']['median']} s, max {e['cpu_time_per_scan_s']['max']} s "
           f"({e['workers']} workers, wall {e['fit_wall_time_s']} s)")
     print("\nmeasurement error (fit - truth, 10 scans): mean, sd, 95% CI of the mean | ISO max | register - truth"
-          " | perfect registration in the asset topology - truth")
+          " | perfect registration in the asset topology - truth: measured as fit measures (scan surface), alone")
     for name, m in e["measurements_fit_minus_truth"].items():
         r = e["measurements_register_minus_truth"].get(name, {})
         f = e["measurements_perfect_registration_minus_truth"][name]
+        a = e["measurements_perfect_registration_alone_minus_truth"][name]
         iso = f"+-{m['iso_max_mm']:g}" if m["iso_max_mm"] is not None else "  - "
         ok = {True: "ok", False: "MISS", None: ""}[m["ci_within_iso"]]
         print(f"  {name:22s} {m['mean']:7.2f} {m['sd']:6.2f} [{m['ci95'][0]:7.2f}, {m['ci95'][1]:7.2f}] {m['unit']:2s} {iso:>5s} {ok:4s}"
               f" | {r.get('mean', float('nan')):7.2f} [{r.get('ci95', [np.nan, np.nan])[0]:7.2f}, {r.get('ci95', [np.nan, np.nan])[1]:7.2f}]"
-              f" | {f['mean']:7.2f} [{f['ci95'][0]:7.2f}, {f['ci95'][1]:7.2f}]")
+              f" | {f['mean']:7.2f} [{f['ci95'][0]:7.2f}, {f['ci95'][1]:7.2f}] | {a['mean']:7.2f} [{a['ci95'][0]:7.2f}, {a['ci95'][1]:7.2f}]")
     if "invariance" in res:
         i = res["invariance"]
         print(f"\ninvariance (random heading, metres, y-up): landmarks max {i['max_mm']} mm, p95 {i['p95_mm']} mm")
@@ -498,9 +531,11 @@ def print_report(res: dict) -> None:
             print(f"  {name}: {v.get('quality', 'error')}: {'; '.join(v.get('problems', [])) or v.get('error')}")
     if "synth" in res:
         s = res["synth"]
-        print(f"\nsynthetic scans (seed {s['seed']}, posture +-{s['posture_deg']} deg, any heading): fitted {s['fitted']}/{s['scans']},"
+        print(f"\nsynthetic scans (seeds {s['seeds']}, posture +-{s['posture_deg']} deg, any heading): fitted {s['fitted']}/{s['scans']},"
               f" flagged {len(s['flagged'])}, landmarks median {s['landmarks_mm']['median']} / p95 {s['landmarks_mm']['p95']} mm,"
               f" heading swaps {s['heading_swaps']}, left/right swaps {s['left_right_swaps']}")
+        for name, m in s["measurements_fit_minus_truth"].items():
+            print(f"  {name:22s} {m['mean']:7.2f} {m['sd']:6.2f} [{m['ci95'][0]:7.2f}, {m['ci95'][1]:7.2f}] {m['unit']}")
     if "landmarks" in res:
         u, g = res["landmarks"]["use_landmarks"], res["landmarks"]["register_with_fitted_landmarks"]
         print(f"\n--use-landmarks (true landmark files): landmarks median {u['landmarks_mm']['median']} / p95 "
@@ -520,29 +555,35 @@ def main(argv=None) -> int:
     ap.add_argument("--test", default="20-29")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--skip", nargs="*", default=[], choices=["invariance", "scaling", "bad", "synth", "landmarks"])
-    ap.add_argument("--synth", type=int, default=6, help="synthetic scans for the synth part")
+    ap.add_argument("--synth", type=int, default=6, help="synthetic scans per seed for the synth part")
+    ap.add_argument("--synth-seeds", type=int, nargs="+", default=[11], help="simulator seeds of the synth part")
+    ap.add_argument("--fit-options", type=json.loads, default={},
+                    help='FitConfig options for every fit of the benchmark, as JSON (e.g. \'{"extremal_radius_mm": 0}\')')
     ap.add_argument("--json", type=Path, help="write the results here")
     args = ap.parse_args(argv)
     log = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
     args.work.mkdir(parents=True, exist_ok=True)
     train, test = ids_from(args.train), ids_from(args.test)
+    from shapemodel.scanfit import FitConfig
+
+    config = FitConfig(**args.fit_options)
     model_dir = build_model(args.data, train, args.work, args.workers, log)
-    res = {"train": train, "eval": evaluate(args.data, model_dir, test, args.work, args.workers, log)}
+    res = {"train": train, "eval": evaluate(args.data, model_dir, test, args.work, args.workers, log, config)}
     if "invariance" not in args.skip:
         log("invariance ...")
-        res["invariance"] = invariance(args.data, model_dir, test, args.work, args.workers, args.work / "fit")
+        res["invariance"] = invariance(args.data, model_dir, test, args.work, args.workers, args.work / "fit", config=config)
     if "bad" not in args.skip:
         log("bad input ...")
-        res["bad"] = bad_inputs(model_dir, args.data, args.work, test[0])
+        res["bad"] = bad_inputs(model_dir, args.data, args.work, test[0], config)
     if "synth" not in args.skip:
         log("synthetic scans ...")
-        res["synth"] = synthetic(model_dir, args.work, args.synth, args.workers)
+        res["synth"] = synthetic(model_dir, args.work, args.synth, args.workers, args.synth_seeds, config=config)
     if "landmarks" not in args.skip:
         log("landmark files ...")
-        res["landmarks"] = landmark_parts(args.data, model_dir, test, args.work, args.workers)
+        res["landmarks"] = landmark_parts(args.data, model_dir, test, args.work, args.workers, args.fit_options)
     if "scaling" not in args.skip:
         log("scaling ...")
-        res["scaling"] = scaling(args.data, model_dir, test, args.work)
+        res["scaling"] = scaling(args.data, model_dir, test, args.work, config=config)
     res["targets"] = targets(res)
     print_report(res)
     if args.json:

@@ -7,9 +7,10 @@ exactly where the hand ends. For each such landmark (:data:`RULES`), among the s
 ``radius`` of the predicted landmark whose body region (as the caller labels them: the region of their
 nearest registration vertex) is the landmark's, the one farthest along the axis is taken:
 
-- ``hand_tip_<s>``: the axis is the forearm, ``radiale_<s>`` -> ``stylion_<s>`` (not wrist -> predicted tip,
-  which leans towards whatever finger the prediction is on);
-- ``toe_tip_<s>``: the axis is the foot, ``heel_<s>`` -> ``toe_tip_<s>``, horizontal.
+- ``hand_tip_<s>``: the axis is the hand, ``stylion_<s>`` -> the predicted tip (the forearm's axis,
+  radiale -> stylion, misses a hand bent at the wrist: on the asset's own coarse hands, whose tip is not
+  their farthest point along the forearm, it lands 35 mm from it);
+- ``toe_tip_<s>``: the axis is the foot, ``heel_<s>`` -> the predicted tip, horizontal.
 
 Other landmarks (acromion, trochanterion, omphalion, ...) are not extreme points of the surface in any
 fixed direction consistently enough to be found this way (docs/fit.md, measured on the dev set's truth):
@@ -29,7 +30,7 @@ from scipy.spatial import cKDTree
 
 # landmark -> (axis from, axis to, horizontal axis, body region), sides l/r in {s}
 RULES = {
-    "hand_tip_{s}": ("radiale_{s}", "stylion_{s}", False, "{side} arm"),
+    "hand_tip_{s}": ("stylion_{s}", "hand_tip_{s}", False, "{side} arm"),
     "toe_tip_{s}": ("heel_{s}", "toe_tip_{s}", True, "{side} leg"),
 }
 SIDES = {"l": "left", "r": "right"}

@@ -108,30 +108,70 @@ def test_fit_finds_a_backwards_facing_known_body(synthetic, synthetic_fit, asset
 
 
 def test_fit_measurements_match_the_truth(synthetic, synthetic_fit, asset):
+    """Against the same definitions on the true surface (the body refined as the simulator refines it), with
+    the true landmarks: the girths, measured on the scan's own surface, within ISO 20685-1's 9 mm."""
     _, truth = synthetic
     frame = ScanFrame("mm", "z")
     v = frame.to_canonical(truth["vertices"])
     names = [str(n) for n in asset.landmark_names]
-    true = measure.measurements(v, dict(zip(names, asset.landmarks_of(v))), MeshSections(asset.faces))
+    dense_v, dense_f = ss.butterfly(v, asset.faces)
+    true = measure.measurements(dense_v, dict(zip(names, asset.landmarks_of(v))), MeshSections(dense_f))
     fit = synthetic_fit.measurements
     assert set(fit) == set(measure.DEFINITIONS)
-    for name, tol_mm in {"stature": 4, "biacromial_breadth": 6, "arm_length": 8, "trochanterion_height": 6,
-                         "chest_girth": 12, "waist_girth": 12, "hip_girth": 12, "thigh_girth": 12}.items():
+    for name, tol_mm in {"stature": 4, "crotch_height": 4, "biacromial_breadth": 6, "arm_length": 8,
+                         "trochanterion_height": 6, "neck_girth": 9, "chest_girth": 9, "waist_girth": 9, "hip_girth": 9,
+                         "thigh_girth": 9, "upper_arm_girth": 9}.items():
         assert abs(fit[name] - true[name]) * 1000 < tol_mm, (name, fit[name], true[name])
     assert abs(fit["volume"] - true["volume"]) < 1.5  # litres
 
 
-def test_fit_dev_scan_with_its_landmarks_hidden(asset, model, tmp_path):
+@pytest.fixture(scope="module")
+def dev_fit(asset, model, tmp_path_factory):
+    """A dev scan (fingers and toes scanned) fitted with its landmarks hidden, and its true landmarks."""
     dev = shared_path("bodyscans", "dev")
-    bare = tmp_path / "dev007.ply"
+    bare = tmp_path_factory.mktemp("dev") / "dev007.ply"
     shutil.copy(dev / "scans" / "dev007.ply", bare)  # alone: no landmark file beside it
-    r = fit_scan(asset, bare, FitConfig(), model=model)
-    assert r.quality == "ok", r.problems
     with np.load(dev / "gt" / "dev007.npz", allow_pickle=False) as z:
         true = z["vertices"][z["landmark_vertex"]].astype(np.float64)
+    return bare, fit_scan(asset, bare, FitConfig(), model=model), true
+
+
+def test_fit_dev_scan_with_its_landmarks_hidden(asset, dev_fit):
+    dev = shared_path("bodyscans", "dev")
+    _, r, true = dev_fit
+    assert r.quality == "ok", r.problems
     err = np.linalg.norm(r.landmarks - true, axis=1)
     assert np.median(err) < 6.0 and np.percentile(err, 95) < 20.0, np.round(err, 1)
+    names = [str(n) for n in asset.landmark_names]
+    tips = [err[names.index(f"hand_tip_{s}")] for s in "lr"]  # the fingertips: the ends of the scanned hands
+    assert max(tips) < 5.0, tips
     assert abs(r.measurements["stature"] * 1000 - json.loads((dev / "manifest.json").read_text())["subjects"][7]["stature_mm"]) < 6.0
+
+
+def test_hand_tips_are_the_ends_of_the_hands(dev_fit, model):
+    """The hand tips are the scan's farthest points along the hand near the fitted tip (shapemodel.extremal):
+    a prediction 20 mm sideways, on a neighbouring finger, finds the same fingertip; the registration holds it."""
+    from scipy.spatial import cKDTree
+
+    from shapemodel.extremal import extremal_landmarks
+    from shapemodel.scanfit import REGIONS
+
+    path, r, _ = dev_fit
+    names = [str(n) for n in model.asset.landmark_names]
+    v, _ = load_mesh(path)
+    scan = r.frame.to_canonical(v)
+    tree, nearest, regions = cKDTree(scan), cKDTree(r.vertices_canonical), np.array(list(REGIONS) + [""])
+    region_of = lambda pts: regions[model.region[nearest.query(pts)[1]]]  # noqa: E731
+    found, shift = extremal_landmarks(names, r.landmarks_canonical, scan, tree, region_of, 0.05)
+    assert set(shift) == {"hand_tip_l", "hand_tip_r", "toe_tip_l", "toe_tip_r"}
+    for side in "lr":
+        i = names.index(f"hand_tip_{side}")
+        assert np.linalg.norm(r.landmarks_canonical[i] - found[i]) < 3e-3, side  # held by the registration
+        aside = np.cross(found[i] - found[names.index(f"stylion_{side}")], [0.0, 0.0, 1.0])
+        moved = r.landmarks_canonical.copy()
+        moved[i] += 0.02 * aside / np.linalg.norm(aside)
+        again, _ = extremal_landmarks(names, moved, scan, tree, region_of, 0.05)
+        assert np.linalg.norm(again[i] - found[i]) < 2e-3, side
 
 
 def test_fit_same_scan_in_metres_y_up_other_heading_gives_the_same_landmarks(asset, model, synthetic, synthetic_fit, tmp_path):
