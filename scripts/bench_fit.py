@@ -176,6 +176,16 @@ def error_table(errs: dict) -> dict:
     return out
 
 
+def body_frame_offsets(pred: np.ndarray, true: np.ndarray, names: list[str]) -> np.ndarray:
+    """(L, 3) predicted minus true landmarks (canonical metres, (L, 3) each) in mm in the true body's frame
+    (``measure.heading_transform``): x outwards (to the body's left for ``_l`` and unpaired landmarks, to its
+    right for ``_r``), y backwards, z up -- so a bias shared by both sides shows as one sign."""
+    rot, _ = measure.heading_transform(dict(zip(names, true)))
+    d = (pred - true) @ rot.T * 1000.0
+    d[[n.endswith("_r") for n in names], 0] *= -1.0
+    return d
+
+
 def stats(e: np.ndarray) -> dict:
     return {"median": round(float(np.median(e)), 3), "p95": round(float(np.percentile(e, 95)), 3),
             "mean": round(float(np.mean(e)), 3)}
@@ -233,7 +243,7 @@ def evaluate(data: Path, model_dir: Path, test: list[str], work: Path, workers: 
 
     sections_asset = MeshSections(asset.faces)
     surfaces: dict[str, DenseSurface] = {}
-    per_scan, lm_err, meas_fit, meas_reg, headings, swapped, reg_lm_err = {}, [], {}, {}, [], [], []
+    per_scan, lm_err, meas_fit, meas_reg, headings, swapped, reg_lm_err, offsets = {}, [], {}, {}, [], [], [], []
     fitted = {s: r for s, r in run.results.items()}
     for sid in test:
         surface = surfaces[sid] = scan_surface(data / "scans" / f"{sid}.ply", frame)
@@ -244,6 +254,7 @@ def evaluate(data: Path, model_dir: Path, test: list[str], work: Path, workers: 
         gt = truth(data, sid, frame)
         err = np.linalg.norm(r.landmarks - gt["landmarks"], axis=1)
         lm_err.append(err)
+        offsets.append(body_frame_offsets(r.landmarks_canonical, gt["landmarks_canonical"], names))
         angle, lr = swaps(r.landmarks_canonical, gt["landmarks_canonical"], names)
         headings.append(angle)
         swapped.append(lr)
@@ -288,6 +299,9 @@ def evaluate(data: Path, model_dir: Path, test: list[str], work: Path, workers: 
         "heading_error_deg_max": round(max(headings), 2) if headings else None,
         "heading_swaps": int(sum(h > 90 for h in headings)), "left_right_swaps": int(sum(swapped)),
         "landmarks_mm": stats(lm_all) if len(lm_all) else None, "landmark_median_by_name_mm": by_landmark,
+        "landmark_mean_offset_body_frame_mm": {  # outwards, backwards, up (body_frame_offsets)
+            n: [round(float(x), 2) for x in np.mean([o[i] for o in offsets], axis=0)] for i, n in enumerate(names)}
+        if offsets else None,
         "register_landmarks_mm": stats(np.concatenate(reg_lm_err)) if reg_lm_err else None,
         "correspondence_fit_mm": stats(np.concatenate([ce_fit[s] for s in common])),
         "correspondence_register_mm": stats(np.concatenate([ce_reg[s] for s in common])),
@@ -366,19 +380,22 @@ def invariance(data: Path, model_dir: Path, test: list[str], work: Path, workers
         write_scan(root / f"{sid}.ply", dst.from_canonical(src.to_canonical(v) @ rz.T), f)
         turns[sid] = rz
     run = fit_set(root, work / "turned_fit", asset, workers, config)
-    diffs, per = [], {}
+    diffs, per, beyond = [], {}, []
+    names = [str(n) for n in asset.landmark_names]
     for sid, r in run.results.items():
         back = src.from_canonical(dst.to_canonical(r.landmarks) @ turns[sid])  # -> original scan frame (mm)
         ref = np.loadtxt(fit_dir / "landmarks" / f"{sid}.csv", delimiter=",", skiprows=1, usecols=(1, 2, 3))
         d = np.linalg.norm(back - ref, axis=1)
         diffs.append(d)
+        beyond += [f"{sid} {names[k]} {d[k]:.2f} mm" for k in np.flatnonzero(d > TARGETS["invariance_mm"])]
         per[sid] = {"heading_turned_deg": round(float(np.degrees(np.arctan2(turns[sid][1, 0], turns[sid][0, 0]))), 1),
                     "detected": f"{r.frame.units}, {r.frame.up}-up", "max_mm": round(float(d.max()), 3),
                     "median_mm": round(float(np.median(d)), 3), "quality": r.quality,
                     "quality_original": original.get(sid, {}).get("quality")}
     d = np.concatenate(diffs) if diffs else np.array([np.inf])
     return {"scans": len(run.results), "errors": run.errors, "max_mm": round(float(d.max()), 3),
-            "p95_mm": round(float(np.percentile(d, 95)), 3), "median_mm": round(float(np.median(d)), 3), "per_scan": per}
+            "p95_mm": round(float(np.percentile(d, 95)), 3), "median_mm": round(float(np.median(d)), 3), "landmarks": int(d.size),
+            "beyond_target": beyond, "per_scan": per}
 
 
 def scaling(data: Path, model_dir: Path, test: list[str], work: Path, sizes=(2, 4, 8), workers=(1, 2), config=None) -> dict:
@@ -450,24 +467,30 @@ def synthetic(model_dir: Path, work: Path, n: int, workers: int, seeds=(11,), po
             gts[f"s{seed}_{p.stem}"] = root / "gt" / f"{p.stem}.npz"
     run = fit_set(scans, work / "synth_fit", asset, workers, config)
     frame = ScanFrame("mm", "z")
-    errs, headings, swapped, meas = [], [], [], {}
+    errs, headings, swapped, meas, floor = [], [], [], {}, {}
     for sid, r in run.results.items():
         with np.load(gts[sid], allow_pickle=False) as z:
             true_lm = z["landmarks"].astype(np.float64)
-            dense_v, dense_f = butterfly(frame.to_canonical(z["vertices"].astype(np.float64)), z["faces"].astype(np.int64))
+            true_v, true_f = frame.to_canonical(z["vertices"].astype(np.float64)), z["faces"].astype(np.int64)
+            dense_v, dense_f = butterfly(true_v, true_f)
         errs.append(np.linalg.norm(r.landmarks - true_lm, axis=1))
         angle, lr = swaps(frame.to_canonical(r.landmarks), frame.to_canonical(true_lm), names)
         headings.append(angle)
         swapped.append(lr)
         true_m = measure.measurements(dense_v, dict(zip(names, frame.to_canonical(true_lm))), MeshSections(dense_f))
+        sv, sf = load_mesh(scans[sid])  # the truth itself measured on the simulated scan, as fit measures
+        on_scan = measure.measurements(true_v, dict(zip(names, frame.to_canonical(true_lm))), MeshSections(true_f),
+                                       DenseSurface(frame.to_canonical(sv), sf))
         for name in measure.DEFINITIONS:
-            meas.setdefault(name, []).append((1.0 if measure.GROUPS[name] == "volume" else 1000.0)
-                                             * (r.measurements[name] - true_m[name]))
+            k = 1.0 if measure.GROUPS[name] == "volume" else 1000.0
+            meas.setdefault(name, []).append(k * (r.measurements[name] - true_m[name]))
+            floor.setdefault(name, []).append(k * (on_scan[name] - true_m[name]))
     e = np.concatenate(errs)
     return {"scans": len(scans), "seeds": list(seeds), "posture_deg": posture_deg, "yaw_deg": 180.0,
             "fitted": len(run.results), "flagged": run.flagged, "errors": run.errors, "landmarks_mm": stats(e),
             "landmark_median_by_name_mm": {n: round(float(np.median([x[i] for x in errs])), 2) for i, n in enumerate(names)},
             "measurements_fit_minus_truth": error_table(meas),
+            "measurements_truth_on_scan_minus_truth": error_table(floor),
             "heading_swaps": int(sum(h > 90 for h in headings)), "left_right_swaps": int(sum(swapped)),
             "heading_error_deg_max": round(max(headings), 2)}
 
@@ -507,6 +530,10 @@ def print_report(res: dict) -> None:
     print(f"correspondence error: fit median {e['correspondence_fit_mm']['median']} / p95 {e['correspondence_fit_mm']['p95']} mm;"
           f" register (true landmarks) median {e['correspondence_register_mm']['median']} / p95 {e['correspondence_register_mm']['p95']} mm")
     print(f"scan -> registration mean {e['scan_to_registration_mean_mm']} mm (register {e['register_scan_to_registration_mean_mm']} mm)")
+    off = e.get("landmark_mean_offset_body_frame_mm") or {}
+    big = {n: o for n, o in off.items() if max(map(abs, o)) >= 3.0}
+    print("landmark mean offsets >= 3 mm (outwards, backwards, up): "
+          + (", ".join(f"{n} ({o[0]:+.1f}, {o[1]:+.1f}, {o[2]:+.1f})" for n, o in big.items()) or "none"))
     print(f"CPU per scan: median {e['cpu_time_per_scan_s']['median']} s, max {e['cpu_time_per_scan_s']['max']} s "
           f"({e['workers']} workers, wall {e['fit_wall_time_s']} s)")
     print("\nmeasurement error (fit - truth, 10 scans): mean, sd, 95% CI of the mean | ISO max | register - truth"
@@ -522,7 +549,8 @@ def print_report(res: dict) -> None:
               f" | {f['mean']:7.2f} [{f['ci95'][0]:7.2f}, {f['ci95'][1]:7.2f}] | {a['mean']:7.2f} [{a['ci95'][0]:7.2f}, {a['ci95'][1]:7.2f}]")
     if "invariance" in res:
         i = res["invariance"]
-        print(f"\ninvariance (random heading, metres, y-up): landmarks max {i['max_mm']} mm, p95 {i['p95_mm']} mm")
+        print(f"\ninvariance (random heading, metres, y-up): landmarks max {i['max_mm']} mm, p95 {i['p95_mm']} mm;"
+              f" {len(i['beyond_target'])} of {i['landmarks']} beyond {TARGETS['invariance_mm']} mm: {', '.join(i['beyond_target'])}")
     if "scaling" in res:
         print("\nscaling (wall s):", ", ".join(f"{r['scans']} scans/{r['workers']} w {r['wall_s']} (x{r['growth']})" for r in res["scaling"]["rows"]))
     if "bad" in res:
@@ -534,8 +562,11 @@ def print_report(res: dict) -> None:
         print(f"\nsynthetic scans (seeds {s['seeds']}, posture +-{s['posture_deg']} deg, any heading): fitted {s['fitted']}/{s['scans']},"
               f" flagged {len(s['flagged'])}, landmarks median {s['landmarks_mm']['median']} / p95 {s['landmarks_mm']['p95']} mm,"
               f" heading swaps {s['heading_swaps']}, left/right swaps {s['left_right_swaps']}")
+        print("  measurement error: fit - truth, mean, sd, 95% CI | the truth measured on the simulated scan - truth")
         for name, m in s["measurements_fit_minus_truth"].items():
-            print(f"  {name:22s} {m['mean']:7.2f} {m['sd']:6.2f} [{m['ci95'][0]:7.2f}, {m['ci95'][1]:7.2f}] {m['unit']}")
+            f = s["measurements_truth_on_scan_minus_truth"][name]
+            print(f"  {name:22s} {m['mean']:7.2f} {m['sd']:6.2f} [{m['ci95'][0]:7.2f}, {m['ci95'][1]:7.2f}] {m['unit']:2s}"
+                  f" | {f['mean']:7.2f} [{f['ci95'][0]:7.2f}, {f['ci95'][1]:7.2f}]")
     if "landmarks" in res:
         u, g = res["landmarks"]["use_landmarks"], res["landmarks"]["register_with_fitted_landmarks"]
         print(f"\n--use-landmarks (true landmark files): landmarks median {u['landmarks_mm']['median']} / p95 "

@@ -12,9 +12,10 @@ nearest registration vertex) is the landmark's, the one farthest along the axis 
   their farthest point along the forearm, it lands 35 mm from it);
 - ``toe_tip_<s>``: the axis is the foot, ``heel_<s>`` -> the predicted tip, horizontal.
 
-Other landmarks (acromion, trochanterion, omphalion, ...) are not extreme points of the surface in any
-fixed direction consistently enough to be found this way (docs/fit.md, measured on the dev set's truth):
-they stay where the fit puts them.
+Other landmarks are not extreme points of the surface in a fixed direction: on the dev set's truth the
+farthest vertex in any direction between outwards and up, within 40 mm of the *true* acromion, trochanterion,
+tibiale laterale or lateral malleolus, lies a median 25-33 mm from it (``scripts/extreme_landmarks.py``).
+They stay where the fit puts them.
 
 API::
 
