@@ -29,8 +29,10 @@ Method (docs/fit.md), canonical frame (metres, +Z up) throughout:
 4. **Refinement** with the registration's own stages (``shapemodel.registration``): a spline with control
    points from the model fit, holding the fitted landmarks (projected onto the scan) where the model
    explains the scan around them, adding scan samples where the scan is still far (parts the model
-   leaves short); a second spline through all landmarks where that first warp put them (it stretches
-   a foot the model left short evenly); normal projection with hole filling; the least-squares surface fit.
+   leaves short), normal projection with hole filling and the least-squares surface fit; then a second
+   spline from the model fit through all landmarks where that first registration put them (it stretches
+   a foot the model left short evenly, and the landmarks it found are better than the model fit's), and
+   the projection and surface fit again.
 5. **QA and quality flag**: two-way distances of the model fit and of the registration, the share of the
    scan the fitted body explains, per-region residuals and coverage, shape parameters inside the model's
    range. A fit outside any limit is flagged with the reasons (``problems``), the model fit's first.
@@ -658,8 +660,9 @@ def fit_scan(asset: BodyAsset, scan_path: str | Path, config: FitConfig = FitCon
 def _refine(model: _Model, template: Template, scan: Scan, target: _Target, reg_config: RegistrationConfig,
             config: FitConfig, given_landmarks: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """The registration's stages from the model fit: spline + control points holding the landmarks the fit
-    explains (all of a landmark file's) and the hand and toe tips found on the scan (``extremal``), then --
-    with every landmark found by that first warp -- a second warp, normal projection and the surface fit.
+    explains (all of a landmark file's) and the hand and toe tips found on the scan (``extremal``), normal
+    projection and the surface fit; then -- with every landmark of that first registration held -- a second
+    warp from the model fit, normal projection and the surface fit again.
     Returns (vertices, warped, filled (k,), info)."""
     model_v, faces = template.vertices, template.faces
     model_lm = template.landmark_positions
@@ -675,16 +678,27 @@ def _refine(model: _Model, template: Template, scan: Scan, target: _Target, reg_
     warped, warp_info = fit_warp(template, scan, reg_config, (model_lm[held], pins[held]))
     warp_info["held_landmarks"] = [n for n, h in zip(template.landmark_names, held) if h]
     warp_info["extremal_shift_mm"] = {n: round(d / MM, 2) for n, d in moved.items()}
-    if config.second_warp and not held.all():
-        # the landmarks found by the first warp, all held: a spline through them stretches what the model
-        # left short (a foot) evenly, where the first warp's control points stretch it unevenly
-        second = scan.query.closest(template.landmarks_of(warped)).points
+    vertices, filled, proj_info = _project(template, warped, scan, reg_config)
+    if config.second_warp and not given_landmarks:  # a landmark file's landmarks are held by the first warp
+        # the landmarks of that first registration (on the scan), all held, in a fresh spline from the model
+        # fit: it stretches what the model left short (a foot) evenly, where the first warp's control points
+        # stretch it unevenly, and it holds every landmark where the first registration found it (median
+        # 4.4 mm from the truth out of sample, the model fit's 6.4 mm), so the registration between them
+        # follows them (docs/fit.md, *Measured*)
+        second = scan.query.closest(template.landmarks_of(vertices)).points
         warped, warp_info["second"] = fit_warp(template, scan, replace(
             reg_config, start_distance_mm=config.second_warp_start_mm, max_iterations=config.second_warp_iterations),
             (model_lm, second))
-    projected, filled, proj_info = project_onto_scan(template, warped, scan, reg_config)
-    vertices, surface_info = fit_surface(template, projected, scan, geometry.face_normals(warped, faces), reg_config)
-    return vertices, warped, filled, {"warp": warp_info, "projection": {**proj_info, "surface_fit": surface_info}}
+        vertices, filled, proj_info = _project(template, warped, scan, reg_config)
+    return vertices, warped, filled, {"warp": warp_info, "projection": proj_info}
+
+
+def _project(template: Template, warped: np.ndarray, scan: Scan, reg_config: RegistrationConfig
+             ) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Normal projection with hole filling, then the least-squares surface fit (``register``'s last stages)."""
+    projected, filled, info = project_onto_scan(template, warped, scan, reg_config)
+    vertices, surface_info = fit_surface(template, projected, scan, geometry.face_normals(warped, template.faces), reg_config)
+    return vertices, filled, {**info, "surface_fit": surface_info}
 
 
 def _reliable(model_v: np.ndarray, faces: np.ndarray, model_lm: np.ndarray, target: _Target, config: FitConfig,
