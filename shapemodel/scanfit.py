@@ -98,6 +98,9 @@ class FitConfig:
     normal_agreement: float = 0.3
     shape_noise_mm: float = 6.0  # residual scale weighing the shape prior |b|^2 against the data
     pose_prior_deg: float = 30.0
+    twist_prior_deg: float = 5.0  # prior of the rotations about the bone (local y) of shoulders, elbows and
+    #   hips: a near-cylindrical limb barely constrains them, and with pose_prior_deg the fit used them to
+    #   absorb misfit elsewhere (arms twisted 3-5 deg, docs/fit.md); 5 chosen on the in-sample fits of dev000-019
     limit_margin_deg: float = 10.0  # the fit may turn a joint this far beyond the asset's limits
     scale_prior: float = 0.01  # sigma of log(scale): the shape explains size (PC1 sigma is ~5 % of stature)
     data_weight: float = 400.0  # the data terms count as this many independent residuals
@@ -248,6 +251,10 @@ class _Model:
             if n.rsplit("_", 1)[0] in ("shoulder", "elbow", "hip", "knee"):
                 limb[j] = free[j]
         self.limb = limb
+        self.twist = np.zeros_like(free)  # (J, 3) the rotations about the bone (local y) of the long-bone joints
+        for j, n in enumerate(names):
+            if n.rsplit("_", 1)[0] in ("shoulder", "elbow", "hip"):
+                self.twist[j, 1] = free[j, 1]
         dominant = asset.skin_joint_indices[np.arange(len(mean)), np.argmax(asset.skin_joint_weights, axis=1)]
         self.region = np.full(len(mean), -1)
         for r, joints in enumerate(REGIONS.values()):
@@ -408,6 +415,7 @@ def _fit_stage(model: _Model, target: _Target, state: _State, config: FitConfig,
     prior[6] = 1.0 / config.scale_prior ** 2
     prior[7:7 + n_shape] = 1.0  # |b|^2, b in sigma
     prior[7 + n_shape:] = 1.0 / np.radians(config.pose_prior_deg) ** 2
+    prior[7 + n_shape:][model.twist[dof_j, dof_c]] = 1.0 / np.radians(config.twist_prior_deg) ** 2
     data = config.data_weight / (config.shape_noise_mm * MM) ** 2
     for it in range(iterations):
         c = robust[0] * (robust[1] / robust[0]) ** (it / max(iterations - 1, 1)) * MM
