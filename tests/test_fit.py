@@ -148,6 +148,19 @@ def test_fit_dev_scan_with_its_landmarks_hidden(asset, dev_fit):
     assert abs(r.measurements["stature"] * 1000 - json.loads((dev / "manifest.json").read_text())["subjects"][7]["stature_mm"]) < 6.0
 
 
+def test_second_warp_and_twist_prior(dev_fit, model):
+    """The second warp runs on every scan (through the first registration's landmarks), and the twist prior
+    covers exactly the turns about the bone (local y) of the shoulders, elbows and hips."""
+    _, r, true = dev_fit
+    warp = r.qa["refinement"]["warp"]
+    assert warp["second"]["iterations"] >= 1, warp
+    twist = {(model.joint_names[j], int(c)) for j, c in zip(*np.nonzero(model.twist))}
+    assert twist == {(f"{j}_{s}", 1) for j in ("shoulder", "elbow", "hip") for s in "lr"}, twist
+    # the registration's landmarks are where the second warp held them: on the scan, near the truth
+    err = np.linalg.norm(r.landmarks - true, axis=1)
+    assert np.median(err) < 6.0, np.round(err, 1)
+
+
 def test_hand_tips_are_the_ends_of_the_hands(dev_fit, model):
     """The hand tips are the scan's farthest points along the hand near the fitted tip (shapemodel.extremal):
     a prediction 20 mm sideways, on a neighbouring finger, finds the same fingertip; the registration holds it."""
