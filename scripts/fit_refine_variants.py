@@ -14,21 +14,23 @@ Prints, per variant, the correspondence error (as ``eval_correspondence.py``) an
 the true landmark vertices, median and p95 over all scans, and the per-scan medians. SRC: the source tree
 to import (to measure another version side by side).
 """
-import json, sys, time
+import json
+import sys
+import time
+import os
 from dataclasses import replace
 from pathlib import Path
+
 import numpy as np
 
-import os
 REPO = Path(__file__).resolve().parents[1]
 SRC = Path(os.environ.get("SRC", REPO))
-sys.path.insert(0, str(SRC)); sys.path.insert(0, str(SRC / "scripts"))
-import formats
-import bench_fit as bf
-from shapemodel import scanfit, geometry
-from shapemodel.registration import RegistrationConfig, fit_warp, project_onto_scan, fit_surface, MM
-from shapemodel.template import Template
-from shapemodel.io import ScanFrame
+sys.path[:0] = [str(SRC), str(SRC / "scripts")]
+import bench_fit as bf  # noqa: E402
+import formats  # noqa: E402
+from shapemodel import geometry, scanfit  # noqa: E402
+from shapemodel.io import ScanFrame  # noqa: E402
+from shapemodel.registration import RegistrationConfig, fit_surface, fit_warp, project_onto_scan  # noqa: E402
 
 data = REPO.parent / "shared/bodyscans/dev"
 work = Path(os.environ.get("WORK", REPO / "build/bench"))
@@ -54,7 +56,7 @@ def patched(model, template, scan, target, reg_config, config, given):
     base = RegistrationConfig(crotch_landmark=False, threads=1)
     for var in variants:
         c0 = time.process_time()
-        if var in ("C", "C5"):  # mean body as template, register's warp through A's landmarks
+        if var in ("C", "C5"):  # the mean body as template, register's warp through A's landmarks (on the scan)
             t = replace(template, vertices=asset.mean_vertices.astype(np.float64))
         else:
             t = template
@@ -67,8 +69,7 @@ def patched(model, template, scan, target, reg_config, config, given):
         res[var] = finish(t, w, scan, cfg)
         res[var + "_cpu"] = time.process_time() - c0
         res[var + "_it"] = info["iterations"]
-    store[scan.landmark_path] = res  # placeholder key
-    store["last"] = res
+    store["last"] = res  # the scan being fitted (one at a time)
     return out
 
 
