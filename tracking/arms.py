@@ -11,7 +11,7 @@ import math
 import cv2
 import numpy as np
 
-from .body import BodyModel, lowering_sign, skeleton_roles, standing_pose
+from .body import BodyModel, lowering_sign, posed_joints, standing_pose
 from .cameras import Camera
 from .contour import rasterise
 from .fit import Fitter
@@ -60,7 +60,7 @@ def search_arms(fitter: Fitter, model: BodyModel, views, cams, masks, res, itera
         if sc < gain * best_score:
             best, best_score = r, sc
     rest = max((iterations or fitter.config.iterations) - screen, 1) if screen else iterations
-    for arm in range(len(skeleton_roles(model.asset).arms)) if arms is None else arms:
+    for arm in range(len(model.roles.arms)) if arms is None else arms:
         trials = arm_variants(model, best.params, arm)
         if screen:  # a few steps from every variant, the rest only from the one that overlaps best
             fits = [fitter.fit(views, t, None, shape=False, iterations=screen) for t in trials]
@@ -107,7 +107,7 @@ def arms_outside(fitter: Fitter, params: np.ndarray, cams: list[Camera], masks: 
     model = fitter.model
     v = model.skin(model.kinematics(params), fitter.proxy).vertices
     dominant = fitter.proxy.dominant_joint[fitter.topo.faces]  # (n_faces, 3)
-    chains = skeleton_roles(model.asset).arms
+    chains = model.roles.arms
     faces = [fitter.topo.faces[np.isin(dominant, chain).all(axis=1)] for chain in chains]
     out, drawn = np.zeros(len(chains)), np.zeros(len(chains))
     for cam, mask in zip(cams, masks):
@@ -143,7 +143,7 @@ def mirrored_swing(model: BodyModel, params: np.ndarray) -> np.ndarray:
     the forward/backward ambiguity of a walk's arm swing seen by cameras in front or behind, where
     mending one arm at a time does not pay while the other is wrong too."""
     pose, shape, rest = _arm_start(model, params)
-    for chain in skeleton_roles(model.asset).arms:
+    for chain in model.roles.arms:
         pose[chain[0], 0] = 2.0 * rest[chain[0], 0] - pose[chain[0], 0]
     return _clipped_params(model, params, pose, shape)
 
@@ -155,10 +155,10 @@ def arm_variants(model: BodyModel, params: np.ndarray, arm: int) -> list[np.ndar
     z). The reaching placement is absolute: an arm held forward that the fit has also turned sideways
     is not reached by turning it further."""
     asset = model.asset
-    chain = skeleton_roles(asset).arms[arm]
+    chain = model.roles.arms[arm]
     s, elbow = chain[:2]
     pose, shape, rest = _arm_start(model, params)
-    lowers = lowering_sign(asset, None, pose, s, elbow, asset.evaluate(None, pose)[1])
+    lowers = lowering_sign(asset, None, pose, s, elbow, posed_joints(asset, None, pose))
     hanging = pose.copy()
     hanging[list(chain)] = rest[list(chain)]
     reaching = hanging.copy()

@@ -133,7 +133,7 @@ def standing_pose(asset: BodyAsset, shape: np.ndarray | None = None, arm_deg: fl
     to ``arm_deg`` from vertical; legs and trunk as in the rest posture."""
     roles = skeleton_roles(asset)
     pose = np.zeros((asset.n_joints, 3))
-    _, j0 = asset.evaluate(shape)
+    j0 = posed_joints(asset, shape, pose)
     for chain in roles.arms:
         if len(chain) < 2:
             continue
@@ -152,7 +152,16 @@ def lowering_sign(asset: BodyAsset, shape: np.ndarray | None, pose: np.ndarray, 
     pose ``pose`` (J, 3) of shape ``shape``, whose posed joints are ``joints`` (J, 3)."""
     trial = pose.copy()
     trial[shoulder, 2] += 0.1
-    return 1.0 if asset.evaluate(shape, trial)[1][elbow, 2] < joints[elbow, 2] else -1.0
+    return 1.0 if posed_joints(asset, shape, trial)[elbow, 2] < joints[elbow, 2] else -1.0
+
+
+def posed_joints(asset: BodyAsset, shape: np.ndarray | None, pose: np.ndarray) -> np.ndarray:
+    """(J, 3) the joints of ``asset.evaluate(shape, pose)`` (shape (t',) or None, pose (J, 3)), the same
+    numbers, without skinning the mesh."""
+    v_rest = (asset.mean_vertices.astype(np.float64)[None] if shape is None
+              else asset.shaped_vertices(np.asarray(shape, dtype=np.float64).reshape(1, -1)))
+    theta = np.asarray(pose, dtype=np.float64).reshape(1, asset.n_joints, 3)
+    return asset.forward_kinematics(asset.joints_of(v_rest), theta)[0, :, :3, 3]
 
 
 # ------------------------------------------------------------------ the model
@@ -272,6 +281,7 @@ class BodyModel:
         self.n_joints = J = asset.n_joints
         self.n_vertices = k = asset.n_vertices
         self.layout = ParamLayout(self.dofs.size, self.n_shape)
+        self.roles = skeleton_roles(asset)
         self.frames = asset.rest_frames  # (J, 3, 3) orthonormal rest frames
         self.parents = asset.joint_parents.astype(np.intp)
         self.root = int(np.flatnonzero(self.parents < 0)[0])

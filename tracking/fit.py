@@ -252,6 +252,11 @@ class FitResult:
     shape_info: np.ndarray | None
 
 
+def _same(cached: tuple | None, objects: list) -> bool:
+    """Whether ``cached[0]`` holds the very objects of ``objects``, in order."""
+    return cached is not None and len(cached[0]) == len(objects) and all(a is b for a, b in zip(cached[0], objects))
+
+
 class Fitter:
     """Fits a ``BodyModel`` to per-camera silhouettes; topology and skinning data precomputed once."""
 
@@ -274,6 +279,20 @@ class Fitter:
         self.pose_prior = np.zeros(L.size)  # per-column weight of the pull towards the prediction
         self.pose_prior[L.pose] = config.pose_prior
         self.pose_prior[L.translation] = config.pose_prior * 100.0  # 10 cm ~ 1 rad
+        self._cameras: tuple | None = None  # (cameras, CameraStack) of the last views fitted
+        self._fields: tuple | None = None  # (fields, FieldStack) of the last views fitted
+
+    def stacks(self, views: list[View]) -> tuple[CameraStack, FieldStack]:
+        """The ``CameraStack`` and ``FieldStack`` of ``views``, each reused while the same camera (field)
+        objects are fitted again: the same cameras every frame; one frame's fields many times in the arm
+        search and the orientation test (a field is never changed in place)."""
+        cams = [v.camera for v in views]
+        flds = [v.field for v in views]
+        if not _same(self._cameras, cams):
+            self._cameras = (cams, CameraStack(cams))
+        if not _same(self._fields, flds):
+            self._fields = (flds, FieldStack(flds))
+        return self._cameras[1], self._fields[1]
 
     # ------------------------------------------------------------- robust loss
     def weights(self, r: np.ndarray) -> np.ndarray:
@@ -416,8 +435,7 @@ class Fitter:
         x = np.clip(np.asarray(params0, float), self.lower, self.upper)
         priors = Priors(x.copy() if prediction is None else np.asarray(prediction, float), self.pose_prior,
                         self.rest_prior, cfg.shape_prior, memory if do_shape else None, self.n_pose)
-        stack = CameraStack([v.camera for v in views])
-        fields = FieldStack([v.field for v in views])
+        stack, fields = self.stacks(views)
         kin = m.kinematics(x)
         corr = self.correspondences(m.skin(kin, self.proxy), views, stack)
         ev = self.residuals(kin, corr, fields, priors)

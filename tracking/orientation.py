@@ -100,7 +100,7 @@ def exchange_legs(model: BodyModel, mirror: SkeletonMirror, params: np.ndarray) 
     L = model.layout
     pose = model.asset_pose(params[L.rotation], params[L.angles])
     out = pose.copy()
-    for chain in skeleton_roles(model.asset).legs:
+    for chain in model.roles.legs:
         for j in chain:
             out[mirror.partner[j]] = mirror.maps[j] @ pose[j]
     lo, hi = model.lower_upper()
@@ -122,7 +122,7 @@ def rest_forward(model: BodyModel) -> np.ndarray:
     """(3,) unit horizontal direction the rest body faces: where the feet point (the mean of the vertices
     skinned mostly to the last joint of each leg, from that joint), as no axis convention is assumed."""
     d = np.zeros(3)
-    for chain in skeleton_roles(model.asset).legs:
+    for chain in model.roles.legs:
         foot = model.dominant_joint == chain[-1]
         d += model.mean[foot].mean(axis=0) - model.joint_mean[chain[-1]]
     d[2] = 0.0
