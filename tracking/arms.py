@@ -25,15 +25,15 @@ def recheck_arms(fitter: Fitter, model: BodyModel, views, sils, cams, res, memor
     ``res`` exceeds ``rise`` times the lowest of the recent checks in ``history`` (which gets this
     check's outcome); otherwise an arm is searched alone when more than ``outside`` of its drawn pixels
     lie outside the observed silhouettes (``arms_outside``: an arm that has been wrong since the start
-    never makes the mismatch rise). A frame that is explained as well as the recent ones costs two
-    rasterisations per camera; each variant is fitted for ``screen`` steps, the best per arm for the rest
+    never makes the mismatch rise; both from one rasterisation per camera). A frame that is explained as
+    well as the recent ones costs no more; each variant is fitted for ``screen`` steps, the best per arm for the rest
     of ``iterations``. Returns the fit and whether the mismatch rose."""
     masks = half_masks(cams, sils)
-    score = silhouette_mismatch(fitter, res.params, cams, masks)
+    score, arms_out = arms_outside(fitter, res.params, cams, masks)
     arms = None
     rose = bool(history) and score > rise * min(history)
     if not rose:
-        arms = [a for a, v in enumerate(arms_outside(fitter, res.params, cams, masks)) if v > outside]
+        arms = [a for a, v in enumerate(arms_out) if v > outside]
     if arms is None or arms:
         best, best_score = search_arms(fitter, model, views, cams, masks, res, iterations, gain=0.85, score=score,
                                        mirror=False, screen=screen, arms=arms)
@@ -100,27 +100,49 @@ def silhouette_mismatch(fitter: Fitter, params: np.ndarray, cams: list[Camera], 
     return wrong / seen if seen else math.inf
 
 
-def arms_outside(fitter: Fitter, params: np.ndarray, cams: list[Camera], masks: list, scale: float = 0.5) -> np.ndarray:
-    """(n_arms,) per arm of ``skeleton_roles(asset).arms`` the fraction of its drawn pixels (the proxy
-    mesh's triangles skinned mostly to the arm's joints, rasterised in every camera with a mask) that lie
-    outside the observed ``masks`` (as in ``silhouette_mismatch``); 0 for an arm drawn nowhere."""
+def arms_outside(fitter: Fitter, params: np.ndarray, cams: list[Camera], masks: list, scale: float = 0.5
+                 ) -> tuple[float, np.ndarray]:
+    """(``silhouette_mismatch`` of ``params``, (n_arms,) per arm of ``model.roles.arms`` the fraction of
+    its drawn pixels that lie outside the observed ``masks``), from one skinning and one rasterisation
+    per camera with a mask: an arm's pixels are those of the proxy mesh's triangles skinned mostly to the
+    arm's joints (one bit per arm, ``rasterise(bits=)``); an arm drawn nowhere gives 0, a camera with a
+    vertex behind it makes the mismatch infinite and is left out of the arms' fractions."""
     model = fitter.model
     v = model.skin(model.kinematics(params), fitter.proxy).vertices
-    dominant = fitter.proxy.dominant_joint[fitter.topo.faces]  # (n_faces, 3)
-    chains = model.roles.arms
-    faces = [fitter.topo.faces[np.isin(dominant, chain).all(axis=1)] for chain in chains]
-    out, drawn = np.zeros(len(chains)), np.zeros(len(chains))
+    bits = _arm_bits(fitter)
+    n_arms = len(model.roles.arms)
+    out, drawn = np.zeros(n_arms), np.zeros(n_arms)
+    wrong = seen = 0
+    behind = False
     for cam, mask in zip(cams, masks):
         if mask is None:
             continue
         uv, front = cam.project(v)
         if not front.all():
+            behind = True
             continue
-        for a, f in enumerate(faces):
-            d = rasterise(uv, f, mask.shape, scale=scale) > 0
+        painted = rasterise(uv, fitter.topo.faces, mask.shape, scale=scale, bits=bits)
+        wrong += int(np.count_nonzero((painted > 0) != mask))
+        seen += int(np.count_nonzero(mask))
+        for a in range(n_arms):
+            d = (painted & (2 << a)) > 0
             drawn[a] += np.count_nonzero(d)
             out[a] += np.count_nonzero(d & ~mask)
-    return np.where(drawn > 0, out / np.maximum(drawn, 1), 0.0)
+    score = math.inf if behind or not seen else wrong / seen
+    return score, np.where(drawn > 0, out / np.maximum(drawn, 1), 0.0)
+
+
+def _arm_bits(fitter: Fitter) -> np.ndarray:
+    """(n_faces,) uint8 per face of the fitter's proxy mesh: 1, plus ``2 << a`` when its three vertices are
+    skinned mostly to the joints of arm ``a`` (``model.roles.arms``, at most 7)."""
+    chains = fitter.model.roles.arms
+    if len(chains) > 7:
+        raise ValueError(f"the skeleton has {len(chains)} arms; the arm check handles up to 7")
+    dominant = fitter.proxy.dominant_joint[fitter.topo.faces]  # (n_faces, 3)
+    bits = np.ones(len(fitter.topo.faces), np.uint8)
+    for a, chain in enumerate(chains):
+        bits[np.isin(dominant, chain).all(axis=1)] |= np.uint8(2 << a)
+    return bits
 
 
 def _arm_start(model: BodyModel, params: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .kernels import cover_triangles, generator_flags, outline_points
+from .kernels import generator_flags, outline_points, paint_triangles
 
 
 @dataclass(frozen=True)
@@ -90,13 +90,16 @@ def contour_generators(vertices: np.ndarray, topo: EdgeTopology, centre: np.ndar
     return np.flatnonzero(flags[0])
 
 
-def rasterise(uv: np.ndarray, faces: np.ndarray, shape: tuple[int, int], origin=(0, 0), scale: float = 1.0) -> np.ndarray:
-    """(h, w) uint8 mask (255 = covered) of the union of the triangles ``faces`` with vertex pixels
+def rasterise(uv: np.ndarray, faces: np.ndarray, shape: tuple[int, int], origin=(0, 0), scale: float = 1.0,
+              bits: np.ndarray | None = None) -> np.ndarray:
+    """(h, w) uint8 mask (255 = covered) of the union of the triangles ``faces`` (m, 3) with vertex pixels
     ``uv`` (k, 2), in an image of ``shape`` whose pixel (0, 0) is image point ``origin``, at ``scale``:
-    a pixel is covered when its centre lies in a triangle (compiled, ``kernels.cover_triangles``; ~0.3 ms
-    for 6000 triangles over a person at 640 x 480)."""
+    a pixel is covered when its centre lies in a triangle (compiled, ``kernels.paint_triangles``; ~0.3 ms
+    for 6000 triangles over a person at 640 x 480). With ``bits`` (m,) uint8 a pixel holds the bitwise or
+    of the bits of the faces that cover it (several face sets' coverage from one pass), not 255."""
     pts = (np.asarray(uv, dtype=np.float64) - np.asarray(origin, dtype=np.float64)) * scale
-    return cover_triangles(np.ascontiguousarray(pts[faces]), int(shape[0]), int(shape[1]))
+    bits = np.full(len(faces), 255, np.uint8) if bits is None else np.ascontiguousarray(bits, dtype=np.uint8)
+    return paint_triangles(np.ascontiguousarray(pts[faces]), bits, int(shape[0]), int(shape[1]))
 
 
 def on_outline(uv_vertices: np.ndarray, faces: np.ndarray, cam: np.ndarray, uv: np.ndarray, outward: np.ndarray,

@@ -483,9 +483,10 @@ def jacobian_rows(force, vertices, rest, blended, A, pos, root, rot_axes, dof_ax
 
 # ------------------------------------------------------------------ triangle coverage
 @njit(**_JIT)
-def cover_triangles(tri, h, w):
-    """(h, w) uint8 mask, 255 at the pixels whose centre (integer coordinates) lies in any of the
-    triangles tri (m, 3, 2) (pixel coordinates of this mask; either winding; edges included)."""
+def paint_triangles(tri, bits, h, w):
+    """(h, w) uint8: at each pixel the bitwise or of ``bits[n]`` (m,) uint8 over the triangles tri (m, 3, 2)
+    whose cover the pixel's centre (integer coordinates; either winding; edges included): one pass
+    gives several triangle sets' coverage (one bit each)."""
     out = np.zeros((h, w), dtype=np.uint8)
     for n in range(tri.shape[0]):
         ax, ay = tri[n, 0, 0], tri[n, 0, 1]
@@ -500,13 +501,14 @@ def cover_triangles(tri, h, w):
         y0 = max(int(math.ceil(min(ay, by, cy))), 0)
         y1 = min(int(math.floor(max(ay, by, cy))), h - 1)
         eps = -1e-9 * abs(area)
+        b = bits[n]
         for y in range(y0, y1 + 1):
             for x in range(x0, x1 + 1):
                 e0 = sgn * ((bx - ax) * (y - ay) - (by - ay) * (x - ax))
                 e1 = sgn * ((cx - bx) * (y - by) - (cy - by) * (x - bx))
                 e2 = sgn * ((ax - cx) * (y - cy) - (ay - cy) * (x - cx))
                 if e0 >= eps and e1 >= eps and e2 >= eps:
-                    out[y, x] = 255
+                    out[y, x] |= b
     return out
 
 
