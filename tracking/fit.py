@@ -42,7 +42,7 @@ from .body import BodyModel, Kinematics, PosedBody, VertexSet
 from .cameras import Camera, CameraStack, RowCameras
 from .contour import EdgeTopology, decimated_subset, edge_topology, on_outline, rasterise
 from .distance import DistanceField, FieldStack
-from .kernels import contour_residuals, generator_flags, nearest_points
+from .kernels import contour_residuals, generator_flags, generator_rows, nearest_points
 
 
 SOLVERS = ("lm", "paper")
@@ -327,13 +327,10 @@ class Fitter:
         flags = generator_flags(v, topo.faces, topo.edge_faces, topo.edges, topo.boundary, stack.centres[active])
         gc, gv = np.nonzero(flags)  # generator rows, camera by camera: position in ``active``, proxy vertex
         uv_all, front = stack.project_all(v, active)
-        uv = uv_all[gc, gv]
-        # outward image normals: the image direction of each skinned normal (a 1 cm step along it)
-        vn = np.einsum("nij,nj->ni", np.take(proxy.blended_rot, gv, axis=0), self.proxy_rest_normals[gv])
-        out = stack.rows(active[gc]).project(np.take(v, gv, axis=0) + 0.01 * vn, jacobian=False)[0] - uv
-        out /= np.maximum(np.sqrt((out * out).sum(axis=1, keepdims=True)), 1e-12)
-        size = stack.sizes[active[gc]] - 1.0 - cfg.border_px
-        keep = front[gc, gv] & (uv[:, 0] >= cfg.border_px) & (uv[:, 1] >= cfg.border_px) & (uv[:, 0] <= size[:, 0]) & (uv[:, 1] <= size[:, 1])
+        # pixels, outward image normals (the image direction of each skinned normal, a 1 cm step along it)
+        # and which lie in front, inside the image
+        uv, out, keep = generator_rows(v, proxy.blended_rot, self.proxy_rest_normals, gc, gv, active[gc], uv_all, front,
+                                       *stack.lens, stack.R, stack.T, stack.sizes, float(cfg.border_px))
         if cfg.visibility == "grid":
             keep &= on_outline(uv_all, topo.faces, gc, uv, out)
         elif cfg.visibility == "raster":

@@ -540,6 +540,41 @@ def generator_flags(v, faces, edge_faces, edges, boundary, centres):
 
 
 @njit(**_JIT)
+def generator_rows(v, blended_rot, rest_normals, gc, gv, cam, uv_all, front, focal, centre, radial, tangential, R, T,
+                   sizes, border):
+    """Contour-generator rows i (proxy vertex gv[i] of v (k, 3) seen in camera cam[i], the gc[i]-th of the
+    projections uv_all (C', k, 2) with in-front mask front (C', k)): the vertex's pixel uv (n, 2), its unit
+    outward image normal (n, 2) (the image direction of a 1 cm step along the skinned normal
+    ``blended_rot[gv] @ rest_normals[gv]``, projected as ``project_rows`` does with the stacked camera
+    parameters) and keep (n,) bool: in front and at least ``border`` px inside the image of size
+    sizes (C, 2) (width, height)."""
+    n = gv.shape[0]
+    uv = np.empty((n, 2))
+    X = np.empty((n, 3))
+    for i in range(n):
+        j = gv[i]
+        uv[i, 0] = uv_all[gc[i], j, 0]
+        uv[i, 1] = uv_all[gc[i], j, 1]
+        for a in range(3):
+            vn = blended_rot[j, a, 0] * rest_normals[j, 0] + blended_rot[j, a, 1] * rest_normals[j, 1] \
+                + blended_rot[j, a, 2] * rest_normals[j, 2]
+            X[i, a] = v[j, a] + 0.01 * vn
+    step = project_rows(X, cam, focal, centre, radial, tangential, R, T, False)[0]
+    out = np.empty((n, 2))
+    keep = np.empty(n, dtype=np.bool_)
+    for i in range(n):
+        dx = step[i, 0] - uv[i, 0]
+        dy = step[i, 1] - uv[i, 1]
+        norm = max(math.sqrt(dx * dx + dy * dy), 1e-12)
+        out[i, 0] = dx / norm
+        out[i, 1] = dy / norm
+        c = cam[i]
+        keep[i] = (front[gc[i], gv[i]] and uv[i, 0] >= border and uv[i, 1] >= border
+                   and uv[i, 0] <= sizes[c, 0] - 1.0 - border and uv[i, 1] <= sizes[c, 1] - 1.0 - border)
+    return uv, out, keep
+
+
+@njit(**_JIT)
 def outline_points(uv_vertices, faces, cam, uv, outward, cell, probe):
     """(n,) bool: which points uv (n, 2), seen in cameras cam (n,), lie on the outer outline of the
     projected mesh uv_vertices (C, k, 2): the cell ``probe`` cells beyond the point along its outward
