@@ -138,11 +138,11 @@ def _arm_bits(fitter: Fitter) -> np.ndarray:
     chains = fitter.model.roles.arms
     if len(chains) > 7:
         raise ValueError(f"the skeleton has {len(chains)} arms; the arm check handles up to 7")
-    dominant = fitter.proxy.dominant_joint[fitter.topo.faces]  # (n_faces, 3)
-    bits = np.ones(len(fitter.topo.faces), np.uint8)
+    arm_bit = np.zeros(fitter.model.n_joints, np.uint8)  # the chains are disjoint: one bit per joint at most
     for a, chain in enumerate(chains):
-        bits[np.isin(dominant, chain).all(axis=1)] |= np.uint8(2 << a)
-    return bits
+        arm_bit[list(chain)] = 2 << a
+    b = arm_bit[fitter.proxy.dominant_joint[fitter.topo.faces]]  # (n_faces, 3)
+    return np.uint8(1) | (b[:, 0] & b[:, 1] & b[:, 2])
 
 
 def _arm_start(model: BodyModel, params: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

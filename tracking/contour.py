@@ -99,7 +99,7 @@ def rasterise(uv: np.ndarray, faces: np.ndarray, shape: tuple[int, int], origin=
     of the bits of the faces that cover it (several face sets' coverage from one pass), not 255."""
     pts = (np.asarray(uv, dtype=np.float64) - np.asarray(origin, dtype=np.float64)) * scale
     bits = np.full(len(faces), 255, np.uint8) if bits is None else np.ascontiguousarray(bits, dtype=np.uint8)
-    return paint_triangles(np.ascontiguousarray(pts[faces]), bits, int(shape[0]), int(shape[1]))
+    return paint_triangles(np.ascontiguousarray(pts), np.ascontiguousarray(faces, dtype=np.intp), bits, int(shape[0]), int(shape[1]))
 
 
 def on_outline(uv_vertices: np.ndarray, faces: np.ndarray, cam: np.ndarray, uv: np.ndarray, outward: np.ndarray,

@@ -483,15 +483,17 @@ def jacobian_rows(force, vertices, rest, blended, A, pos, root, rot_axes, dof_ax
 
 # ------------------------------------------------------------------ triangle coverage
 @njit(**_JIT)
-def paint_triangles(tri, bits, h, w):
-    """(h, w) uint8: at each pixel the bitwise or of ``bits[n]`` (m,) uint8 over the triangles tri (m, 3, 2)
-    whose cover the pixel's centre (integer coordinates; either winding; edges included): one pass
-    gives several triangle sets' coverage (one bit each)."""
+def paint_triangles(pts, faces, bits, h, w):
+    """(h, w) uint8: at each pixel the bitwise or of ``bits[n]`` (m,) uint8 over the triangles ``faces``
+    (m, 3) of the points pts (k, 2) (pixel coordinates of this mask) that cover the pixel's centre (integer
+    coordinates; either winding; edges included): one pass gives several triangle sets' coverage (one
+    bit each)."""
     out = np.zeros((h, w), dtype=np.uint8)
-    for n in range(tri.shape[0]):
-        ax, ay = tri[n, 0, 0], tri[n, 0, 1]
-        bx, by = tri[n, 1, 0], tri[n, 1, 1]
-        cx, cy = tri[n, 2, 0], tri[n, 2, 1]
+    for n in range(faces.shape[0]):
+        ia, ib, ic = faces[n, 0], faces[n, 1], faces[n, 2]
+        ax, ay = pts[ia, 0], pts[ia, 1]
+        bx, by = pts[ib, 0], pts[ib, 1]
+        cx, cy = pts[ic, 0], pts[ic, 1]
         area = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
         if area == 0.0:
             continue
