@@ -483,14 +483,17 @@ def jacobian_rows(force, vertices, rest, blended, A, pos, root, rot_axes, dof_ax
 
 # ------------------------------------------------------------------ triangle coverage
 @njit(**_JIT)
-def cover_triangles(tri, h, w):
-    """(h, w) uint8 mask, 255 at the pixels whose centre (integer coordinates) lies in any of the
-    triangles tri (m, 3, 2) (pixel coordinates of this mask; either winding; edges included)."""
+def paint_triangles(pts, faces, bits, h, w):
+    """(h, w) uint8: at each pixel the bitwise or of ``bits[n]`` (m,) uint8 over the triangles ``faces``
+    (m, 3) of the points pts (k, 2) (pixel coordinates of this mask) that cover the pixel's centre (integer
+    coordinates; either winding; edges included): one pass gives several triangle sets' coverage (one
+    bit each)."""
     out = np.zeros((h, w), dtype=np.uint8)
-    for n in range(tri.shape[0]):
-        ax, ay = tri[n, 0, 0], tri[n, 0, 1]
-        bx, by = tri[n, 1, 0], tri[n, 1, 1]
-        cx, cy = tri[n, 2, 0], tri[n, 2, 1]
+    for n in range(faces.shape[0]):
+        ia, ib, ic = faces[n, 0], faces[n, 1], faces[n, 2]
+        ax, ay = pts[ia, 0], pts[ia, 1]
+        bx, by = pts[ib, 0], pts[ib, 1]
+        cx, cy = pts[ic, 0], pts[ic, 1]
         area = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
         if area == 0.0:
             continue
@@ -500,13 +503,14 @@ def cover_triangles(tri, h, w):
         y0 = max(int(math.ceil(min(ay, by, cy))), 0)
         y1 = min(int(math.floor(max(ay, by, cy))), h - 1)
         eps = -1e-9 * abs(area)
+        b = bits[n]
         for y in range(y0, y1 + 1):
             for x in range(x0, x1 + 1):
                 e0 = sgn * ((bx - ax) * (y - ay) - (by - ay) * (x - ax))
                 e1 = sgn * ((cx - bx) * (y - by) - (cy - by) * (x - bx))
                 e2 = sgn * ((ax - cx) * (y - cy) - (ay - cy) * (x - cx))
                 if e0 >= eps and e1 >= eps and e2 >= eps:
-                    out[y, x] = 255
+                    out[y, x] |= b
     return out
 
 
@@ -535,6 +539,41 @@ def generator_flags(v, faces, edge_faces, edges, boundary, centres):
                 flags[q, edges[e, 0]] = True
                 flags[q, edges[e, 1]] = True
     return flags
+
+
+@njit(**_JIT)
+def generator_rows(v, blended_rot, rest_normals, gc, gv, cam, uv_all, front, focal, centre, radial, tangential, R, T,
+                   sizes, border):
+    """Contour-generator rows i (proxy vertex gv[i] of v (k, 3) seen in camera cam[i], the gc[i]-th of the
+    projections uv_all (C', k, 2) with in-front mask front (C', k)): the vertex's pixel uv (n, 2), its unit
+    outward image normal (n, 2) (the image direction of a 1 cm step along the skinned normal
+    ``blended_rot[gv] @ rest_normals[gv]``, projected as ``project_rows`` does with the stacked camera
+    parameters) and keep (n,) bool: in front and at least ``border`` px inside the image of size
+    sizes (C, 2) (width, height)."""
+    n = gv.shape[0]
+    uv = np.empty((n, 2))
+    X = np.empty((n, 3))
+    for i in range(n):
+        j = gv[i]
+        uv[i, 0] = uv_all[gc[i], j, 0]
+        uv[i, 1] = uv_all[gc[i], j, 1]
+        for a in range(3):
+            vn = blended_rot[j, a, 0] * rest_normals[j, 0] + blended_rot[j, a, 1] * rest_normals[j, 1] \
+                + blended_rot[j, a, 2] * rest_normals[j, 2]
+            X[i, a] = v[j, a] + 0.01 * vn
+    step = project_rows(X, cam, focal, centre, radial, tangential, R, T, False)[0]
+    out = np.empty((n, 2))
+    keep = np.empty(n, dtype=np.bool_)
+    for i in range(n):
+        dx = step[i, 0] - uv[i, 0]
+        dy = step[i, 1] - uv[i, 1]
+        norm = max(math.sqrt(dx * dx + dy * dy), 1e-12)
+        out[i, 0] = dx / norm
+        out[i, 1] = dy / norm
+        c = cam[i]
+        keep[i] = (front[gc[i], gv[i]] and uv[i, 0] >= border and uv[i, 1] >= border
+                   and uv[i, 0] <= sizes[c, 0] - 1.0 - border and uv[i, 1] <= sizes[c, 1] - 1.0 - border)
+    return uv, out, keep
 
 
 @njit(**_JIT)
