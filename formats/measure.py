@@ -73,7 +73,7 @@ def crotch_point(vertices: np.ndarray, faces: np.ndarray, xy: np.ndarray) -> np.
         inside = down & (w1 >= 0) & (w2 >= 0) & (w1 + w2 <= 1)
     if not inside.any():
         return None
-    z = (a[:, 2] + w1 * (b[:, 2] - a[:, 2]) + w2 * (c[:, 2] - a[:, 2]))[inside]
+    z = a[inside, 2] + w1[inside] * (b[inside, 2] - a[inside, 2]) + w2[inside] * (c[inside, 2] - a[inside, 2])
     return np.array([xy[0], xy[1], float(z.min())])
 
 
