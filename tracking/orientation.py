@@ -142,8 +142,9 @@ def facing(model: BodyModel, params: np.ndarray, forward: np.ndarray, up: np.nda
 class OrientationRecord:
     """One frame's orientation, as ``metrics.json`` holds it: ``facing_deg`` the heading of the output
     body about the up axis (deg, world); ``test``: the hypothesis test run on this frame (None, or
-    ``{"kind": "reflect", "kept": mismatch of the track, "rival": mismatch of its depth reflection}``, or
-    ``"rival"`` for a frame of a rival window); ``rival_evidence``: while a rival is tracked, the summed
+    ``{"kind": "reflect" | "legs", "kept": mismatch of the track, "rival": mismatch of the better
+    hypothesis, its depth reflection or its legs exchanged}``, or ``"rival reflect"`` for a frame of a
+    rival window); ``rival_evidence``: while a rival is tracked, the summed
     difference of the mismatches so far (rival minus track, in observed silhouette areas; > 0: the track
     explains the silhouettes better); ``decision``: None, ``kept`` (the track won), ``switched``
     (the rival won: from this frame on it is the track), ``rewritten`` (this frame was rewritten with
