@@ -446,6 +446,15 @@ def qa_problems(qa: dict, config: RegistrationConfig) -> list[str]:
 
 
 # ------------------------------------------------------------------ one scan
+def project_and_fit(template: Template, warped: np.ndarray, scan: Scan, config: RegistrationConfig
+                    ) -> tuple[np.ndarray, np.ndarray, dict]:
+    """The last stages after a warp (k, 3): normal projection with hole filling, then the least-squares
+    surface fit. Returns (vertices (k, 3), filled (k,) bool, info: the projection's with ``surface_fit``)."""
+    projected, filled, info = project_onto_scan(template, warped, scan, config)
+    vertices, surface_info = fit_surface(template, projected, scan, geometry.face_normals(warped, template.faces), config)
+    return vertices, filled, {**info, "surface_fit": surface_info}
+
+
 def register_scan(template: Template, scan_path: str | Path, config: RegistrationConfig = RegistrationConfig(),
                   landmark_path: str | Path | None = None, prior: ShapePrior | None = None) -> ScanResult:
     """Register one scan file onto ``template`` (see module docstring).
@@ -470,8 +479,7 @@ def register_scan(template: Template, scan_path: str | Path, config: Registratio
     if prior_info is not None:
         fit_info["prior"] = prior_info
     t2 = time.perf_counter()
-    projected, filled, proj_info = project_onto_scan(template, warped, scan, config)
-    vertices, surface_info = fit_surface(template, projected, scan, geometry.face_normals(warped, template.faces), config)
+    vertices, filled, proj_info = project_and_fit(template, warped, scan, config)
     t3 = time.perf_counter()
     qa, distance_mm = qa_metrics(template, vertices, warped, scan, filled, config.threads)
     t4 = time.perf_counter()
@@ -479,7 +487,7 @@ def register_scan(template: Template, scan_path: str | Path, config: Registratio
         "time_s": round(t4 - t0, 4), "cpu_time_s": round(time.process_time() - c0, 4),
         "time_load_s": round(t1 - t0, 4), "time_warp_s": round(t2 - t1, 4), "time_project_s": round(t3 - t2, 4),
         "time_qa_s": round(t4 - t3, 4),
-        "warp": fit_info, "projection": {**proj_info, "surface_fit": surface_info}, "frame": scan.frame.to_dict(),
+        "warp": fit_info, "projection": proj_info, "frame": scan.frame.to_dict(),
         "cleaning": scan.cleaning,
         "scan_vertices": len(scan.vertices),
     })

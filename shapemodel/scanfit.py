@@ -55,7 +55,7 @@ from formats.sections import MeshSections, DenseSurface
 from . import geometry
 from .io import ScanFrame, clean_mesh, load_mesh, surface_frames
 from .extremal import extremal_landmarks
-from .registration import MM, RegistrationConfig, Scan, fit_surface, fit_warp, project_onto_scan, qa_metrics, qa_problems
+from .registration import MM, RegistrationConfig, Scan, fit_warp, project_and_fit, qa_metrics, qa_problems
 from .template import Template
 
 # body regions by the joint that dominates a vertex's skin weights (for per-region residuals)
@@ -686,7 +686,7 @@ def _refine(model: _Model, template: Template, scan: Scan, target: _Target, reg_
     warped, warp_info = fit_warp(template, scan, reg_config, (model_lm[held], pins[held]))
     warp_info["held_landmarks"] = [n for n, h in zip(template.landmark_names, held) if h]
     warp_info["extremal_shift_mm"] = {n: round(d / MM, 2) for n, d in moved.items()}
-    vertices, filled, proj_info = _project(template, warped, scan, reg_config)
+    vertices, filled, proj_info = project_and_fit(template, warped, scan, reg_config)
     if config.second_warp and not given_landmarks:  # a landmark file's landmarks are held by the first warp
         # the landmarks of that first registration (on the scan), all held, in a fresh spline from the model
         # fit: it stretches what the model left short (a foot) evenly, where the first warp's control points
@@ -697,16 +697,8 @@ def _refine(model: _Model, template: Template, scan: Scan, target: _Target, reg_
         warped, warp_info["second"] = fit_warp(template, scan, replace(
             reg_config, start_distance_mm=config.second_warp_start_mm, max_iterations=config.second_warp_iterations),
             (model_lm, second))
-        vertices, filled, proj_info = _project(template, warped, scan, reg_config)
+        vertices, filled, proj_info = project_and_fit(template, warped, scan, reg_config)
     return vertices, warped, filled, {"warp": warp_info, "projection": proj_info}
-
-
-def _project(template: Template, warped: np.ndarray, scan: Scan, reg_config: RegistrationConfig
-             ) -> tuple[np.ndarray, np.ndarray, dict]:
-    """Normal projection with hole filling, then the least-squares surface fit (``register``'s last stages)."""
-    projected, filled, info = project_onto_scan(template, warped, scan, reg_config)
-    vertices, surface_info = fit_surface(template, projected, scan, geometry.face_normals(warped, template.faces), reg_config)
-    return vertices, filled, {**info, "surface_fit": surface_info}
 
 
 def _reliable(model_v: np.ndarray, faces: np.ndarray, model_lm: np.ndarray, target: _Target, config: FitConfig,
