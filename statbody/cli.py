@@ -267,8 +267,9 @@ def add_track(sub) -> None:
         "track",
         help="track motion and body shape from calibrated multi-camera silhouettes",
         description="Fit a statbody asset to the person's silhouettes in every camera, frame by frame: background "
-        "subtraction, signed distance fields, contour-generator vertices, Levenberg-Marquardt over pose and "
-        "shape with hierarchical shape gating. SEQ_DIR holds intri.yml/extri.yml (EasyMocap) or a rig.json/"
+        "subtraction (with exposure gain and a shadow test), signed distance fields, contour-generator vertices, "
+        "Levenberg-Marquardt over pose and shape with hierarchical shape gating, a front/back and legs hypothesis "
+        "test, then (unless --no-refine) a smoothing pass over the whole sequence. SEQ_DIR holds intri.yml/extri.yml (EasyMocap) or a rig.json/"
         "rig.toml, images/<cam>/*.jpg|png or <cam>.mp4 and optionally background/<cam>.jpg; a folder of such "
         "sequences runs them as parallel jobs (OUT_DIR/<name>). Writes OUT_DIR/track.npz, metrics.json, "
         "motion.bvh, motion.usda, stature.png (and overlays/, contour_error.png on request). Exit status 0 "
