@@ -28,7 +28,7 @@ def recheck_arms(fitter: Fitter, model: BodyModel, views, sils, cams, res, memor
     never makes the mismatch rise; both from one rasterisation per camera). A frame that is explained as
     well as the recent ones costs no more; each variant is fitted for ``screen`` steps, the best per arm for the rest
     of ``iterations``. Returns the fit and whether the mismatch rose."""
-    masks = half_masks(cams, sils)
+    masks = half_masks(sils)
     score, arms_out = arms_outside(fitter, res.params, cams, masks)
     arms = None
     rose = bool(history) and score > rise * min(history)
@@ -74,11 +74,10 @@ def search_arms(fitter: Fitter, model: BodyModel, views, cams, masks, res, itera
     return best, best_score
 
 
-def half_masks(cams: list[Camera], sils: list) -> list:
-    """Each camera's observed silhouette at half resolution, (h/2, w/2) bool, or None where empty."""
-    return [None if s is None or s.empty else
-            cv2.resize(s.mask, (c.width // 2, c.height // 2), interpolation=cv2.INTER_AREA) > 127
-            for c, s in zip(cams, sils)]
+def half_masks(sils: list) -> list:
+    """Each camera's observed silhouette at half resolution (``Silhouette.half_mask``), (h/2, w/2) bool, or
+    None where empty."""
+    return [None if s is None or s.empty else s.half_mask for s in sils]
 
 
 def silhouette_mismatch(fitter: Fitter, params: np.ndarray, cams: list[Camera], masks: list, scale: float = 0.5) -> float:

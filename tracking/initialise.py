@@ -159,7 +159,7 @@ def initialise(fitter: Fitter, model: BodyModel, views, sils, cams, up, shape, c
         return None
     if shape is None:  # sized to the hull's height; without shape estimation the asset's mean body
         shape = shape_for_height(model, hull.height) if config.shape else np.zeros(model.n_shape)
-    masks = half_masks(cams, sils)
+    masks = half_masks(sils)
     n_it = max(config.init_iterations // 2, 1)
     score = lambda r: silhouette_mismatch(fitter, r.params, cams, masks)  # noqa: E731
     brief = sorted(((score(r), i, r) for i, r in enumerate(fitter.fit(views, x0, None, shape=False, iterations=n_it)

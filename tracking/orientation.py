@@ -206,7 +206,7 @@ class Orientation:
         keep ``res``."""
         cfg = self.config
         fitter = self.fitter
-        masks = half_masks(self.cams, sils)
+        masks = half_masks(sils)
         if score is None:
             score = silhouette_mismatch(fitter, res.params, self.cams, masks)
         n = cfg.init_iterations if at_start else cfg.orientation_iterations
@@ -268,7 +268,7 @@ class Orientation:
         cfg = self.config
         rv = self.rival
         L = self.model.layout
-        masks = half_masks(self.cams, sils)
+        masks = half_masks(sils)
         if score is None:
             score = silhouette_mismatch(self.fitter, res.params, self.cams, masks)
         pred = rv.x.copy()

@@ -161,7 +161,7 @@ class Tracker:
         if self.x is not None and not self.lost:  # the track went poor: the search must beat following it
             self.bad_streak = 0
             self.reinit_streak = min(2 * self.reinit_streak, config.reinit_backoff_max)
-            masks = half_masks(self.cams, sils)
+            masks = half_masks(sils)
             followed, turn = self._follow(f, views, sils, memory, shape_on)
             if silhouette_mismatch(self.fitter, followed.params, self.cams, masks) <= \
                     silhouette_mismatch(self.fitter, res.params, self.cams, masks):

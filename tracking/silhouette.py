@@ -17,6 +17,7 @@ Images are (H, W, 3) uint8 BGR as OpenCV reads them; masks are (H, W) uint8 with
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 
 import cv2
@@ -98,6 +99,13 @@ class Silhouette:
     @property
     def empty(self) -> bool:
         return self.bbox is None
+
+    @functools.cached_property
+    def half_mask(self) -> np.ndarray:
+        """(H/2, W/2) bool: the mask at half resolution (area-averaged, more than half covered); made once
+        per silhouette (the arm check, the orientation test and a re-initialisation all compare with it)."""
+        h, w = self.mask.shape
+        return cv2.resize(self.mask, (w // 2, h // 2), interpolation=cv2.INTER_AREA) > 127
 
     def touches_border(self) -> bool:
         """True when the person reaches the image border (partly out of view)."""
