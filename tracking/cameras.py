@@ -392,6 +392,14 @@ def load_calibration(seq_dir: str | Path, rig: str | Path | None = None) -> dict
     raise CalibrationError(f"{seq_dir}: no calibration found (expected intri.yml + extri.yml, rig.json or rig.toml)")
 
 
+def horizontal_basis(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors (3,) spanning the plane perpendicular to ``up`` (3,): e1 (world x made horizontal, or
+    world y when up lies along x) and e2 = up x e1; headings about ``up`` are measured from e1 towards e2."""
+    e1 = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(up, e1)
+
+
 def estimate_up(cameras: dict[str, Camera] | list[Camera], snap_deg: float = 20.0) -> np.ndarray:
     """World up direction (3,) from the cameras' image-up vectors (cameras are mounted roughly upright).
 

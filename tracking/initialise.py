@@ -14,7 +14,7 @@ from formats import rodrigues
 
 from .arms import half_masks, search_arms, silhouette_mismatch
 from .body import BodyModel, standing_pose
-from .cameras import Camera
+from .cameras import Camera, horizontal_basis
 from .config import TrackConfig
 from .fit import Fitter
 from .silhouette import Silhouette
@@ -55,9 +55,7 @@ def visual_hull(cams: list[Camera], sils: list[Silhouette | None], up: np.ndarra
         h_px = max(s.bbox[3] - s.bbox[1], 1)
         centre = c.centre + d * (c.K[1, 1] * 1.7 / h_px)
     # carve a voxel grid around it
-    e1 = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(up, e1)
+    e1, e2 = horizontal_basis(up)
     r = np.arange(-1.2, 1.2 + 1e-9, cell)
     zr = np.arange(-1.4, 1.4 + 1e-9, cell)
     gx, gy, gz = np.meshgrid(r, r, zr, indexing="ij")
@@ -179,8 +177,7 @@ def initialise(fitter: Fitter, model: BodyModel, views, sils, cams, up, shape, c
 
 def _turn_deg(model: BodyModel, a: np.ndarray, b: np.ndarray, up: np.ndarray) -> float:
     """Angle (deg) between the headings about ``up`` of the bodies of parameters ``a`` and ``b`` (P,)."""
-    e = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
-    e /= np.linalg.norm(e)
+    e = horizontal_basis(up)[0]
     h = rodrigues(a[model.layout.rotation]) @ rodrigues(b[model.layout.rotation]).T @ e
     h -= (h @ up) * up
     return float(np.degrees(np.arccos(np.clip(h @ e / max(np.linalg.norm(h), 1e-12), -1.0, 1.0))))

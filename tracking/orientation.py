@@ -37,6 +37,7 @@ from formats import BodyAsset, rodrigues
 
 from .arms import half_masks, silhouette_mismatch
 from .body import BodyModel, skeleton_roles
+from .cameras import horizontal_basis
 from .fit import Fitter, FitResult
 
 
@@ -296,9 +297,7 @@ class Orientation:
     def heading_deg(self, params: np.ndarray) -> float:
         """The heading (deg) of the body's facing about the up axis, from a fixed horizontal axis."""
         f = facing(self.model, params, self.forward, self.up)
-        e1 = np.cross(self.up, [1.0, 0.0, 0.0] if abs(self.up[0]) < 0.9 else [0.0, 1.0, 0.0])
-        e1 /= np.linalg.norm(e1)
-        e2 = np.cross(self.up, e1)
+        e1, e2 = horizontal_basis(self.up)
         return round(float(np.degrees(np.arctan2(f @ e2, f @ e1))), 2)
 
 

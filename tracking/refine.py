@@ -41,6 +41,7 @@ from scipy.spatial.transform import Rotation
 from formats import rodrigues
 
 from .body import BodyModel
+from .cameras import horizontal_basis
 
 STATUS_WEIGHT = {"tracked": 1.0, "initialised": 1.0, "poor": 0.25, "lost": 0.0}
 
@@ -104,18 +105,12 @@ def robust_smooth(z: np.ndarray, w0: np.ndarray, lam: np.ndarray, k: float, floo
     return s, np.where(w0 > 0, w / np.maximum(w0, 1e-12), 0.0)
 
 
-def _horizontal_basis(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    e1 = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
-    e1 /= np.linalg.norm(e1)
-    return e1, np.cross(up, e1)
-
-
 def rotation_chart(rot: np.ndarray, forward: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """World axis-angles (F, 3) -> (unwrapped heading about ``up`` (F,) rad, tilt rotation vectors (F, 3)
     relative to the first frame's, the first frame's heading-free rotation (3, 3)); ``forward`` (3,) is
     the rest body's facing. Inverse: ``from_chart``."""
     R = rodrigues(rot)
-    e1, e2 = _horizontal_basis(up)
+    e1, e2 = horizontal_basis(up)
     f = R @ forward
     heading = np.unwrap(np.arctan2(f @ e2, f @ e1))
     Q = rodrigues(-heading[:, None] * up) @ R
