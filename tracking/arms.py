@@ -8,7 +8,6 @@ from __future__ import annotations
 import collections
 import math
 
-import cv2
 import numpy as np
 
 from .body import BodyModel, lowering_sign, posed_joints, standing_pose

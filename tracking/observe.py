@@ -11,8 +11,9 @@ import numpy as np
 
 from .cameras import Camera
 from .config import TrackConfig
+from .contour import rasterise
 from .distance import distance_field
-from .fit import View
+from .fit import Fitter, View
 from .rig import Rig
 from .silhouette import Silhouette, SilhouetteConfig, frame_statistics, segment
 
@@ -26,10 +27,41 @@ def contour_samples(sil: Silhouette, cam: Camera, border: float = 2.0) -> np.nda
     return q[ok]
 
 
-def silhouettes(images: dict, rig: Rig, config: SilhouetteConfig, rois: dict | None = None) -> list[Silhouette | None]:
+class PredictedBody:
+    """The body predicted for a frame as each camera sees it: the fitter's proxy mesh at ``params`` (P,)
+    rasterised at half resolution, (H/2, W/2) bool per camera (None where a vertex is behind the camera),
+    drawn the first time a camera asks (only frames with a small blob to decide do)."""
+
+    def __init__(self, fitter: Fitter, params: np.ndarray, cams: list[Camera]):
+        self.fitter, self.params, self.cams = fitter, params, cams
+        self._vertices: np.ndarray | None = None
+        self._masks: dict[int, np.ndarray | None] = {}
+
+    def mask(self, k: int) -> np.ndarray | None:
+        if k not in self._masks:
+            model = self.fitter.model
+            if self._vertices is None:
+                self._vertices = model.skin(model.kinematics(self.params), self.fitter.proxy).vertices
+            cam = self.cams[k]
+            uv, front = cam.project(self._vertices)
+            self._masks[k] = rasterise(uv, self.fitter.topo.faces, (cam.height // 2, cam.width // 2), scale=0.5) > 0 \
+                if front.all() else None
+        return self._masks[k]
+
+    def covers(self, k: int, xy: np.ndarray) -> np.ndarray:
+        """(n,) bool: full-resolution pixels ``xy`` (n, 2) int (x, y) of camera ``k`` inside its mask."""
+        m = self.mask(k)
+        if m is None:
+            return np.zeros(len(xy), bool)
+        return m[np.minimum(xy[:, 1] // 2, m.shape[0] - 1), np.minimum(xy[:, 0] // 2, m.shape[1] - 1)]
+
+
+def silhouettes(images: dict, rig: Rig, config: SilhouetteConfig, rois: dict | None = None,
+                expected: PredictedBody | None = None) -> list[Silhouette | None]:
     """One frame's silhouette per camera of ``rig`` (None where the camera has no frame or one of the
     wrong size): the gain and threshold of every camera first, then each camera's segmentation with the
-    cross-view floor test of its shadow-like pixels (``rig.floor``) against the other cameras' frames.
+    cross-view floor test of its shadow-like pixels (``rig.floor``) against the other cameras' frames
+    and, with ``expected``, the body predicted for the frame deciding small blobs (``clean_mask``).
 
     ``rois``: camera name -> box (x0, y0, x1, y1) where the person is expected (``segment``'s ``roi``).
     """
@@ -47,20 +79,22 @@ def silhouettes(images: dict, rig: Rig, config: SilhouetteConfig, rois: dict | N
             out.append(None)
             continue
         not_shadow = (lambda xy, k=k: check.not_floor_shadow(k, xy, frames, bgs, gains, limits)) if check is not None else None
-        out.append(segment(img, bgs[k], config, (rois or {}).get(cam.name), stats[k], not_shadow))
+        inside = (lambda xy, k=k: expected.covers(k, xy)) if expected is not None else None
+        out.append(segment(img, bgs[k], config, (rois or {}).get(cam.name), stats[k], not_shadow, inside))
     return out
 
 
-def observe(images: dict, rig: Rig, config: TrackConfig, timings: dict, rois: dict | None = None
-            ) -> tuple[list[View], list[Silhouette | None], list[str]]:
+def observe(images: dict, rig: Rig, config: TrackConfig, timings: dict, rois: dict | None = None,
+            expected: PredictedBody | None = None) -> tuple[list[View], list[Silhouette | None], list[str]]:
     """Silhouettes (``silhouettes``) and distance fields of one frame (per camera); flags for skipped cameras.
 
-    ``rois``: camera name -> box (x0, y0, x1, y1) where the person is expected (``segment``'s ``roi``).
+    ``rois``: camera name -> box (x0, y0, x1, y1) where the person is expected (``segment``'s ``roi``);
+    ``expected``: the body predicted for the frame (``silhouettes``).
     """
     views, flags = [], []
     scfg = config.silhouette if config.contour == "silhouette" else dataclasses.replace(config.silhouette, refine=True)
     t0 = clocks()
-    sils = silhouettes(images, rig, scfg, rois)
+    sils = silhouettes(images, rig, scfg, rois, expected)
     t_sil = clocks() - t0
     t_dist = np.zeros(2)  # wall, CPU seconds
     for cam, sil in zip(rig.cameras, sils):

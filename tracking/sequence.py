@@ -45,7 +45,7 @@ from .cameras import CalibrationError, estimate_up
 from .config import TrackConfig
 from .fit import Fitter, FitResult, ShapeMemory
 from .initialise import initialise
-from .observe import clocks, observe, record_time
+from .observe import PredictedBody, clocks, observe, record_time
 from .orientation import Orientation, OrientationRecord
 from .outputs import (OWNED_OUTPUTS, FrameRecord, NoShapeComparison, TrackFailure, TrackLog, TrackSummary, capture_fps,
                       num, plot_comparison, write_outputs, write_overlays)
@@ -106,7 +106,8 @@ class Tracker:
         flags = list(flags or [])
         timings = {}
         t1 = clocks()
-        views, sils, obs_flags = observe(images, self.rig, config, timings, self.rois)
+        expected = None if self.need_init or self.x is None else PredictedBody(self.fitter, self._prediction(), self.cams)
+        views, sils, obs_flags = observe(images, self.rig, config, timings, self.rois, expected)
         flags += obs_flags
         m = config.roi_margin_px
         self.rois = {c.name: (s.bbox[0] - m, s.bbox[1] - m, s.bbox[2] + m, s.bbox[3] + m)
@@ -173,16 +174,20 @@ class Tracker:
         self.prev = turn.res.params
         return "initialised", turn.res, turn
 
+    def _prediction(self) -> np.ndarray:
+        """(P,) the parameters predicted for the next frame: the last fit moved on by ``config.velocity`` x
+        its last change of pose, within the fitter's bounds."""
+        pred = self.x.copy()
+        if self.prev is not None:
+            L = self.model.layout
+            pred[L.pose] += self.config.velocity * (self.x[L.pose] - self.prev[L.pose])
+        return np.clip(pred, self.fitter.lower, self.fitter.upper)
+
     def _follow(self, f: int, views, sils, memory, shape_on: bool):
         """(fit, orientation turn) of a tracked frame: predict, fit, every few frames the arm check, then
         the orientation step (which may switch the track to its depth reflection)."""
         config, fitter = self.config, self.fitter
-        L = self.model.layout
-        pred = self.x.copy()
-        if self.prev is not None:
-            pred[L.pose] += config.velocity * (self.x[L.pose] - self.prev[L.pose])
-        pred = np.clip(pred, fitter.lower, fitter.upper)
-        res = fitter.fit(views, pred, memory, shape=shape_on)
+        res = fitter.fit(views, self._prediction(), memory, shape=shape_on)
         checked = config.recheck_every and f % config.recheck_every == 0
         rose = False
         if checked:

@@ -51,6 +51,13 @@ class SilhouetteConfig:
     floor_check: with the cameras' geometry (``observe``), a shadow-like pixel whose ray misses the floor
         of the capture area, or whose floor point another camera sees as plain background, is the person,
         not a shadow (``tracking.floorcheck``; shadows on walls are then not suppressed).
+    model_blobs: while tracking, a blob smaller than ``blob_ratio`` of the largest (but at least ``min_area``)
+        is kept when at least this fraction of its pixels lie inside the body predicted for the frame (the
+        model's silhouette at the constant-velocity prediction, ``observe.PredictedBody``): legs cut off
+        the torso by a band of shadow-like or camouflaged pixels (dark trousers over a floor of their hue)
+        are small blobs of a small, distant person; a separate floor shadow lies mostly outside the body.
+        The decision is per blob, so the prediction's error of a few pixels does not move the outline.
+        None keeps the blobs by their size alone.
     hole_fraction: a hole in the person whose median colour difference is at least this fraction of the
         threshold is filled (clothing close to the background's colour, shading taken for a shadow); a gap
         that shows the background (e.g. between arm and body) has the difference of the noise. None keeps
@@ -76,6 +83,7 @@ class SilhouetteConfig:
     shadow_max_chroma: float = 0.08
     shadow_noise: float = 1.0
     floor_check: bool = True
+    model_blobs: float | None = 0.5
     hole_fraction: float | None = 0.75
 
 
@@ -172,13 +180,17 @@ def _kernel(px: int) -> np.ndarray | None:
 
 
 def clean_mask(raw: np.ndarray, config: SilhouetteConfig, image_area: int | None = None,
-               diff: np.ndarray | None = None, threshold: float = 0.0) -> tuple[np.ndarray, list, tuple | None, int]:
+               diff: np.ndarray | None = None, threshold: float = 0.0, expected=None,
+               origin: tuple[int, int] = (0, 0)) -> tuple[np.ndarray, list, tuple | None, int]:
     """Morphology, then keep the largest blob(s) with their large holes; (mask, contours, bbox, area).
 
     ``image_area``: pixels of the whole image when ``raw`` is a part of it (``min_area``, ``min_hole``
     are fractions of it; default ``raw.size``). With the colour difference ``diff`` (H, W), a hole whose
     median difference is at least ``config.hole_fraction`` x ``threshold`` is filled: the background does
     not show there, the person's clothing is close to its colour (or its own shading looked like a shadow).
+    ``expected``: a test (n, 2) int image pixels (x, y) -> (n,) bool, True inside the body predicted for
+    the frame; a smaller blob mostly inside it is kept too (``config.model_blobs``); ``origin``: the image
+    pixel of ``raw``'s (0, 0).
     """
     area_ref = raw.size if image_area is None else image_area
     k = _kernel(config.open_px)
@@ -195,6 +207,9 @@ def clean_mask(raw: np.ndarray, config: SilhouetteConfig, image_area: int | None
     outer = np.flatnonzero(hierarchy[:, 3] < 0)
     best = areas[outer].max()
     keep = [i for i in outer if areas[i] >= max(config.blob_ratio * best, config.min_area * area_ref)]
+    if expected is not None and config.model_blobs is not None:
+        small = [i for i in outer if config.min_area * area_ref <= areas[i] < config.blob_ratio * best]
+        keep += [i for i in small if _fraction_inside(contours[i], expected, origin) >= config.model_blobs]
     if not keep:
         return out, [], None, 0
     keep_set = set(keep)
@@ -207,6 +222,19 @@ def clean_mask(raw: np.ndarray, config: SilhouetteConfig, image_area: int | None
     x, y, bw, bh = cv2.boundingRect(np.concatenate([contours[i] for i in keep]))
     area = int(cv2.countNonZero(out))
     return out, [contours[i].reshape(-1, 2) for i in keep + holes], (int(x), int(y), int(x + bw), int(y + bh)), area
+
+
+def _fraction_inside(contour: np.ndarray, expected, origin: tuple[int, int]) -> float:
+    """Fraction of the pixels inside ``contour`` (an OpenCV contour, offset by ``origin`` in the image) for
+    which ``expected`` (n, 2) int (x, y) -> (n,) bool is True."""
+    x, y, w, h = cv2.boundingRect(contour)
+    inside = np.zeros((h, w), np.uint8)
+    cv2.drawContours(inside, [contour], -1, 255, thickness=cv2.FILLED, offset=(-x, -y))
+    xy = cv2.findNonZero(inside)
+    if xy is None:
+        return 0.0
+    xy = xy.reshape(-1, 2) + np.array([x + origin[0], y + origin[1]], dtype=xy.dtype)
+    return float(np.count_nonzero(expected(xy))) / len(xy)
 
 
 def _median_inside(image: np.ndarray, contour: np.ndarray) -> float:
@@ -228,7 +256,7 @@ def outline(mask: np.ndarray) -> tuple[list, tuple | None, int]:
 
 def segment(image: np.ndarray, background: np.ndarray, config: SilhouetteConfig = SilhouetteConfig(),
             roi: tuple[int, int, int, int] | None = None, stats: FrameStatistics | None = None,
-            not_shadow=None) -> Silhouette:
+            not_shadow=None, expected=None) -> Silhouette:
     """Silhouette of the person in ``image`` (H, W, 3) against ``background`` (H, W, 3), both uint8.
 
     The background's gain and the threshold come from the whole image (``frame_statistics``, or
@@ -237,6 +265,7 @@ def segment(image: np.ndarray, background: np.ndarray, config: SilhouetteConfig 
     the box that is not the image border, or nothing is found, the whole image is segmented instead, so
     the guess changes the cost, not the result. ``not_shadow``: a test of shadow-like pixels, (n, 2) int
     (x, y) -> (n,) bool True where the pixel is the person after all (``FloorCheck``, via ``observe``).
+    ``expected``: the same kind of test, True inside the body predicted for the frame (``clean_mask``).
     """
     if image.shape != background.shape:
         raise ValueError(f"image {image.shape} and background {background.shape} differ in size")
@@ -245,14 +274,14 @@ def segment(image: np.ndarray, background: np.ndarray, config: SilhouetteConfig 
     if roi is not None:
         x0, y0, x1, y1 = max(0, roi[0]), max(0, roi[1]), min(w, roi[2]), min(h, roi[3])
         if x1 > x0 and y1 > y0 and (x1 - x0) * (y1 - y0) < h * w:
-            sil = _segment_box(image, background, stats, config, (x0, y0, x1, y1), not_shadow)
+            sil = _segment_box(image, background, stats, config, (x0, y0, x1, y1), not_shadow, expected)
             if sil is not None:
                 return sil
-    return _segment_box(image, background, stats, config, (0, 0, w, h), not_shadow)
+    return _segment_box(image, background, stats, config, (0, 0, w, h), not_shadow, expected)
 
 
-def _segment_box(image, background, stats: FrameStatistics, config: SilhouetteConfig, box, not_shadow=None
-                 ) -> Silhouette | None:
+def _segment_box(image, background, stats: FrameStatistics, config: SilhouetteConfig, box, not_shadow=None,
+                 expected=None) -> Silhouette | None:
     """``segment`` inside ``box`` (x0, y0, x1, y1); None when the box is a part of the image and the
     person is not found well inside it."""
     h, w = image.shape[:2]
@@ -268,7 +297,7 @@ def _segment_box(image, background, stats: FrameStatistics, config: SilhouetteCo
             shadow[ys, xs] = 0
             raw[ys, xs] = 255
             shadows = not person.all()
-    mask, contours, bbox, area = clean_mask(raw, config, h * w, diff, thr)
+    mask, contours, bbox, area = clean_mask(raw, config, h * w, diff, thr, expected, (x0, y0))
     if shadows and bbox is not None:
         # the person's blurred rim over the background looks like a shadow (a darker background): shadow-like
         # pixels next to the person go back to it, and the edge rule below decides them by their difference
