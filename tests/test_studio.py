@@ -77,6 +77,35 @@ def test_cast_shadow_is_not_person():
     assert _iou(with_test, person) > 0.97
 
 
+def test_small_blob_inside_the_predicted_body_is_kept():
+    """A leg cut off the torso (a gap of background colour, as dark trousers over a floor of their hue
+    leave) is a blob below ``blob_ratio`` of the torso: dropped by size alone, kept when the body predicted
+    for the frame covers it (``clean_mask``'s ``expected``), while a stray blob of the same size outside the
+    prediction is still dropped."""
+    rng = np.random.default_rng(3)
+    bg, person, _, _ = _scene(rng)
+    leg = np.zeros(person.shape, np.uint8)
+    cv2.ellipse(leg, (150, 222), (6, 12), 0, 0, 360, 255, -1)  # below the torso (which ends at row 200)
+    stray = np.zeros(person.shape, np.uint8)
+    cv2.ellipse(stray, (40, 210), (6, 12), 0, 0, 360, 255, -1)
+    leg, stray = leg > 0, stray > 0
+    att = np.ones(person.shape, np.float32)
+    img, plate = _frame(bg, person | leg | stray, att, rng), _plate(bg, rng)
+    predicted = cv2.dilate((person | leg).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0  # a few px off is fine
+
+    def inside(xy):
+        return predicted[xy[:, 1], xy[:, 0]]
+
+    alone = segment(img, plate, SilhouetteConfig()).mask > 0
+    guided = segment(img, plate, SilhouetteConfig(), expected=inside).mask > 0
+    off = segment(img, plate, SilhouetteConfig(model_blobs=None), expected=inside).mask > 0
+    n_leg = np.count_nonzero(leg)
+    assert np.count_nonzero(alone & leg) == 0 and np.count_nonzero(off & leg) == 0
+    assert np.count_nonzero(guided & leg) > 0.85 * n_leg
+    assert np.count_nonzero(guided & stray) == 0 and np.count_nonzero(alone & stray) == 0
+    assert _iou(guided, person | leg) > _iou(alone, person | leg) + 0.5 * n_leg / np.count_nonzero(person | leg)
+
+
 def test_exposure_and_white_balance_change_against_the_plate():
     """The frame is 25 % darker than its plate with a blue cast: plain subtraction makes the whole room
     foreground; the fitted per-channel gain recovers the change within 1 % and the silhouette."""
