@@ -47,17 +47,21 @@ def search_arms(fitter: Fitter, model: BodyModel, views, cams, masks, res, itera
                 score: float | None = None, mirror: bool = True, screen: int = 0, arms: list[int] | None = None):
     """With ``mirror``, both arms swung the other way (``mirrored_swing``), then each arm in turn (those in
     ``arms``; None = all): fit (pose only, ``iterations``; None = the fitter's) from each of its
-    ``arm_variants`` and keep the first result whose ``silhouette_mismatch`` is below ``gain`` times the
-    best so far (``score``: that of ``res``, when known). With ``screen`` > 0 every variant is fitted for
+    ``arm_variants``, keep each result whose ``silhouette_mismatch`` is lower than the best so far, and
+    return the outcome only when its mismatch is below ``gain`` times that of ``res`` (``score``, when
+    known), else ``res``: the gain is asked of the whole search, not of each arm, since with both arms
+    swung the wrong way (a walk seen from behind) mending one arm alone gains little while the other is
+    still wrong (c4-10-walk-away-plain of ``scripts/eval_tracking_suite.py``, frame 8: 0.114 -> 0.072
+    with both arms mended, no arm alone 15 % better). With ``screen`` > 0 every variant is fitted for
     ``screen`` steps and only the best-overlapping one for the rest. Returns the best FitResult and its
     mismatch. An arm swung the wrong way (forward for backward) or hidden in front of the torso is a
     local minimum of the contour terms, not of the overlap."""
     best = res
-    best_score = silhouette_mismatch(fitter, res.params, cams, masks) if score is None else score
+    best_score = start_score = silhouette_mismatch(fitter, res.params, cams, masks) if score is None else score
     if mirror:
         r = fitter.fit(views, mirrored_swing(model, res.params), None, shape=False, iterations=iterations)
         sc = silhouette_mismatch(fitter, r.params, cams, masks)
-        if sc < gain * best_score:
+        if sc < best_score:
             best, best_score = r, sc
     rest = max((iterations or fitter.config.iterations) - screen, 1) if screen else iterations
     for arm in range(len(model.roles.arms)) if arms is None else arms:
@@ -69,8 +73,10 @@ def search_arms(fitter: Fitter, model: BodyModel, views, cams, masks, res, itera
         for trial in trials:
             r = fitter.fit(views, trial, None, shape=False, iterations=rest)
             sc = silhouette_mismatch(fitter, r.params, cams, masks)
-            if sc < gain * best_score:
+            if sc < best_score:
                 best, best_score = r, sc
+    if best_score >= gain * start_score:
+        return res, start_score
     return best, best_score
 
 
