@@ -114,3 +114,40 @@ def test_one_shape_for_the_sequence_with_the_root_joints_kept(model):
     root = np.stack([model.kinematics(p).pos[model.root] for p in out.params])
     root_per_frame_shapes = np.stack([model.kinematics(p).pos[model.root] for p in none.params])
     assert np.abs(root - root_per_frame_shapes).max() < 1e-4  # the same root joints, whatever the shape
+
+
+def _turned(model, x: np.ndarray, deg: float) -> np.ndarray:
+    """Copies of the rows ``x`` (n, P) turned by ``deg`` about the up axis (the global rotation only)."""
+    L = model.layout
+    out = x.copy()
+    out[:, L.rotation] = np.stack([_rotvec(rodrigues(np.radians(deg) * UP) @ rodrigues(r)) for r in x[:, L.rotation]])
+    return out
+
+
+def test_a_heading_excursion_is_left_out_and_a_single_jump_kept(model):
+    """Six frames that a re-initialisation started 115 degrees off and the next one brought back are
+    replaced by their neighbours' motion; a jump that stays (a corrected start), a fast turn and a jump
+    within ``max_turn_dps`` are not excursions. (Here, with exact neighbours, the robust smoother alone
+    would pull the six frames back too; on c2-03-hop-studio of the suite, every frame poor, it kept
+    them facing backwards.)"""
+    L = model.layout
+    true = _true_motion(model)  # turning 6 degrees per frame
+    F = true.shape[0]
+    z = true.copy()
+    z[40:46] = _turned(model, true[40:46], 115.0)
+    status = ["tracked"] * F
+    status[40:46] = ["initialised"] + ["poor"] * 5
+    info = np.zeros((F, model.n_shape, model.n_shape))
+    out = refine(model, z, status, info, 30.0, UP, rest_forward(model), cutoff_hz=8.0, outlier=2.5, iterations=3)
+    assert out.excursions == tuple(range(40, 46))
+    err = _rotation_error_deg(out.params[:, L.rotation], true[:, L.rotation])
+    assert err[40:46].max() < 2.0 and err.max() < 2.0, err.max()  # 115 degrees before
+    assert refine(model, z, status, info, 30.0, UP, rest_forward(model), 8.0, 2.5, 3, max_turn_dps=4000.0).excursions == ()
+    stays = true.copy()
+    stays[:40] = _turned(model, true[:40], 115.0)  # wrong until frame 40, right after
+    assert refine(model, stays, ["tracked"] * F, info, 30.0, UP, rest_forward(model), 8.0, 2.5, 3).excursions == ()
+    fast = true.copy()
+    fast[:, L.rotation] = _turned(model, true, 0.0)[:, L.rotation]
+    fast[40:46] = np.stack([_turned(model, true[f:f + 1], 25.0 * (f - 39))[0] for f in range(40, 46)])  # 750 deg/s
+    fast[46:] = _turned(model, true[46:], 150.0)  # and on from there: a fast turn, no jump back
+    assert refine(model, fast, ["tracked"] * F, info, 30.0, UP, rest_forward(model), 8.0, 2.5, 3).excursions == ()

@@ -56,6 +56,8 @@ class TrackConfig:
     refine_cutoff_hz: half-power frequency of the refinement's smoothing (Hz at the capture rate).
     refine_outlier: scale of the refinement's Cauchy weights (robust standard deviations).
     refine_iterations: reweighting passes of the refinement.
+    refine_max_turn_dps, refine_excursion_s: the refinement leaves out heading excursions: runs of at most
+        this many seconds entered and left by a heading change faster than this (deg/s) between two fits.
     velocity: constant-velocity prediction factor (0 = the previous frame).
     shape_memory: per-frame decay of the accumulated shape information.
     margin_px: distance-field margin around the person (px).
@@ -98,6 +100,8 @@ class TrackConfig:
     refine_cutoff_hz: float = 8.0
     refine_outlier: float = 2.5
     refine_iterations: int = 3
+    refine_max_turn_dps: float = 1200.0
+    refine_excursion_s: float = 1.0
     velocity: float = 0.8
     shape_memory: float = 0.9
     margin_px: int = 32

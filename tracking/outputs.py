@@ -110,7 +110,8 @@ class RefineEffect:
     """What the refinement pass (``tracking.refine``) changed: its CPU ms per frame, the smoother's
     cut-off (Hz), the frames where some pose parameter's fit was overridden (robust weight < 0.5), how
     far it moved the joints (mm; mean and max over frames of each frame's largest joint move, and per
-    frame) and the stature of the sequence's shape against the last frame's (m)."""
+    frame), the stature of the sequence's shape against the last frame's (m) and the frames of heading
+    excursions it left out (``refine.heading_excursions``)."""
 
     ms_per_frame: float
     cutoff_hz: float
@@ -120,6 +121,7 @@ class RefineEffect:
     joint_change_mm_per_frame: list[float]
     stature_m_sequence: float | None
     stature_m_last_frame: float | None
+    heading_excursion_frames: list[int] = field(default_factory=list)
 
 
 @dataclass
@@ -248,7 +250,7 @@ def _refine_effect(asset: BodyAsset, model: BodyModel, config: TrackConfig, refi
         overridden_frames=refined.overridden_frames(), joint_change_mm_mean=num(move.mean()),
         joint_change_mm_max=num(move.max()), joint_change_mm_per_frame=[num(v) for v in move],
         stature_m_sequence=num(stature(asset, refined.shape)) if refined.shape is not None else None,
-        stature_m_last_frame=num(stature(asset, raw[-1, L.shape])))
+        stature_m_last_frame=num(stature(asset, raw[-1, L.shape])), heading_excursion_frames=list(refined.excursions))
 
 
 def _video_fps(rig: Rig) -> float:

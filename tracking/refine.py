@@ -16,6 +16,16 @@ quarter. All parameters are solved at once: one banded symmetric solve (LAPACK `
 ``scipy.linalg.solveh_banded``) of the stacked pentadiagonal systems, O(F P). Joint angles are then
 projected onto the joint limits.
 
+Heading excursions (``heading_excursions``): a run of at most ``max_excursion_s`` of frames whose
+heading jumped away from its neighbours' by more than a person turns (``max_turn_dps``: between two
+consecutive fits) and jumped back, the frames before and after it agreeing with each other, is a wrong
+start the tracker took and left again (a re-initialisation on poor silhouettes that came out 110-120
+degrees off and the next one back: c2-03-hop-studio of ``scripts/eval_tracking_suite.py``, frames 3-8
+facing backwards). Its frames are treated as frames without a fit (weight 0, interpolated from both
+sides): the sequence's other frames outvote them, where the per-frame tracker could only follow them.
+A single jump (a wrong start the tracker corrected, or the reverse) is not one: which side is right
+is then the orientation test's call.
+
 The global rotation is smoothed in a chart without wrap-around: the heading about the up axis
 (unwrapped, so a turn through 180 degrees or several full turns stays continuous) and the remaining
 tilt as a rotation vector relative to the first tracked frame's.
@@ -50,12 +60,14 @@ STATUS_WEIGHT = {"tracked": 1.0, "initialised": 1.0, "poor": 0.25, "lost": 0.0}
 class Refined:
     """The refined sequence: parameters (F, P); the robust weight of each frame's fit per pose parameter
     (F, n_pose) (1 = it agreed with the smooth trajectory, 0 = ignored); the sequence's shape (t,) (None =
-    no frame informed the shape, the per-frame shapes are kept); CPU seconds of the pass."""
+    no frame informed the shape, the per-frame shapes are kept); CPU seconds of the pass; the frames of
+    heading excursions (``heading_excursions``), replaced by their neighbours' motion."""
 
     params: np.ndarray
     weights: np.ndarray
     shape: np.ndarray | None
     seconds: float
+    excursions: tuple[int, ...] = ()
 
     def overridden_frames(self, below: float = 0.5) -> list[int]:
         """Frames where the fit of some pose parameter got a weight below ``below``."""
@@ -124,6 +136,32 @@ def from_chart(heading: np.ndarray, tilt: np.ndarray, q0: np.ndarray, up: np.nda
     return Rotation.from_matrix(R).as_rotvec()
 
 
+def heading_excursions(heading: np.ndarray, have: np.ndarray, jump: float, max_len: int) -> np.ndarray:
+    """(F,) bool: the frames of heading excursions (module doc) in ``heading`` (F,) rad of the frames
+    with a fit (``have`` (F,) bool): runs of at most ``max_len`` fitted frames entered and left by a
+    heading change above ``jump`` rad between consecutive fits, whose first and last frames both lie
+    more than ``jump`` from the heading interpolated between the fits just before and after the run."""
+    idx = np.flatnonzero(have)
+    out = np.zeros(len(heading), dtype=bool)
+    if idx.size < 3:
+        return out
+    h = heading[idx]
+    wrap = lambda a: (a + np.pi) % (2.0 * np.pi) - np.pi  # noqa: E731
+    jumps = np.flatnonzero(np.abs(wrap(np.diff(h))) > jump)  # k: between fits k and k + 1
+    k = 0
+    while k < len(jumps) - 1:
+        a, b = jumps[k], jumps[k + 1]  # the run is fits a+1 .. b
+        across = wrap(h[b + 1] - h[a])
+        t = (np.array([a + 1, b]) - a) / (b + 1 - a)
+        dev = np.abs(wrap(h[[a + 1, b]] - (h[a] + t * across)))
+        if b - a <= max_len and (dev > jump).all():
+            out[idx[a + 1:b + 1]] = True
+            k += 2
+        else:
+            k += 1
+    return out
+
+
 def final_shape(shapes: np.ndarray, informed: np.ndarray) -> np.ndarray | None:
     """The shape (t,) of the last frame that ``informed`` (F,) bool the shape, from ``shapes`` (F, t);
     None when none did."""
@@ -132,18 +170,29 @@ def final_shape(shapes: np.ndarray, informed: np.ndarray) -> np.ndarray | None:
 
 
 def refine(model: BodyModel, params: np.ndarray, status: list[str], shape_info: np.ndarray, fps: float,
-           up: np.ndarray, forward: np.ndarray, cutoff_hz: float, outlier: float, iterations: int) -> Refined:
+           up: np.ndarray, forward: np.ndarray, cutoff_hz: float, outlier: float, iterations: int,
+           max_turn_dps: float = 1200.0, max_excursion_s: float = 1.0) -> Refined:
     """Refine the per-frame parameters ``params`` (F, P) (NaN rows: no fit) with the frames' ``status``,
     their shape information ``shape_info`` (F, t, t) (zero = the frame did not inform the shape), at ``fps``; ``up`` (3,) world up,
-    ``forward`` (3,) the rest body's facing (``orientation.rest_forward``). See the module docstring."""
+    ``forward`` (3,) the rest body's facing (``orientation.rest_forward``); heading excursions by
+    ``max_turn_dps`` (deg/s) lasting at most ``max_excursion_s`` are left out. See the module docstring."""
     t0 = time.thread_time()
     L = model.layout
     F = params.shape[0]
     have = np.isfinite(params).all(axis=1)
-    w0 = np.array([STATUS_WEIGHT.get(s, 1.0) for s in status]) * have
     out = params.copy()
+    excursions: tuple[int, ...] = ()
+    if have.sum() >= 3:
+        f = np.where(have[:, None], params, 0.0)[:, L.rotation]
+        e1, e2 = horizontal_basis(up)
+        d = rodrigues(f) @ forward
+        exc = heading_excursions(np.arctan2(d @ e2, d @ e1), have, np.radians(max_turn_dps) / fps,
+                                 max(int(round(max_excursion_s * fps)), 1))
+        excursions = tuple(int(i) for i in np.flatnonzero(exc))
+        have &= ~exc
+    w0 = np.array([STATUS_WEIGHT.get(s, 1.0) for s in status]) * have
     if have.sum() < 3:
-        return Refined(out, np.tile(w0[:, None], (1, L.n_pose)), None, time.thread_time() - t0)
+        return Refined(out, np.tile(w0[:, None], (1, L.n_pose)), None, time.thread_time() - t0, excursions)
     last = np.maximum.accumulate(np.where(have, np.arange(F), -1))  # frames without a fit: the last fit's
     z = params[np.where(last >= 0, last, int(np.flatnonzero(have)[0]))]  # (continuous heading for the chart)
     # one shape for the sequence; the root joint stays where each frame's fit put it
@@ -165,4 +214,4 @@ def refine(model: BodyModel, params: np.ndarray, status: list[str], shape_info: 
     out[:, L.shape] = z[:, L.shape]
     # per pose parameter weights: translation, rotation (the heading's and tilt's smallest), angles
     weights = np.concatenate([w[:, :n_t], w[:, n_t:n_t + 4].min(axis=1, keepdims=True).repeat(3, axis=1), w[:, n_t + 4:]], axis=1)
-    return Refined(out, weights, shape, time.thread_time() - t0)
+    return Refined(out, weights, shape, time.thread_time() - t0, excursions)

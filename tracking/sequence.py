@@ -301,7 +301,7 @@ def _track(seq_dir: Path, out_dir: Path, asset: BodyAsset, config: TrackConfig, 
     if config.refine:
         refined = refine(model, log.params, [r.status for r in log.frames], log.shape_info, capture_fps(config, rig),
                          tracker.up, tracker.orientation.forward, config.refine_cutoff_hz, config.refine_outlier,
-                         config.refine_iterations)
+                         config.refine_iterations, config.refine_max_turn_dps, config.refine_excursion_s)
     summary = write_outputs(stage, seq_dir, asset, model, config, rig, log, overwrite, refined)
     publish(stage, out_dir, last=("metrics.json",), owned=OWNED_OUTPUTS)
     summary.out_dir = str(out_dir)
