@@ -1,9 +1,8 @@
-"""The limb search: an arm swung the wrong way (forward for backward) or hidden in front of the torso, or a
-leg on the wrong side of a stride, is a local minimum of the contour terms, not of the silhouette overlap.
-``search_arms`` fits each arm (and each leg) from a few placements and keeps what overlaps the observed
-silhouettes clearly better; ``recheck_arms`` runs it during tracking when the overlap has become worse
-than in recent frames (then both arms swung the other way, every arm and every leg) or an arm lies
-outside the silhouettes (that arm)."""
+"""The arm search: an arm swung the wrong way (forward for backward) or hidden in front of the torso is a
+local minimum of the contour terms, not of the silhouette overlap. ``search_arms`` fits each arm from a few
+placements and keeps what overlaps the observed silhouettes clearly better; ``recheck_arms`` runs it during
+tracking when the overlap has become worse than in recent frames (then both arms swung the other way too,
+and every arm) or an arm lies outside the silhouettes (that arm)."""
 
 from __future__ import annotations
 
@@ -23,9 +22,9 @@ def recheck_arms(fitter: Fitter, model: BodyModel, views, sils, cams, res, memor
                  history: collections.deque, rise: float, iterations: int, screen: int, outside: float = 1.0):
     """``res``, or a refit from one arm placed another way (``search_arms``) when that explains the
     silhouettes clearly better: brings back an arm the fit has left hidden in front of or behind the body,
-    where the contour terms no longer see it. Every arm (both swung the other way too) and every leg is
-    searched when the ``silhouette_mismatch`` of ``res`` exceeds ``rise`` times the lowest of the recent
-    checks in ``history`` (which gets this check's outcome); otherwise an arm is searched alone when more than ``outside`` of its drawn pixels
+    where the contour terms no longer see it. Both arms swung the other way, then every arm, are searched
+    when the ``silhouette_mismatch`` of ``res`` exceeds ``rise`` times the lowest of the recent checks in
+    ``history`` (which gets this check's outcome); otherwise an arm is searched alone when more than ``outside`` of its drawn pixels
     lie outside the observed silhouettes (``arms_outside``: an arm that has been wrong since the start
     never makes the mismatch rise; both from one rasterisation per camera). A frame that is explained as
     well as the recent ones costs no more; each variant is fitted for ``screen`` steps, the best per arm for the rest
@@ -38,7 +37,7 @@ def recheck_arms(fitter: Fitter, model: BodyModel, views, sils, cams, res, memor
         arms = [a for a, v in enumerate(arms_out) if v > outside]
     if arms is None or arms:
         best, best_score = search_arms(fitter, model, views, cams, masks, res, iterations, gain=0.85, score=score,
-                                       mirror=rose, screen=screen, arms=arms, legs=rose)
+                                       mirror=rose, screen=screen, arms=arms)
         if best is not res:
             res, score = fitter.fit(views, best.params, memory, shape=shape_on), best_score
     history.append(score)
@@ -46,19 +45,18 @@ def recheck_arms(fitter: Fitter, model: BodyModel, views, sils, cams, res, memor
 
 
 def search_arms(fitter: Fitter, model: BodyModel, views, cams, masks, res, iterations: int | None, gain: float = 1.0,
-                score: float | None = None, mirror: bool = True, screen: int = 0, arms: list[int] | None = None,
-                legs: bool = False):
+                score: float | None = None, mirror: bool = True, screen: int = 0, arms: list[int] | None = None):
     """With ``mirror``, both arms swung the other way (``mirrored_swing``), then each arm in turn (those in
-    ``arms``; None = all) and, with ``legs``, each leg: fit (pose only, ``iterations``; None = the
-    fitter's) from each of its ``arm_variants`` / ``leg_variants``, keep each result whose ``silhouette_mismatch`` is lower than the best so far, and
+    ``arms``; None = all): fit (pose only, ``iterations``; None = the fitter's) from each of its
+    ``arm_variants``, keep each result whose ``silhouette_mismatch`` is lower than the best so far, and
     return the outcome only when its mismatch is below ``gain`` times that of ``res`` (``score``, when
     known), else ``res``: the gain is asked of the whole search, not of each arm, since with both arms
     swung the wrong way (a walk seen from behind) mending one arm alone gains little while the other is
     still wrong (c4-10-walk-away-plain of ``scripts/eval_tracking_suite.py``, frame 8: 0.114 -> 0.072
     with both arms mended, no arm alone 15 % better). With ``screen`` > 0 every variant is fitted for
     ``screen`` steps and only the best-overlapping one for the rest. Returns the best FitResult and its
-    mismatch. An arm swung the wrong way (forward for backward) or hidden in front of the torso, or a
-    leg on the wrong side of a stride, is a local minimum of the contour terms, not of the overlap."""
+    mismatch. An arm swung the wrong way (forward for backward) or hidden in front of the torso is a
+    local minimum of the contour terms, not of the overlap."""
     best = res
     best_score = start_score = silhouette_mismatch(fitter, res.params, cams, masks) if score is None else score
     if mirror:
@@ -67,10 +65,8 @@ def search_arms(fitter: Fitter, model: BodyModel, views, cams, masks, res, itera
         if sc < best_score:
             best, best_score = r, sc
     rest = max((iterations or fitter.config.iterations) - screen, 1) if screen else iterations
-    limbs = [(arm_variants, a) for a in (range(len(model.roles.arms)) if arms is None else arms)]
-    limbs += [(leg_variants, g) for g in range(len(model.roles.legs))] if legs else []
-    for variants, limb in limbs:
-        trials = variants(model, best.params, limb)
+    for arm in range(len(model.roles.arms)) if arms is None else arms:
+        trials = arm_variants(model, best.params, arm)
         if screen:  # a few steps from every variant, the rest only from the one that overlaps best
             fits = [fitter.fit(views, t, None, shape=False, iterations=screen) for t in trials]
             scores = [silhouette_mismatch(fitter, r.params, cams, masks) for r in fits]
@@ -200,36 +196,5 @@ def arm_variants(model: BodyModel, params: np.ndarray, arm: int) -> list[np.ndar
         p = pose.copy()
         p[s, 0] += fwd
         p[s, 2] += lowers * side  # negative: raise the arm sideways
-        out.append(p)
-    return [_clipped_params(model, params, p, shape) for p in out]
-
-
-def leg_variants(model: BodyModel, params: np.ndarray, leg: int) -> list[np.ndarray]:
-    """Copies of ``params`` with leg ``leg`` (index into ``model.roles.legs``) placed another way: straight
-    under the hip, the front leg of a stride (hip flexed 0.5 rad, knee bent 0.3), the rear leg (hip
-    extended 0.4, knee bent 0.6), the swing leg (hip flexed 0.4, knee bent 1.2), and from where it is with
-    the knee straight and bent 0.8 rad more. Flexion is about the knee's widest joint-limit axis, in the
-    sense of its larger limit (the knee's and the hip's), so no axis convention is assumed."""
-    asset = model.asset
-    chain = model.roles.legs[leg]
-    hip, knee = chain[:2]
-    L = model.layout
-    lim = asset.joint_dof_limits
-    axis = int(np.argmax(lim[knee, :, 1] - lim[knee, :, 0]))
-    kbend = 1.0 if abs(lim[knee, axis, 1]) > abs(lim[knee, axis, 0]) else -1.0
-    hflex = 1.0 if abs(lim[hip, axis, 1]) > abs(lim[hip, axis, 0]) else -1.0
-    pose = model.asset_pose(params[L.rotation], params[L.angles])
-    shape = params[L.shape]
-    out = []
-    for h, k in ((0.0, 0.0), (0.5, 0.3), (-0.4, 0.6), (0.4, 1.2)):
-        p = pose.copy()
-        p[hip] = 0.0
-        p[knee] = 0.0
-        p[hip, axis] = hflex * h
-        p[knee, axis] = kbend * k
-        out.append(p)
-    for k in (None, 0.8):
-        p = pose.copy()
-        p[knee, axis] = 0.0 if k is None else p[knee, axis] + kbend * k
         out.append(p)
     return [_clipped_params(model, params, p, shape) for p in out]

@@ -101,7 +101,7 @@ class TrackConfig:
     refine_outlier: float = 2.5
     refine_iterations: int = 3
     refine_max_turn_dps: float = 1200.0
-    refine_excursion_s: float = 1.0
+    refine_excursion_s: float = 0.3
     velocity: float = 0.8
     shape_memory: float = 0.9
     margin_px: int = 32

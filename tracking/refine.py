@@ -171,7 +171,7 @@ def final_shape(shapes: np.ndarray, informed: np.ndarray) -> np.ndarray | None:
 
 def refine(model: BodyModel, params: np.ndarray, status: list[str], shape_info: np.ndarray, fps: float,
            up: np.ndarray, forward: np.ndarray, cutoff_hz: float, outlier: float, iterations: int,
-           max_turn_dps: float = 1200.0, max_excursion_s: float = 1.0) -> Refined:
+           max_turn_dps: float = 1200.0, max_excursion_s: float = 0.3) -> Refined:
     """Refine the per-frame parameters ``params`` (F, P) (NaN rows: no fit) with the frames' ``status``,
     their shape information ``shape_info`` (F, t, t) (zero = the frame did not inform the shape), at ``fps``; ``up`` (3,) world up,
     ``forward`` (3,) the rest body's facing (``orientation.rest_forward``); heading excursions by
