@@ -17,12 +17,14 @@ quarter. All parameters are solved at once: one banded symmetric solve (LAPACK `
 projected onto the joint limits.
 
 Heading excursions (``heading_excursions``): a run of at most ``max_excursion_s`` of frames whose
-heading jumped away from its neighbours' by more than a person turns (``max_turn_dps``: between two
-consecutive fits) and jumped back, the frames before and after it agreeing with each other, is a wrong
-start the tracker took and left again (a re-initialisation on poor silhouettes that came out 110-120
+heading jumped away by more than a person turns (``max_turn_dps``: between two consecutive fits) and
+jumped back, its first and last frames both that far from the heading interpolated between the fits
+before and after it, is a wrong start the tracker took and left again (a re-initialisation on poor silhouettes that came out 110-120
 degrees off and the next one back: c2-03-hop-studio of ``scripts/eval_tracking_suite.py``, frames 3-8
 facing backwards). Its frames are treated as frames without a fit (weight 0, interpolated from both
 sides): the sequence's other frames outvote them, where the per-frame tracker could only follow them.
+Longer runs are kept (interpolating every parameter over 20 frames of a hop lost the limbs' motion:
+184 mm joint error against the per-frame fits' 83 mm).
 A single jump (a wrong start the tracker corrected, or the reverse) is not one: which side is right
 is then the orientation test's call.
 
