@@ -3,14 +3,15 @@ measurement behind ``TrackConfig.refine_cutoff_hz`` / ``refine_outlier``).
 
 Reads the runs of ``scripts/eval_tracking_suite.py`` (``OUT/runs/<label>/<mode>/<case>/``: the per-frame
 fits ``raw_*`` of ``track.npz`` and the frames' status in ``metrics.json``) with their sequences'
-``gt.npz``, refines the per-frame fits again with each setting (``tracking.refine.refine``; the shape is
+``gt.npz``, refines the per-frame fits again with each setting (cut-off, outlier scale, the heading
+excursions' turn rate) (``tracking.refine.refine``; the shape is
 left per frame here, so only the smoothing is compared) and prints per set (camera count x plain/studio)
 the exact joint error (mean over frames, averaged over the sequences; the worst sequence; the mean 95th
 percentile), swapped and limb-swapped frames, and the refinement's CPU ms per frame (mean, max).
 
 Usage:
     python scripts/eval_refine.py [--out /tmp/statbody-suite] [--label default] [--mode shape]
-                                  [--cutoffs 2,3,4,6,8] [--outliers 2.5] [--json FILE]
+                                  [--cutoffs 2,3,4,6,8] [--outliers 2.5] [--max-turn-dps 1200,inf] [--json FILE]
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from formats import load_asset  # noqa: E402
 from tracking.accuracy import joint_accuracy  # noqa: E402
 from tracking.body import BodyModel  # noqa: E402
 from tracking.cameras import estimate_up, load_calibration  # noqa: E402
+from tracking.config import TrackConfig  # noqa: E402
 from tracking.orientation import rest_forward  # noqa: E402
 from tracking.refine import refine  # noqa: E402
 
@@ -40,11 +42,14 @@ def main(argv=None) -> int:
     ap.add_argument("--mode", default="shape")
     ap.add_argument("--cutoffs", default="2,3,4,6,8", help="refine_cutoff_hz values (Hz)")
     ap.add_argument("--outliers", default="2.5", help="refine_outlier values")
+    ap.add_argument("--max-turn-dps", default=str(TrackConfig.refine_max_turn_dps),
+                    help="refine_max_turn_dps values (deg/s; inf = no heading excursions left out)")
     ap.add_argument("--json", help="write the results here")
     args = ap.parse_args(argv)
     root = Path(args.out)
     runs = sorted((root / "runs" / args.label / args.mode).iterdir())
-    settings = [(c, o) for c in (float(v) for v in args.cutoffs.split(",")) for o in (float(v) for v in args.outliers.split(","))]
+    settings = [(c, o, t) for c in (float(v) for v in args.cutoffs.split(",")) for o in (float(v) for v in args.outliers.split(","))
+                for t in (float(v) for v in args.max_turn_dps.split(","))]
     asset = load_asset("default")
     models = {}
     rows = {}
@@ -71,10 +76,10 @@ def main(argv=None) -> int:
             return acc.mean_mm, acc.p95_mm, acc.swapped_frames, acc.limb_swapped_frames
 
         row = {"per_frame_fits": measure(raw)}
-        for c, o in settings:
+        for c, o, t in settings:
             out = refine(model, raw, status, np.zeros((len(status), L.n_shape, L.n_shape)), fps, up, rest_forward(model),
-                         cutoff_hz=c, outlier=o, iterations=3)
-            row[f"{c:g} Hz / {o:g}"] = measure(out.params) + (1000.0 * out.seconds / len(status),)
+                         cutoff_hz=c, outlier=o, iterations=3, max_turn_dps=t, max_excursion_s=TrackConfig.refine_excursion_s)
+            row[f"{c:g} Hz / {o:g} / {t:g}"] = measure(out.params) + (1000.0 * out.seconds / len(status),)
         rows.setdefault(key, []).append(row)
     report = {}
     for key, rs in sorted(rows.items()):

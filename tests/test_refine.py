@@ -126,8 +126,8 @@ def _turned(model, x: np.ndarray, deg: float) -> np.ndarray:
 
 def test_a_heading_excursion_is_left_out_and_a_single_jump_kept(model):
     """Six frames that a re-initialisation started 115 degrees off and the next one brought back are
-    replaced by their neighbours' motion; a jump that stays (a corrected start), a fast turn and a jump
-    within ``max_turn_dps`` are not excursions. (Here, with exact neighbours, the robust smoother alone
+    replaced by their neighbours' motion; the same frames fitted well (not poor), a jump that stays (a
+    corrected start), a fast turn and a jump within ``max_turn_dps`` are not excursions. (Here, with exact neighbours, the robust smoother alone
     would pull the six frames back too; on c2-03-hop-studio of the suite, every frame poor, it kept
     them facing backwards.)"""
     L = model.layout
@@ -143,11 +143,12 @@ def test_a_heading_excursion_is_left_out_and_a_single_jump_kept(model):
     err = _rotation_error_deg(out.params[:, L.rotation], true[:, L.rotation])
     assert err[40:46].max() < 2.0 and err.max() < 2.0, err.max()  # 115 degrees before
     assert refine(model, z, status, info, 30.0, UP, rest_forward(model), 8.0, 2.5, 3, max_turn_dps=4000.0).excursions == ()
+    assert refine(model, z, ["tracked"] * F, info, 30.0, UP, rest_forward(model), 8.0, 2.5, 3).excursions == ()  # fitted well
     stays = true.copy()
     stays[:40] = _turned(model, true[:40], 115.0)  # wrong until frame 40, right after
-    assert refine(model, stays, ["tracked"] * F, info, 30.0, UP, rest_forward(model), 8.0, 2.5, 3).excursions == ()
+    assert refine(model, stays, ["poor"] * F, info, 30.0, UP, rest_forward(model), 8.0, 2.5, 3).excursions == ()
     fast = true.copy()
     fast[:, L.rotation] = _turned(model, true, 0.0)[:, L.rotation]
     fast[40:46] = np.stack([_turned(model, true[f:f + 1], 25.0 * (f - 39))[0] for f in range(40, 46)])  # 750 deg/s
     fast[46:] = _turned(model, true[46:], 150.0)  # and on from there: a fast turn, no jump back
-    assert refine(model, fast, ["tracked"] * F, info, 30.0, UP, rest_forward(model), 8.0, 2.5, 3).excursions == ()
+    assert refine(model, fast, ["poor"] * F, info, 30.0, UP, rest_forward(model), 8.0, 2.5, 3).excursions == ()

@@ -16,15 +16,19 @@ quarter. All parameters are solved at once: one banded symmetric solve (LAPACK `
 ``scipy.linalg.solveh_banded``) of the stacked pentadiagonal systems, O(F P). Joint angles are then
 projected onto the joint limits.
 
-Heading excursions (``heading_excursions``): a run of at most ``max_excursion_s`` of frames whose
+Heading excursions (``heading_excursions``): a run of at most ``max_excursion_s`` of poor or
+re-initialised frames whose
 heading jumped away by more than a person turns (``max_turn_dps``: between two consecutive fits) and
 jumped back, its first and last frames both that far from the heading interpolated between the fits
-before and after it, is a wrong start the tracker took and left again (a re-initialisation on poor silhouettes that came out 110-120
+before and after it (these less than 90 degrees apart), is a wrong start the tracker took and left again (a re-initialisation on poor silhouettes that came out 110-120
 degrees off and the next one back: c2-03-hop-studio of ``scripts/eval_tracking_suite.py``, frames 3-8
 facing backwards). Its frames are treated as frames without a fit (weight 0, interpolated from both
 sides): the sequence's other frames outvote them, where the per-frame tracker could only follow them.
 Longer runs are kept (interpolating every parameter over 20 frames of a hop lost the limbs' motion:
-184 mm joint error against the per-frame fits' 83 mm).
+184 mm joint error against the per-frame fits' 83 mm), and so are runs the tracker fitted well: frames
+20-27 of c2-11-turn-away-studio, tracked, between a legs correction and a won rival window in a fast
+turn, were taken for one and interpolated (the interpolation went the short way round, which the turn
+had not: 1 -> 5 swapped frames).
 A single jump (a wrong start the tracker corrected, or the reverse) is not one: which side is right
 is then the orientation test's call.
 
@@ -138,11 +142,14 @@ def from_chart(heading: np.ndarray, tilt: np.ndarray, q0: np.ndarray, up: np.nda
     return Rotation.from_matrix(R).as_rotvec()
 
 
-def heading_excursions(heading: np.ndarray, have: np.ndarray, jump: float, max_len: int) -> np.ndarray:
+def heading_excursions(heading: np.ndarray, have: np.ndarray, poor: np.ndarray, jump: float, max_len: int) -> np.ndarray:
     """(F,) bool: the frames of heading excursions (module doc) in ``heading`` (F,) rad of the frames
-    with a fit (``have`` (F,) bool): runs of at most ``max_len`` fitted frames entered and left by a
-    heading change above ``jump`` rad between consecutive fits, whose first and last frames both lie
-    more than ``jump`` from the heading interpolated between the fits just before and after the run."""
+    with a fit (``have`` (F,) bool): runs of at most ``max_len`` fitted frames, all ``poor`` (F,) bool (the
+    tracker's poor fits and its re-initialisations),
+    entered and left by a heading change above ``jump`` rad between consecutive fits, whose first and
+    last frames both lie more than ``jump`` from the heading interpolated between the fits just before
+    and after the run, these two less than 90 degrees apart (else which way the body turned in between
+    is open)."""
     idx = np.flatnonzero(have)
     out = np.zeros(len(heading), dtype=bool)
     if idx.size < 3:
@@ -156,7 +163,7 @@ def heading_excursions(heading: np.ndarray, have: np.ndarray, jump: float, max_l
         across = wrap(h[b + 1] - h[a])
         t = (np.array([a + 1, b]) - a) / (b + 1 - a)
         dev = np.abs(wrap(h[[a + 1, b]] - (h[a] + t * across)))
-        if b - a <= max_len and (dev > jump).all():
+        if b - a <= max_len and (dev > jump).all() and abs(across) < np.pi / 2 and poor[idx[a + 1:b + 1]].all():
             out[idx[a + 1:b + 1]] = True
             k += 2
         else:
@@ -188,7 +195,7 @@ def refine(model: BodyModel, params: np.ndarray, status: list[str], shape_info: 
         f = np.where(have[:, None], params, 0.0)[:, L.rotation]
         e1, e2 = horizontal_basis(up)
         d = rodrigues(f) @ forward
-        exc = heading_excursions(np.arctan2(d @ e2, d @ e1), have, np.radians(max_turn_dps) / fps,
+        exc = heading_excursions(np.arctan2(d @ e2, d @ e1), have, np.isin(status, ("poor", "initialised")), np.radians(max_turn_dps) / fps,
                                  max(int(round(max_excursion_s * fps)), 1))
         excursions = tuple(int(i) for i in np.flatnonzero(exc))
         have &= ~exc
