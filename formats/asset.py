@@ -25,7 +25,7 @@ except ImportError:  # Blender bundles numpy but not scipy: dense matrices inste
     _sparse = None
 
 SCHEMA = "statbody-asset"
-FORMAT_VERSION = "1.0"
+FORMAT_VERSION = "1.1"  # the newest version this code reads and writes
 UNITS = "m"
 UP_AXIS = "Z"
 FORWARD_AXIS = "-Y"
@@ -50,6 +50,14 @@ ARRAY_FIELDS = {
     "landmark_faces": np.int32,
     "landmark_barycentrics": np.float32,
 }
+# Optional array fields: a file without one is read with its default (named here), an older reader ignores
+# them (docs/asset-format.md, Versioning). Shapes are checked in validate.py. FIELD_VERSIONS: the format version
+# that added each; a writer stamps the lowest version holding the fields an asset has (1.0 without any).
+OPTIONAL_FIELDS = {
+    "landmark_offsets": np.float32,  # (L, 3) default zeros: no landmark correction (BodyAsset.landmark_offsets)
+}
+FIELD_VERSIONS = {"landmark_offsets": "1.1"}
+BASE_FORMAT_VERSION = "1.0"
 
 
 @dataclass(eq=False)
@@ -75,6 +83,10 @@ class BodyAsset:
         landmark_names: (L,) names of the model's landmarks.
         landmark_faces: (L,) int32 face holding each landmark.
         landmark_barycentrics: (L, 3) float32 barycentric coordinates of each landmark in its face.
+        landmark_offsets: (L, 3) float32 or None (optional, format 1.1): the landmark correction of
+            ``statbody fit``, metres in the rest frame of the body at each landmark -- the mean of (hand-placed
+            minus fitted) over the training scans fitted without their landmarks (``shapemodel.landmark_bias``);
+            None (an asset without it, or of format 1.0) means zeros.
         metadata: JSON-serialisable dict (asset_version, format_version, name, license, units,
             up_axis, forward_axis, created, creator, sources, build_parameters, checksum, ...).
     """
@@ -98,6 +110,7 @@ class BodyAsset:
     landmark_faces: np.ndarray
     landmark_barycentrics: np.ndarray
     metadata: dict = field(default_factory=dict)
+    landmark_offsets: np.ndarray | None = None
 
     # ----------------------------------------------------------------- sizes
     @property
@@ -181,6 +194,13 @@ class BodyAsset:
         flat = np.moveaxis(v, -2, 0).reshape(self.n_vertices, -1)
         j = self.joint_regressor @ flat
         return np.moveaxis(j.reshape((self.n_joints,) + v.shape[:-2] + (3,)), 0, -2)
+
+    @property
+    def landmark_offset_array(self) -> np.ndarray:
+        """(L, 3) float64 ``landmark_offsets``, zeros for an asset without them."""
+        if self.landmark_offsets is None:
+            return np.zeros((len(self.landmark_names), 3))
+        return np.asarray(self.landmark_offsets, np.float64)
 
     def landmarks_of(self, vertices: np.ndarray) -> np.ndarray:
         """Landmark positions (..., L, 3) on vertices (..., k, 3)."""
@@ -321,34 +341,42 @@ CHECKSUM_EXCLUDED = ("checksum", "created")
 
 
 def asset_arrays(asset: BodyAsset) -> dict[str, np.ndarray]:
-    """The asset's arrays in their canonical dtypes, plus ``total_variance`` as a 0-d float64 array."""
+    """The asset's arrays in their canonical dtypes, plus ``total_variance`` as a 0-d float64 array and the
+    optional fields (``OPTIONAL_FIELDS``) the asset has (not None)."""
     out = {name: np.ascontiguousarray(getattr(asset, name), dtype=dtype) for name, dtype in ARRAY_FIELDS.items()}
     out["total_variance"] = np.asarray(float(asset.total_variance), dtype=np.float64)
+    for name, dtype in OPTIONAL_FIELDS.items():
+        if getattr(asset, name) is not None:
+            out[name] = np.ascontiguousarray(getattr(asset, name), dtype=dtype)
     return out
 
 
 def asset_from_arrays(arrays: dict[str, np.ndarray], metadata: dict) -> BodyAsset:
     """Build a BodyAsset from already validated arrays (see ``validate.asset_problems``)."""
     kwargs = {name: np.ascontiguousarray(arrays[name], dtype=dtype) for name, dtype in ARRAY_FIELDS.items()}
+    kwargs.update({name: np.ascontiguousarray(arrays[name], dtype=dtype) for name, dtype in OPTIONAL_FIELDS.items()
+                   if name in arrays})
     return BodyAsset(total_variance=float(arrays["total_variance"]), metadata=dict(metadata), **kwargs)
 
 
 def content_checksum(arrays: dict[str, np.ndarray], metadata: dict) -> str:
     """SHA-256 (hex) over every array (canonical dtype, shape, little-endian bytes) and the metadata.
 
-    The ``checksum`` and ``created`` metadata fields are left out, so rebuilding the same model gives
-    the same checksum.
+    The optional fields count where ``arrays`` holds them (so a file without one keeps its checksum); the
+    ``checksum`` and ``created`` metadata fields are left out, so rebuilding the same model gives the same
+    checksum.
     """
     import hashlib
     import json
 
     h = hashlib.sha256()
-    for name in sorted(list(ARRAY_FIELDS) + ["total_variance"]):
+    dtypes = {**ARRAY_FIELDS, **OPTIONAL_FIELDS}
+    for name in sorted(list(ARRAY_FIELDS) + ["total_variance"] + [n for n in OPTIONAL_FIELDS if n in arrays]):
         a = np.asarray(arrays[name])
         if name in ARRAY_FIELDS and np.dtype(ARRAY_FIELDS[name]).kind == "U":
             data = "\x00".join(str(x) for x in a.reshape(-1)).encode("utf-8")
         else:
-            dtype = np.dtype(ARRAY_FIELDS.get(name, np.float64)).newbyteorder("<")
+            dtype = np.dtype(dtypes.get(name, np.float64)).newbyteorder("<")
             data = np.ascontiguousarray(a, dtype=dtype).tobytes()
         h.update(f"{name}:{a.shape}:{len(data)}:".encode())
         h.update(data)
@@ -357,11 +385,18 @@ def content_checksum(arrays: dict[str, np.ndarray], metadata: dict) -> str:
     return h.hexdigest()
 
 
+def format_version_of(asset: BodyAsset) -> str:
+    """The lowest format version that holds ``asset``'s fields: ``BASE_FORMAT_VERSION`` without optional
+    fields, else the newest of theirs (``FIELD_VERSIONS``), so a reader of an older minor version reads what it can."""
+    present = [FIELD_VERSIONS[n] for n in OPTIONAL_FIELDS if getattr(asset, n) is not None]
+    return max([BASE_FORMAT_VERSION, *present], key=lambda v: tuple(int(x) for x in v.split(".")))
+
+
 def with_checksum(asset: BodyAsset) -> BodyAsset:
     """A copy of ``asset`` whose metadata carries schema, format version and a fresh content checksum."""
     meta = dict(asset.metadata)
     meta["schema"] = SCHEMA
-    meta["format_version"] = FORMAT_VERSION
+    meta["format_version"] = format_version_of(asset)
     meta.setdefault("units", UNITS)
     meta.setdefault("up_axis", UP_AXIS)
     meta.setdefault("forward_axis", FORWARD_AXIS)

@@ -148,6 +148,9 @@ def build_stage(asset: BodyAsset, bind_shape: np.ndarray | None = None):
     _attr(rp, NS + "landmarkNames", vt.StringArray, Vt.StringArray([str(x) for x in arrays["landmark_names"]]))
     _attr(rp, NS + "landmarkFaces", vt.IntArray, Vt.IntArray.FromNumpy(arrays["landmark_faces"]))
     _attr(rp, NS + "landmarkBarycentrics", vt.Float3Array, Vt.Vec3fArray.FromNumpy(arrays["landmark_barycentrics"]))
+    if "landmark_offsets" in arrays:  # optional (format 1.1)
+        _attr(rp, NS + "landmarkOffsets", vt.Float3Array, Vt.Vec3fArray.FromNumpy(arrays["landmark_offsets"]),
+              "statbody fit's landmark correction, m, in the rest frame of the body at each landmark")
     _attr(rp, NS + "bindShape", vt.DoubleArray, Vt.DoubleArray.FromNumpy(np.ascontiguousarray(bshape)),
           "shape parameters (sigma) whose regressed joints are the skeleton's bind pose")
 
@@ -521,6 +524,8 @@ def usd_asset_contents(stage, path) -> tuple[dict[str, np.ndarray], dict, dict]:
         "landmark_faces": _read(root, NS + "landmarkFaces", "int[]", problems, np.int32),
         "landmark_barycentrics": _read(root, NS + "landmarkBarycentrics", "float3[]", problems, np.float32, (L, 3)),
     }
+    if root.GetAttribute(NS + "landmarkOffsets"):  # optional (format 1.1): absent = zeros
+        arrays["landmark_offsets"] = _read(root, NS + "landmarkOffsets", "float3[]", problems, np.float32, (L, 3))
     bind_shape = _read(root, NS + "bindShape", "double[]", problems, np.float64)
     if shapes is not None and len(shapes) != len(targets):
         problems.append(f"skel:blendShapes has {len(shapes)} names but skel:blendShapeTargets {len(targets)} targets")

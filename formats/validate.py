@@ -10,13 +10,14 @@ import re
 
 import numpy as np
 
-from .asset import ARRAY_FIELDS, FORMAT_VERSION, SCHEMA, UNITS, UP_AXIS, content_checksum
+from .asset import ARRAY_FIELDS, FORMAT_VERSION, OPTIONAL_FIELDS, SCHEMA, UNITS, UP_AXIS, content_checksum
 
 SEMVER = re.compile(r"^(0|[1-9]\d*)\.(0|[1-9]\d*)\.(0|[1-9]\d*)(?:[-+][0-9A-Za-z.+-]+)?$")
 JOINT_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 ORTHONORMALITY_TOL = 1e-5
 WEIGHT_SUM_TOL = 1e-4
 MAX_INFLUENCES = 8
+MAX_LANDMARK_OFFSET_M = 0.05  # a landmark correction (landmark_offsets) beyond this is not a small bias
 # a body model's mean stature (its +Z extent), metres: from a newborn to far beyond the tallest adult
 PLAUSIBLE_STATURE_M = (0.45, 3.0)
 # one standard deviation of a component moves the vertices by at most this share of the stature (RMS)
@@ -77,7 +78,8 @@ def asset_problems(arrays: dict, metadata: dict, verify_checksum: bool = True) -
     missing = [n for n in list(ARRAY_FIELDS) + ["total_variance"] if n not in arrays]
     if missing:
         return problems + [f"missing field(s): {', '.join(missing)}"]
-    a = {n: np.asarray(arrays[n]) for n in list(ARRAY_FIELDS) + ["total_variance"]}
+    present = list(ARRAY_FIELDS) + ["total_variance"] + [n for n in OPTIONAL_FIELDS if n in arrays]
+    a = {n: np.asarray(arrays[n]) for n in present}
     for check in (dtype_problems, finite_problems, shape_problems):
         problems += check(a)
         if problems:
@@ -132,7 +134,7 @@ def extra_field_problems(arrays: dict, metadata: dict) -> list[str]:
     """Arrays the format does not define. A file of a newer minor version may carry optional fields this
     reader does not know (they are ignored, docs/asset-format.md: Versioning); in a file of this reader's
     version or older, an unknown array is a problem (a foreign or edited file)."""
-    extra = sorted(set(arrays) - set(ARRAY_FIELDS) - {"total_variance"})
+    extra = sorted(set(arrays) - set(ARRAY_FIELDS) - set(OPTIONAL_FIELDS) - {"total_variance"})
     if not extra:
         return []
     try:
@@ -146,9 +148,10 @@ def extra_field_problems(arrays: dict, metadata: dict) -> list[str]:
 
 
 def dtype_problems(a: dict) -> list[str]:
-    """Each field's dtype kind against ``ARRAY_FIELDS``; ``total_variance`` a float scalar."""
+    """Each field's dtype kind against ``ARRAY_FIELDS`` (and ``OPTIONAL_FIELDS`` present); ``total_variance``
+    a float scalar."""
     problems = []
-    for name, dtype in ARRAY_FIELDS.items():
+    for name, dtype in {**ARRAY_FIELDS, **{n: d for n, d in OPTIONAL_FIELDS.items() if n in a}}.items():
         kind = np.dtype(dtype).kind
         got = a[name].dtype.kind
         ok = (got == kind) or (kind == "i" and got in "iu") or (kind == "U" and got == "U")
@@ -207,6 +210,8 @@ def shape_problems(a: dict) -> list[str]:
     L = a["landmark_names"].shape[0] if a["landmark_names"].ndim == 1 else None
     shape_is("landmark_faces", (L,))
     shape_is("landmark_barycentrics", (L, 3))
+    if "landmark_offsets" in a:
+        shape_is("landmark_offsets", (L, 3))
     return problems
 
 
@@ -324,6 +329,12 @@ def landmark_problems(a: dict) -> list[str]:
     lb = a["landmark_barycentrics"].astype(np.float64)
     if lb.size and ((lb < -1e-5).any() or np.abs(lb.sum(axis=1) - 1).max() > 1e-4):
         problems.append("landmark_barycentrics must be non-negative and sum to 1")
+    if "landmark_offsets" in a and a["landmark_offsets"].size:
+        worst = int(np.argmax(np.linalg.norm(a["landmark_offsets"].astype(np.float64), axis=1)))
+        size = float(np.linalg.norm(a["landmark_offsets"][worst]))
+        if size > MAX_LANDMARK_OFFSET_M:
+            problems.append(f"landmark_offsets of {lnames[worst]!r} is {size:.3g} m, more than {MAX_LANDMARK_OFFSET_M:g} m "
+                            "(a correction of the fitted landmarks, metres: millimetres stored by mistake?)")
     return problems
 
 

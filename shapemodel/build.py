@@ -16,6 +16,9 @@ Stages (``docs/model.md``):
 5. **Rig**: joint regressor (``shapemodel.joints``), rest frames and rotation limits
    (``shapemodel.skeleton``), bone-heat skin weights (``shapemodel.skinning``) on the mean.
 6. **Evaluation** (``shapemodel.evaluation``, ``posture.bone_direction_drift``) -> ``metrics.json``.
+   **Landmark correction** (``shapemodel.landmark_bias``): up to ``landmark_offset_scans`` training scans with
+   hand-placed landmarks fitted by ``statbody fit`` without them; the mean error of the fitted landmarks is the
+   asset's ``landmark_offsets``, which ``fit`` then removes (``landmark_bias/``).
 7. **Outputs**: ``body.npz`` (+ ``body.usda``/``.usdc``), ``registrations/``, ``metrics.json``, ``report/``,
    ``build.log``, ``cache/``.
 
@@ -48,7 +51,7 @@ from formats.measure import heading_transform
 from formats.outdir import publish
 from formats.sections import MeshSections
 
-from . import evaluation, joints as jr, posture as ps, skeleton as sk
+from . import evaluation, joints as jr, landmark_bias, posture as ps, skeleton as sk
 from .batch import RegistrationRun, TemplateChoice, find_scans, register_dir
 from .pca import METHODS, fit_pca
 from .registration import RegistrationConfig
@@ -59,6 +62,7 @@ DEFAULT_COMPONENTS = 11
 POSTURE_PARALLEL_MIN = 64  # posture fitting goes through the mapper from this many scans on
 # what a build writes into OUT_DIR; --overwrite replaces these and nothing else
 BUILD_OUTPUTS = ("body.npz", "body.usda", "body.usdc", "registrations", "metrics.json", "report", "build.log", "cache",
+                 "landmark_bias",
                  "template.ply", "template_landmarks.json", "run.json")
 
 
@@ -80,6 +84,8 @@ class BuildConfig:
     seed: seed of every random choice (the builds are deterministic).
     landmarks: ``files`` (every scan has a landmark file) or ``auto``: scans without one are landmarked by
         ``statbody fit`` with ``fit_asset`` (``shapemodel.autofit``; OUT_DIR/autofit/), flagged fits are left out.
+    landmark_offset_scans: how many training scans with hand-placed landmarks are fitted without them to learn
+        the asset's ``landmark_offsets`` (``shapemodel.landmark_bias``; OUT_DIR/landmark_bias/; 0 = none).
     """
 
     registration: RegistrationConfig = RegistrationConfig()
@@ -104,6 +110,8 @@ class BuildConfig:
     seed: int = 0
     landmarks: str = "files"  # "files": every scan needs a landmark file; "auto": scans without one are fitted
     fit_asset: str = "default"  # the body asset that landmarks the scans without a file (landmarks="auto")
+    landmark_offset_scans: int = 40  # training scans (hand-placed landmarks) fitted to learn the fit's landmark
+    #   correction (shapemodel.landmark_bias; evenly chosen; 0 = none: the asset then has no landmark_offsets)
 
     def __post_init__(self):
         if self.components is not None and self.variance is not None:
@@ -400,9 +408,23 @@ def _build(scans_dir: Path, out_dir: Path, stage: Path, config: BuildConfig, map
         metadata={},
     )
 
-    # ---- 6. evaluation
+    # ---- 6. evaluation, the fit's landmark correction
     quality, evaluation = _evaluate(asset, pca, pset, ids, marks, sections, config, say)
     lap("evaluation")
+    hand_placed = [sid for sid in ids if sid not in auto_files]  # auto-landmarked scans would measure fit by fit
+    chosen = landmark_bias.training_choice(hand_placed, config.landmark_offset_scans)
+    if chosen:
+        from .scanfit import FitConfig
+
+        reg = config.registration
+        say(f"landmark correction: fitting the model to {len(chosen)} training scan(s) without their landmarks")
+        asset.landmark_offsets, evaluation["landmark_offsets"] = landmark_bias.learn_offsets(
+            asset, {sid: run.results[sid] for sid in chosen}, stage / "landmark_bias", FitConfig(units=reg.units, up=reg.up),
+            mapper, progress, say)
+        worst = max(evaluation["landmark_offsets"]["offset_mm"].items(), key=lambda kv: np.linalg.norm(kv[1]))
+        say(f"landmark correction from {len(evaluation['landmark_offsets']['scans'])} fit(s): largest {worst[0]} "
+            f"{np.linalg.norm(worst[1]):.1f} mm")
+        lap("landmark_correction")
     asset.metadata.update(_metadata(config, sources, created, quality, pca))
 
     # ---- 7. outputs

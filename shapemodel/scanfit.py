@@ -55,6 +55,7 @@ from formats.sections import MeshSections, DenseSurface
 from . import geometry
 from .io import ScanFrame, clean_mesh, load_mesh, surface_frames
 from .extremal import extremal_landmarks
+from .landmark_bias import apply_offsets
 from .registration import MM, RegistrationConfig, Scan, fit_warp, project_and_fit, qa_metrics, qa_problems
 from .template import Template
 
@@ -117,6 +118,8 @@ class FitConfig:
     second_warp_start_mm: float = 20.0
     second_warp_iterations: int = 5
     extremal_radius_mm: float = 50.0  # hand and toe tips: the scan's extreme point within this (0 = off)
+    landmark_correction: bool = True  # add the asset's landmark_offsets (shapemodel.landmark_bias) to the
+    #   landmarks read from the registration (not with a landmark file's landmarks)
     # quality flags
     explained_mm: float = 20.0  # a scan point within this of the model fit counts as explained
     qa_min_explained: float = 0.93
@@ -645,6 +648,9 @@ def fit_scan(asset: BodyAsset, scan_path: str | Path, config: FitConfig = FitCon
     clock.lap("refine")
     reg_qa, _ = qa_metrics(template, vertices, warped, bare, filled, config.threads)
     landmarks_fit = template.landmarks_of(vertices)
+    if config.landmark_correction and landmarks is None:  # the fit's systematic landmark error (the asset's)
+        landmarks_fit = apply_offsets(asset, model.jac, state.shape, state.pose, state.rotation, state.scale, landmarks_fit,
+                                      geometry.SurfaceQuery(vertices, faces, config.threads))
     problems = _problems(model_qa, reg_qa, state, reg_config, config)
     values = measurements(vertices, dict(zip(template.landmark_names, landmarks_fit)), model.sections,
                           DenseSurface(target.vertices, scan.faces))
