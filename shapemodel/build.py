@@ -85,7 +85,9 @@ class BuildConfig:
     landmarks: ``files`` (every scan has a landmark file) or ``auto``: scans without one are landmarked by
         ``statbody fit`` with ``fit_asset`` (``shapemodel.autofit``; OUT_DIR/autofit/), flagged fits are left out.
     landmark_offset_scans: how many training scans with hand-placed landmarks are fitted without them to learn
-        the asset's ``landmark_offsets`` (``shapemodel.landmark_bias``; OUT_DIR/landmark_bias/; 0 = none).
+        the asset's ``landmark_offsets`` (``shapemodel.landmark_bias``; OUT_DIR/landmark_bias/; 0 = none);
+        landmark_offset_folds: in how many folds, each fitted by a model built from the other training scans
+        (held out; 1 = every scan by the model itself, in sample).
     """
 
     registration: RegistrationConfig = RegistrationConfig()
@@ -112,6 +114,7 @@ class BuildConfig:
     fit_asset: str = "default"  # the body asset that landmarks the scans without a file (landmarks="auto")
     landmark_offset_scans: int = 40  # training scans (hand-placed landmarks) fitted to learn the fit's landmark
     #   correction (shapemodel.landmark_bias; evenly chosen; 0 = none: the asset then has no landmark_offsets)
+    landmark_offset_folds: int = 5  # ... each by a model of the other training scans (1 = by the model itself)
 
     def __post_init__(self):
         if self.components is not None and self.variance is not None:
@@ -356,6 +359,55 @@ def _build(scans_dir: Path, out_dir: Path, stage: Path, config: BuildConfig, map
                              np.asarray(template.landmark_barycentrics, np.float64))
     sections = MeshSections(faces)
 
+    # ---- 2. heading, 3. posture normalisation, 4. PCA, 5. rig on the mean
+    asset, pca, pset, ids = _shape_model(run, ids, marks, config, mapper, excluded, say, lap)
+    sources = _sources(run, ids, scans_dir, set(auto_files))
+    created = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+
+    # ---- 6. evaluation, the fit's landmark correction
+    quality, evaluation = _evaluate(asset, pca, pset, ids, marks, sections, config, say)
+    lap("evaluation")
+    hand_placed = [sid for sid in ids if sid not in auto_files]  # auto-landmarked scans would measure fit by fit
+    chosen = landmark_bias.training_choice(hand_placed, config.landmark_offset_scans)
+    if chosen:
+        asset.landmark_offsets, evaluation["landmark_offsets"] = _landmark_correction(
+            asset, run, ids, chosen, marks, stage, config, mapper, progress, say)
+        lap("landmark_correction")
+    asset.metadata.update(_metadata(config, sources, created, quality, pca))
+
+    # ---- 7. outputs
+    from formats.io import load_asset, save_asset
+
+    files = {"npz": stage / "body.npz"}
+    save_asset(asset, files["npz"], overwrite=True)
+    if config.usd != "none":
+        files["usd"] = stage / f"body.{config.usd}"
+        save_asset(asset, files["usd"], overwrite=True)
+    for path in files.values():
+        load_asset(path)  # the reader's full validation, on what was written
+    written = load_asset(files["npz"])
+    lap("asset")
+    summary = BuildSummary(len(find_scans(scans_dir)), len(ids), ids, excluded, sorted(auto_files), auto, timings)
+    result = BuildResult(out_dir, files, written, summary, quality, run, evaluation)
+    if config.report:
+        from .report import write_report
+
+        files["report"] = write_report(stage / "report", result, pca, pset.shapes, marks)
+        lap("report")
+    timings["total"] = round(sum(v for k, v in timings.items()), 3)
+    files["metrics"] = write_json(stage / "metrics.json", result.to_json(), overwrite=True)
+    say(f"wrote {', '.join(sorted(p.name for p in files.values()))}; total {timings['total']:.1f} s")
+    files["log"] = stage / "build.log"
+    return result
+
+
+def _shape_model(run: RegistrationRun, ids: list[str], marks: ps.SurfacePoints, config: BuildConfig, mapper: Mapper,
+                 excluded: dict[str, str], say: Callable[[str], None], lap: Callable[[str], None]
+                 ) -> tuple[BodyAsset, object, ps.PostureSet, list[str]]:
+    """Stages 2-5 on the registrations ``ids`` of ``run``: heading, posture normalisation (scans it cannot
+    normalise go into ``excluded``), PCA and the rig on the mean. Returns (the asset without metadata, the PCA,
+    the posture set, the ids kept)."""
+    faces = marks.faces
     # ---- 2. heading, 3. posture normalisation
     shapes = []
     for sid in ids:
@@ -393,8 +445,6 @@ def _build(scans_dir: Path, out_dir: Path, stage: Path, config: BuildConfig, map
                                     max_influences=config.max_influences, smoothing=config.skin_smoothing)
     lap("rig")
 
-    sources = _sources(run, ids, scans_dir, set(auto_files))
-    created = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     asset = BodyAsset(
         mean_vertices=mean.astype(np.float32), faces=faces.astype(np.int32),
         components=pca.components.astype(np.float32), variances=pca.variances.astype(np.float64),
@@ -403,54 +453,43 @@ def _build(scans_dir: Path, out_dir: Path, stage: Path, config: BuildConfig, map
         joint_orientations=orientations.astype(np.float32), joint_dof_limits=sk.dof_limits(),
         regressor_indptr=indptr, regressor_indices=indices, regressor_weights=weights,
         skin_joint_indices=skin_idx, skin_joint_weights=skin_w,
-        landmark_names=np.array(template.landmark_names), landmark_faces=marks.face_ids.astype(np.int32),
+        landmark_names=np.array(marks.names), landmark_faces=marks.face_ids.astype(np.int32),
         landmark_barycentrics=marks.barycentrics.astype(np.float32),
         metadata={},
     )
+    return asset, pca, pset, ids
 
-    # ---- 6. evaluation, the fit's landmark correction
-    quality, evaluation = _evaluate(asset, pca, pset, ids, marks, sections, config, say)
-    lap("evaluation")
-    hand_placed = [sid for sid in ids if sid not in auto_files]  # auto-landmarked scans would measure fit by fit
-    chosen = landmark_bias.training_choice(hand_placed, config.landmark_offset_scans)
-    if chosen:
-        from .scanfit import FitConfig
 
-        reg = config.registration
-        say(f"landmark correction: fitting the model to {len(chosen)} training scan(s) without their landmarks")
-        asset.landmark_offsets, evaluation["landmark_offsets"] = landmark_bias.learn_offsets(
-            asset, {sid: run.results[sid] for sid in chosen}, stage / "landmark_bias", FitConfig(units=reg.units, up=reg.up),
-            mapper, progress, say)
-        worst = max(evaluation["landmark_offsets"]["offset_mm"].items(), key=lambda kv: np.linalg.norm(kv[1]))
-        say(f"landmark correction from {len(evaluation['landmark_offsets']['scans'])} fit(s): largest {worst[0]} "
-            f"{np.linalg.norm(worst[1]):.1f} mm")
-        lap("landmark_correction")
-    asset.metadata.update(_metadata(config, sources, created, quality, pca))
+def _landmark_correction(asset: BodyAsset, run: RegistrationRun, ids: list[str], chosen: list[str],
+                         marks: ps.SurfacePoints, stage: Path, config: BuildConfig, mapper: Mapper, progress: bool,
+                         say: BuildLog) -> tuple[np.ndarray, dict]:
+    """The asset's ``landmark_offsets`` (``shapemodel.landmark_bias``): the ``chosen`` training scans split into
+    ``landmark_offset_folds`` folds, each fitted (without its landmarks) by a model built as this one from the
+    other training scans (stages 2-5; one fold: the asset itself, in sample), so the error is the one of
+    scans the model has not seen. Returns (offsets (L, 3) float32, metrics.json's ``landmark_offsets``)."""
+    from .scanfit import FitConfig
 
-    # ---- 7. outputs
-    from formats.io import load_asset, save_asset
-
-    files = {"npz": stage / "body.npz"}
-    save_asset(asset, files["npz"], overwrite=True)
-    if config.usd != "none":
-        files["usd"] = stage / f"body.{config.usd}"
-        save_asset(asset, files["usd"], overwrite=True)
-    for path in files.values():
-        load_asset(path)  # the reader's full validation, on what was written
-    written = load_asset(files["npz"])
-    lap("asset")
-    summary = BuildSummary(len(find_scans(scans_dir)), len(ids), ids, excluded, sorted(auto_files), auto, timings)
-    result = BuildResult(out_dir, files, written, summary, quality, run, evaluation)
-    if config.report:
-        from .report import write_report
-
-        files["report"] = write_report(stage / "report", result, pca, pset.shapes, marks)
-        lap("report")
-    timings["total"] = round(sum(v for k, v in timings.items()), 3)
-    files["metrics"] = write_json(stage / "metrics.json", result.to_json(), overwrite=True)
-    say(f"wrote {', '.join(sorted(p.name for p in files.values()))}; total {timings['total']:.1f} s")
-    files["log"] = stage / "build.log"
-    return result
+    folds = landmark_bias.folds(chosen, config.landmark_offset_folds)
+    say(f"landmark correction: {len(chosen)} training scan(s) fitted without their landmarks, "
+        + (f"each by a model of the other scans ({len(folds)} folds)" if len(folds) > 1 else "by this model (in sample)"))
+    groups = []
+    for held in folds:
+        if len(folds) == 1:
+            groups.append((asset, {sid: run.results[sid] for sid in held}))
+            continue
+        rest = [sid for sid in ids if sid not in held]
+        t = config.n_components
+        fold_config = config if t is None or t <= len(rest) - 1 else dataclasses.replace(config, components=len(rest) - 1)
+        fold_asset = _shape_model(run, rest, marks, fold_config, mapper, {}, lambda msg: None, lambda name: None)[0]
+        groups.append((fold_asset, {sid: run.results[sid] for sid in held}))
+    reg = config.registration
+    offsets, info = landmark_bias.learn_offsets(groups, stage / "landmark_bias", FitConfig(units=reg.units, up=reg.up),
+                                                mapper, progress, say)
+    names = [str(n) for n in asset.landmark_names]
+    worst = int(np.argmax(np.linalg.norm(offsets, axis=1)))
+    say(f"landmark correction from {len(info['scans'])} fit(s): largest {names[worst]} "
+        f"{np.linalg.norm(offsets[worst]) * 1000:.1f} mm")
+    return offsets, info
 
 
 def _sources(run, ids, scans_dir: Path, auto: set[str] = frozenset()) -> list[dict]:

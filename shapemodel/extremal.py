@@ -5,7 +5,8 @@ and a toe tip (acropodion: the foot's farthest point forward) are where the surf
 axis. A model fit puts them on the right finger or toe only as well as it fits the fingers; the scan says
 exactly where the hand ends. For each such landmark (:data:`RULES`), among the scan points within
 ``radius`` of the predicted landmark whose body region (as the caller labels them: the region of their
-nearest registration vertex) is the landmark's, the one farthest along the axis is taken:
+nearest registration vertex) is the landmark's, the one farthest along the axis is taken (``softness``: a soft
+maximum of them, which moves continuously with the axis):
 
 - ``hand_tip_<s>``: the axis is the hand, ``stylion_<s>`` -> the predicted tip (the forearm's axis,
   radiale -> stylion, misses a hand bent at the wrist: on the asset's own coarse hands, whose tip is not
@@ -38,12 +39,16 @@ SIDES = {"l": "left", "r": "right"}
 
 
 def extremal_landmarks(names: list[str], landmarks: np.ndarray, scan_vertices: np.ndarray, scan_tree: cKDTree,
-                       region_of: Callable[[np.ndarray], np.ndarray], radius: float
+                       region_of: Callable[[np.ndarray], np.ndarray], radius: float, softness: float = 0.0
                        ) -> tuple[np.ndarray, dict[str, float]]:
     """The landmarks (L, 3) (canonical metres, +Z up) with those of :data:`RULES` moved to the scan's extreme
-    point near them; ``region_of(points (p, 3)) -> (p,)`` region names (``scanfit.REGIONS``). Returns the
-    new landmarks and {name: shift (m)} of the ones the rules apply to (a landmark whose axis landmarks
-    are missing, or with no scan point of its region within ``radius``, stays: shift 0)."""
+    point near them; ``region_of(points (p, 3)) -> (p,)`` region names (``scanfit.REGIONS``). ``softness``
+    (m, 0 = the single farthest vertex): a soft maximum instead, the scan points weighted by
+    ``exp((projection - max) / softness)``, their weighted mean moved along the axis to the farthest
+    projection -- a continuous function of the axis, so a slightly different fit does not jump the tip to
+    another vertex of a flat fingertip. Returns the new landmarks and {name: shift (m)} of the ones the rules apply to (a
+    landmark whose axis landmarks are missing, or with no scan point of its region within ``radius``,
+    stays: shift 0)."""
     out = np.array(landmarks, np.float64, copy=True)
     index = {n: i for i, n in enumerate(names)}
     shifts: dict[str, float] = {}
@@ -63,6 +68,12 @@ def extremal_landmarks(names: list[str], landmarks: np.ndarray, scan_vertices: n
             pts = scan_vertices[near]
             pts = pts[region_of(pts) == region.format(side=side)]
             if len(pts):
-                out[index[name]] = pts[np.argmax(pts @ (axis / length))]
+                along = pts @ (axis / length)
+                if softness > 0:
+                    w = np.exp((along - along.max()) / softness)
+                    centre = (w @ pts) / w.sum()
+                    out[index[name]] = centre + (along.max() - centre @ (axis / length)) * (axis / length)
+                else:
+                    out[index[name]] = pts[np.argmax(along)]
                 shifts[name] = float(np.linalg.norm(out[index[name]] - landmarks[index[name]]))
     return out, shifts

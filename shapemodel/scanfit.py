@@ -118,8 +118,11 @@ class FitConfig:
     second_warp_start_mm: float = 20.0
     second_warp_iterations: int = 5
     extremal_radius_mm: float = 50.0  # hand and toe tips: the scan's extreme point within this (0 = off)
+    extremal_softness_mm: float = 1.0  # ... its soft maximum along the axis at this scale (0 = the farthest vertex):
+    #   the same tips from a slightly different fit (a scan turned, in other units); docs/fit.md, issue 12d
     landmark_correction: bool = True  # add the asset's landmark_offsets (shapemodel.landmark_bias) to the
     #   landmarks read from the registration (not with a landmark file's landmarks)
+    correction_in_refinement: bool = False  # ... and to the landmarks the second warp holds
     # quality flags
     explained_mm: float = 20.0  # a scan point within this of the model fit counts as explained
     qa_min_explained: float = 0.93
@@ -642,14 +645,19 @@ def fit_scan(asset: BodyAsset, scan_path: str | Path, config: FitConfig = FitCon
     reg_config = config.registration()
     model_qa = _model_fit_qa(model, model_v, target, bare, config)
     if config.refine:
-        vertices, warped, filled, refinement = _refine(model, template, bare, target, reg_config, config, landmarks is not None)
+        correct = None
+        if config.landmark_correction and config.correction_in_refinement and landmarks is None:
+            correct = lambda lm, v: apply_offsets(asset, model.jac, state.shape, state.pose, state.rotation,  # noqa: E731
+                                                  state.scale, lm, geometry.SurfaceQuery(v, faces, config.threads))
+        vertices, warped, filled, refinement = _refine(model, template, bare, target, reg_config, config,
+                                                       landmarks is not None, correct)
     else:
         vertices, warped, filled, refinement = model_v, model_v, np.zeros(len(model_v), bool), {}
     clock.lap("refine")
     reg_qa, _ = qa_metrics(template, vertices, warped, bare, filled, config.threads)
-    landmarks_fit = template.landmarks_of(vertices)
-    if config.landmark_correction and landmarks is None:  # the fit's systematic landmark error (the asset's)
-        landmarks_fit = apply_offsets(asset, model.jac, state.shape, state.pose, state.rotation, state.scale, landmarks_fit,
+    landmarks_reg = landmarks_fit = template.landmarks_of(vertices)
+    if config.landmark_correction and not config.correction_in_refinement and landmarks is None:  # the fit's systematic landmark error (the asset's)
+        landmarks_fit = apply_offsets(asset, model.jac, state.shape, state.pose, state.rotation, state.scale, landmarks_reg,
                                       geometry.SurfaceQuery(vertices, faces, config.threads))
     problems = _problems(model_qa, reg_qa, state, reg_config, config)
     values = measurements(vertices, dict(zip(template.landmark_names, landmarks_fit)), model.sections,
@@ -660,6 +668,8 @@ def fit_scan(asset: BodyAsset, scan_path: str | Path, config: FitConfig = FitCon
         "frame": frame.to_dict(), "cleaning": scan.cleaning, "scan_vertices": n,
         "landmark_refinement_shift_mm": {str(nm): round(float(d / MM), 2) for nm, d in
                                          zip(asset.landmark_names, np.linalg.norm(landmarks_fit - model_lm, axis=1))},
+        "landmark_correction_mm": {str(nm): round(float(d / MM), 2) for nm, d in
+                                   zip(asset.landmark_names, np.linalg.norm(landmarks_fit - landmarks_reg, axis=1))},
         **clock.totals(),
     }
     return FitResult(
@@ -672,7 +682,7 @@ def fit_scan(asset: BodyAsset, scan_path: str | Path, config: FitConfig = FitCon
 
 
 def _refine(model: _Model, template: Template, scan: Scan, target: _Target, reg_config: RegistrationConfig,
-            config: FitConfig, given_landmarks: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+            config: FitConfig, given_landmarks: bool, correct=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """The registration's stages from the model fit: spline + control points holding the landmarks the fit
     explains (all of a landmark file's) and the hand and toe tips found on the scan (``extremal``), normal
     projection and the surface fit; then -- with every landmark of that first registration held -- a second
@@ -687,7 +697,7 @@ def _refine(model: _Model, template: Template, scan: Scan, target: _Target, reg_
         nearest, regions = cKDTree(model_v), np.array(list(REGIONS) + [""])
         pins, moved = extremal_landmarks(list(template.landmark_names), pins, target.vertices, target.tree,
                                          lambda pts: regions[model.region[nearest.query(pts, k=1)[1]]],
-                                         config.extremal_radius_mm * MM)
+                                         config.extremal_radius_mm * MM, config.extremal_softness_mm * MM)
         held = held | np.isin(template.landmark_names, [n for n, d in moved.items() if d > 0])
     warped, warp_info = fit_warp(template, scan, reg_config, (model_lm[held], pins[held]))
     warp_info["held_landmarks"] = [n for n, h in zip(template.landmark_names, held) if h]
@@ -699,7 +709,10 @@ def _refine(model: _Model, template: Template, scan: Scan, target: _Target, reg_
         # stretch it unevenly, and it holds every landmark where the first registration found it (median
         # 4.4 mm from the truth out of sample, the model fit's 6.4 mm), so the registration between them
         # follows them (docs/fit.md, *Measured*)
-        second = scan.query.closest(template.landmarks_of(vertices)).points
+        second = template.landmarks_of(vertices)
+        if correct is not None:
+            second = correct(second, vertices)
+        second = scan.query.closest(second).points
         warped, warp_info["second"] = fit_warp(template, scan, replace(
             reg_config, start_distance_mm=config.second_warp_start_mm, max_iterations=config.second_warp_iterations),
             (model_lm, second))

@@ -552,6 +552,9 @@ def add_build(sub) -> None:
                    help="files: every scan needs a landmark file; auto: scans without one are landmarked by `statbody fit` "
                    "with --asset (OUT_DIR/autofit/), flagged fits are left out (default: %(default)s)")
     p.add_argument("--asset", default="default", help="with --landmarks auto: the body asset that fits the bare scans (default: %(default)s)")
+    p.add_argument("--landmark-correction-scans", type=int, default=40, metavar="N",
+                   help="training scans (hand-placed landmarks) fitted by `statbody fit` without them to learn the fit's "
+                   "landmark correction, stored in the asset (OUT_DIR/landmark_bias/; 0 = none; default: %(default)s)")
     _jobs_args(p, "per-scan jobs")
     p.add_argument("--overwrite", action="store_true", help="replace an existing OUT_DIR (its registration cache is reused)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -565,7 +568,8 @@ def run_build(args) -> int:
                          name=args.name, asset_version=args.asset_version, license=args.license,
                          template=_template_choice(args), exclude=tuple(args.exclude), pca_method=args.pca,
                          max_influences=args.max_influences, usd=args.usd, report=not args.no_report,
-                         landmarks=args.landmarks, fit_asset=args.asset)
+                         landmarks=args.landmarks, fit_asset=args.asset,
+                         landmark_offset_scans=args.landmark_correction_scans)
     with _mapper(args) as mapper:
         result = build_model(args.scans_dir, args.out, config, mapper, overwrite=args.overwrite,
                              progress=not args.no_progress, log=lambda msg: print(msg, file=sys.stderr))

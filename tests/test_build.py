@@ -134,6 +134,26 @@ def test_model_measures_on_five_scans(built):
     assert 1.4 < stature["min"] <= stature["max"] < 2.1
 
 
+def test_build_learns_the_fit_landmark_correction(built):
+    """The five training scans fitted without their landmarks: the asset carries the mean landmark error of
+    those fits (format 1.1, npz and USD alike), zero for the hand and toe tips that fit finds on the scan."""
+    from shapemodel.landmark_bias import SCAN_FOUND
+
+    asset = load_asset(built.out_dir / "body.npz")
+    names = [str(n) for n in asset.landmark_names]
+    info = built.evaluation["landmark_offsets"]
+    assert info["scans"] == list(SCANS) and not info["left_out"]
+    off = asset.landmark_offsets
+    assert off is not None and off.shape == (len(names), 3) and asset.metadata["format_version"] == "1.1"
+    assert np.array_equal(load_asset(built.out_dir / "body.usda").landmark_offsets, off)
+    size_mm = np.linalg.norm(off, axis=1) * 1000
+    tips = np.isin(names, SCAN_FOUND)
+    assert (size_mm[tips] == 0).all()
+    assert 0.3 < np.median(size_mm[~tips]) < 8.0 and size_mm.max() < 25.0, dict(zip(names, size_mm.round(1)))
+    assert np.allclose([info["offset_mm"][n] for n in names], off * 1000, atol=0.01)
+    assert sorted(p.stem for p in (built.out_dir / "landmark_bias" / "landmarks").glob("*.csv")) == list(SCANS)
+
+
 # ----------------------------------------------------------------------------- resume, determinism
 def test_interrupted_build_resumes_and_gives_a_bit_identical_asset(built, scan_set, tmp_path):
     out = tmp_path / "again"

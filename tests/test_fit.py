@@ -163,7 +163,8 @@ def test_second_warp_and_twist_prior(dev_fit, model):
 
 def test_hand_tips_are_the_ends_of_the_hands(dev_fit, model):
     """The hand tips are the scan's farthest points along the hand near the fitted tip (shapemodel.extremal):
-    a prediction 20 mm sideways, on a neighbouring finger, finds the same fingertip; the registration holds it."""
+    a prediction 20 mm sideways, on a neighbouring finger, finds the same fingertip; the registration holds it;
+    the soft maximum finds the same end and barely moves when the hand's axis tilts."""
     from scipy.spatial import cKDTree
 
     from shapemodel.extremal import extremal_landmarks
@@ -185,6 +186,19 @@ def test_hand_tips_are_the_ends_of_the_hands(dev_fit, model):
         moved[i] += 0.02 * aside / np.linalg.norm(aside)
         again, _ = extremal_landmarks(names, moved, scan, tree, region_of, 0.05)
         assert np.linalg.norm(again[i] - found[i]) < 2e-3, side
+    # the soft maximum (fit's default, 1 mm): the same end of the hand, and a continuous function of the axis --
+    # the stylion moved by up to 3 mm (the axis tilted by ~1 deg) moves the soft tip by well under a millimetre
+    soft, _ = extremal_landmarks(names, r.landmarks_canonical, scan, tree, region_of, 0.05, softness=1e-3)
+    rng = np.random.default_rng(0)
+    for side in "lr":
+        i, j = names.index(f"hand_tip_{side}"), names.index(f"stylion_{side}")
+        assert np.linalg.norm(soft[i] - found[i]) < 3e-3, side
+        tilted = []
+        for _ in range(6):
+            moved = r.landmarks_canonical.copy()
+            moved[j] += rng.uniform(-3e-3, 3e-3, 3)
+            tilted.append(extremal_landmarks(names, moved, scan, tree, region_of, 0.05, softness=1e-3)[0][i])
+        assert np.linalg.norm(np.array(tilted) - soft[i], axis=1).max() < 1e-3, side
 
 
 def test_fit_same_scan_in_metres_y_up_other_heading_gives_the_same_landmarks(asset, model, synthetic, synthetic_fit, tmp_path):

@@ -11,7 +11,8 @@ from formats.asset import asset_arrays
 from formats.jacobian import PosedJacobians
 from formats.npz import read_npz_arrays, write_npz
 from shapemodel.geometry import SurfaceQuery
-from shapemodel.landmark_bias import SCAN_FOUND, apply_offsets, landmark_frames, mean_offsets, training_choice
+from shapemodel.landmark_bias import (SCAN_FOUND, apply_offsets, folds, landmark_frames, mean_offsets, scan_offsets,
+                                      training_choice)
 
 
 @pytest.fixture(scope="module")
@@ -76,7 +77,8 @@ def test_mean_offsets_recovers_a_bias_shared_by_differently_placed_bodies(asset)
         hand = body.landmarks_canonical + scale * np.einsum("lab,lb->la", frames, bias)
         pairs.append((body, hand))
     pairs[1][1][names.index("omphalion")] = np.nan  # a landmark missing on one scan
-    mean, per_scan = mean_offsets(asset, pairs)
+    per_scan = np.stack([scan_offsets(asset, jac, body, hand) for body, hand in pairs])
+    mean = mean_offsets(names, per_scan)
     expected = np.where(np.isin(names, SCAN_FOUND)[:, None], 0.0, bias)
     assert np.abs(mean - expected).max() < 1e-9
     assert per_scan.shape == (3, len(names), 3) and np.isnan(per_scan[1, names.index("omphalion")]).all()
@@ -98,6 +100,9 @@ def test_training_choice_spreads_evenly():
     chosen = training_choice(ids, 10)
     assert len(chosen) == 10 and chosen[0] == "s000" and chosen[-1] == "s099"
     assert training_choice(ids[:5], 40) == ids[:5] and training_choice(ids, 0) == []
+    split = folds(chosen, 3)
+    assert [len(f) for f in split] == [4, 3, 3] and sorted(sum(split, [])) == chosen
+    assert folds(ids[:2], 5) == [["s000"], ["s001"]] and folds(ids[:4], 1) == [ids[:4]]
 
 
 @pytest.mark.parametrize("suffix", ["npz", "usda", "usdc"])
