@@ -136,7 +136,7 @@ def _mutations(arrays, meta):
         ("negative variance", *with_("variances", neg_var), "variances must be positive"),
         ("missing skin weights", *drop("skin_joint_weights"), "missing field(s): skin_joint_weights"),
         ("edited vertex, stale checksum", *with_("mean_vertices", moved), "checksum mismatch"),
-        ("future major version", arrays, {**meta, "format_version": "2.0"}, "format version 2.0 is a newer major version than this statbody reads (1.0)"),
+        ("future major version", arrays, {**meta, "format_version": "2.0"}, "format version 2.0 is a newer major version than this statbody reads (1.1)"),
         ("not semver", arrays, {**meta, "asset_version": "one"}, "not a semantic version"),
         ("wrong units", arrays, {**meta, "units": "mm"}, "metadata.units is 'mm'"),
         ("wrong schema", arrays, {**meta, "schema": "smpl"}, "metadata.schema"),
