@@ -120,9 +120,8 @@ class FitConfig:
     extremal_radius_mm: float = 50.0  # hand and toe tips: the scan's extreme point within this (0 = off)
     extremal_softness_mm: float = 1.0  # ... its soft maximum along the axis at this scale (0 = the farthest vertex):
     #   the same tips from a slightly different fit (a scan turned, in other units); docs/fit.md, issue 12d
-    landmark_correction: bool = True  # add the asset's landmark_offsets (shapemodel.landmark_bias) to the
-    #   landmarks read from the registration (not with a landmark file's landmarks)
-    correction_in_refinement: bool = False  # ... and to the landmarks the second warp holds
+    landmark_correction: bool = True  # add the asset's landmark_offsets (shapemodel.landmark_bias) to the landmarks
+    #   the second warp holds (without a second warp: to those read from the registration); not with a landmark file
     # quality flags
     explained_mm: float = 20.0  # a scan point within this of the model fit counts as explained
     qa_min_explained: float = 0.93
@@ -644,21 +643,20 @@ def fit_scan(asset: BodyAsset, scan_path: str | Path, config: FitConfig = FitCon
                 query, scan.cleaning, Path(lm_path) if lm_path else Path("(fitted)"))
     reg_config = config.registration()
     model_qa = _model_fit_qa(model, model_v, target, bare, config)
+    correct = None  # the asset's landmark correction (shapemodel.landmark_bias): landmarks (L, 3) on vertices (k, 3)
+    if config.landmark_correction and landmarks is None and np.any(asset.landmark_offset_array):
+        correct = lambda lm, v: apply_offsets(asset, model.jac, state.shape, state.pose, state.rotation,  # noqa: E731
+                                              state.scale, lm, geometry.SurfaceQuery(v, faces, config.threads))
     if config.refine:
-        correct = None
-        if config.landmark_correction and config.correction_in_refinement and landmarks is None:
-            correct = lambda lm, v: apply_offsets(asset, model.jac, state.shape, state.pose, state.rotation,  # noqa: E731
-                                                  state.scale, lm, geometry.SurfaceQuery(v, faces, config.threads))
-        vertices, warped, filled, refinement = _refine(model, template, bare, target, reg_config, config,
-                                                       landmarks is not None, correct)
+        vertices, warped, filled, refinement, corrected = _refine(model, template, bare, target, reg_config, config,
+                                                                  landmarks is not None, correct)
     else:
-        vertices, warped, filled, refinement = model_v, model_v, np.zeros(len(model_v), bool), {}
+        vertices, warped, filled, refinement, corrected = model_v, model_v, np.zeros(len(model_v), bool), {}, False
     clock.lap("refine")
     reg_qa, _ = qa_metrics(template, vertices, warped, bare, filled, config.threads)
     landmarks_reg = landmarks_fit = template.landmarks_of(vertices)
-    if config.landmark_correction and not config.correction_in_refinement and landmarks is None:  # the fit's systematic landmark error (the asset's)
-        landmarks_fit = apply_offsets(asset, model.jac, state.shape, state.pose, state.rotation, state.scale, landmarks_reg,
-                                      geometry.SurfaceQuery(vertices, faces, config.threads))
+    if correct is not None and not corrected:  # no second warp held the corrected landmarks: correct the output
+        landmarks_fit = correct(landmarks_reg, vertices)
     problems = _problems(model_qa, reg_qa, state, reg_config, config)
     values = measurements(vertices, dict(zip(template.landmark_names, landmarks_fit)), model.sections,
                           DenseSurface(target.vertices, scan.faces))
@@ -668,8 +666,9 @@ def fit_scan(asset: BodyAsset, scan_path: str | Path, config: FitConfig = FitCon
         "frame": frame.to_dict(), "cleaning": scan.cleaning, "scan_vertices": n,
         "landmark_refinement_shift_mm": {str(nm): round(float(d / MM), 2) for nm, d in
                                          zip(asset.landmark_names, np.linalg.norm(landmarks_fit - model_lm, axis=1))},
-        "landmark_correction_mm": {str(nm): round(float(d / MM), 2) for nm, d in
-                                   zip(asset.landmark_names, np.linalg.norm(landmarks_fit - landmarks_reg, axis=1))},
+        "landmark_correction_mm": refinement.get("warp", {}).get("second", {}).get("landmark_correction_mm") or {
+            str(nm): round(float(d / MM), 2)
+            for nm, d in zip(asset.landmark_names, np.linalg.norm(landmarks_fit - landmarks_reg, axis=1))},
         **clock.totals(),
     }
     return FitResult(
@@ -682,12 +681,14 @@ def fit_scan(asset: BodyAsset, scan_path: str | Path, config: FitConfig = FitCon
 
 
 def _refine(model: _Model, template: Template, scan: Scan, target: _Target, reg_config: RegistrationConfig,
-            config: FitConfig, given_landmarks: bool, correct=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+            config: FitConfig, given_landmarks: bool, correct=None
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict, bool]:
     """The registration's stages from the model fit: spline + control points holding the landmarks the fit
     explains (all of a landmark file's) and the hand and toe tips found on the scan (``extremal``), normal
     projection and the surface fit; then -- with every landmark of that first registration held -- a second
     warp from the model fit, normal projection and the surface fit again.
-    Returns (vertices, warped, filled (k,), info)."""
+    ``correct(landmarks, vertices)``: the asset's landmark correction, applied to the landmarks the second warp
+    holds. Returns (vertices, warped, filled (k,), info, whether the correction was applied)."""
     model_v, faces = template.vertices, template.faces
     model_lm = template.landmark_positions
     held = np.ones(len(model_lm), bool) if given_landmarks else _reliable(model_v, faces, model_lm, target, config)
@@ -703,21 +704,26 @@ def _refine(model: _Model, template: Template, scan: Scan, target: _Target, reg_
     warp_info["held_landmarks"] = [n for n, h in zip(template.landmark_names, held) if h]
     warp_info["extremal_shift_mm"] = {n: round(d / MM, 2) for n, d in moved.items()}
     vertices, filled, proj_info = project_and_fit(template, warped, scan, reg_config)
+    corrected = False
     if config.second_warp and not given_landmarks:  # a landmark file's landmarks are held by the first warp
         # the landmarks of that first registration (on the scan), all held, in a fresh spline from the model
         # fit: it stretches what the model left short (a foot) evenly, where the first warp's control points
         # stretch it unevenly, and it holds every landmark where the first registration found it (median
         # 4.4 mm from the truth out of sample, the model fit's 6.4 mm), so the registration between them
         # follows them (docs/fit.md, *Measured*)
-        second = template.landmarks_of(vertices)
-        if correct is not None:
-            second = correct(second, vertices)
+        second = found = template.landmarks_of(vertices)
+        if correct is not None:  # the fit's systematic landmark error, removed (shapemodel.landmark_bias)
+            second, corrected = correct(found, vertices), True
         second = scan.query.closest(second).points
         warped, warp_info["second"] = fit_warp(template, scan, replace(
             reg_config, start_distance_mm=config.second_warp_start_mm, max_iterations=config.second_warp_iterations),
             (model_lm, second))
         vertices, filled, proj_info = project_and_fit(template, warped, scan, reg_config)
-    return vertices, warped, filled, {"warp": warp_info, "projection": proj_info}
+        if corrected:
+            shift = np.linalg.norm(second - found, axis=1) / MM
+            warp_info["second"]["landmark_correction_mm"] = {str(n): round(float(d), 2)
+                                                              for n, d in zip(template.landmark_names, shift)}
+    return vertices, warped, filled, {"warp": warp_info, "projection": proj_info}, corrected
 
 
 def _reliable(model_v: np.ndarray, faces: np.ndarray, model_lm: np.ndarray, target: _Target, config: FitConfig,
