@@ -198,7 +198,11 @@ def build_model(data: Path, ids: list[str], work: Path, workers: int, log) -> Pa
 
     out = work / "model"
     if (out / "body.npz").is_file():
-        log(f"model: reusing {out}")
+        if formats.load_asset(out / "body.npz").landmark_offsets is None:
+            log(f"model: reusing {out}; it has no landmark_offsets (built without the landmark correction: fit "
+                "makes none; remove it to build one that has)")
+        else:
+            log(f"model: reusing {out}")
         return out
     train = link_set(data, ids, work / "train", landmarks=True)
     t0 = time.perf_counter()

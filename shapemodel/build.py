@@ -25,7 +25,7 @@ Stages (``docs/model.md``):
 Everything is written into a hidden sibling folder ``.<OUT_DIR name>.partial`` that becomes ``OUT_DIR``
 only when the build has succeeded, so OUT_DIR never holds a half-written asset. A build that is
 interrupted keeps that folder (its registration cache), and the next run with the same OUT_DIR resumes
-from it. An existing, non-empty OUT_DIR is refused unless ``overwrite``; its registration cache is then
+from it. An existing, non-empty OUT_DIR is refused unless ``overwrite``; its registration cache (and the landmark correction's fits) is then
 reused, and only statbody's own outputs in it (``BUILD_OUTPUTS``) are replaced: each is moved in from the
 staging folder by a rename (``body.npz`` and ``metrics.json`` last), stale ones of the earlier build are
 removed, and every other file in OUT_DIR (a user's notes, say) is kept.
@@ -297,6 +297,8 @@ def build_model(scans_dir: str | Path, out_dir: str | Path, config: BuildConfig 
         shutil.copytree(out_dir / "cache", stage / "cache")  # reuse the earlier build's registrations
     if overwrite and (out_dir / "autofit").is_dir() and not (stage / "autofit").exists():
         shutil.copytree(out_dir / "autofit", stage / "autofit")  # and its automatic landmarks
+    if overwrite and (out_dir / "landmark_bias").is_dir() and not (stage / "landmark_bias").exists():
+        shutil.copytree(out_dir / "landmark_bias", stage / "landmark_bias")  # and its landmark-correction fits
     (stage / "build.log").unlink(missing_ok=True)
     say = BuildLog(stage / "build.log", log)
     say(f"statbody build {scans_dir} -> {out_dir}" + (" (resuming)" if resumed else ""))

@@ -112,7 +112,7 @@ def learn_offsets(groups: list[tuple[BodyAsset, dict]], out_dir, config, mapper,
     landmarks (``autofit.fit_scans`` into ``out_dir/fold<i>``, whose cache makes a rerun resume; ``config`` a
     ``FitConfig``), and the mean rest-frame offset of hand-placed minus fitted (:func:`scan_offsets`) is taken
     over the fits of quality ``ok``. Returns (offsets (L, 3) float32 metres, info for metrics.json: the scans
-    used and left out, and per landmark the mean offset and its standard error, mm)."""
+    used and left out, per landmark the mean offset and its standard error, and every scan's offsets, mm)."""
     from dataclasses import replace
 
     from .autofit import fit_scans
@@ -145,5 +145,7 @@ def learn_offsets(groups: list[tuple[BodyAsset, dict]], out_dir, config, mapper,
             "folds": len(groups), "scans": sorted(used), "left_out": left_out,
             "offset_mm": {nm: [round(float(x) * 1000, 2) for x in o] for nm, o in zip(names, offsets)},
             "standard_error_mm": {nm: [round(float(x) * 1000, 2) if np.isfinite(x) else None for x in e]
-                                  for nm, e in zip(names, sem)}}
+                                  for nm, e in zip(names, sem)},
+            "per_scan_mm": {sid: {nm: [round(float(x) * 1000, 2) if np.isfinite(x) else None for x in o]
+                                  for nm, o in zip(names, off)} for sid, off in zip(used, per_scan)}}
     return offsets.astype(np.float32), info

@@ -1,0 +1,133 @@
+#!/usr/bin/env python
+"""How the landmark correction's estimate was chosen (docs/fit.md, *Landmark correction*; a benchmark: reads gt/).
+
+    python scripts/landmark_correction_variants.py --work build/bench_kf [--data ../shared/bodyscans/dev]
+                                                   [--train 0-19] [--test 20-29] [--workers 2]
+
+WORK/model is a model that ``scripts/bench_fit.py`` built (with the landmark correction: its metrics.json holds
+every training scan's held-out offsets, ``landmark_offsets.per_scan_mm``). The test scans are fitted with it
+*without* the correction (WORK/variants/test_fit), the training scans by the model itself (WORK/variants/
+train_fit, the in-sample estimate), and each estimate of the offsets is applied to the test fits' output
+landmarks (``landmark_bias.apply_offsets``, onto the registration): landmark error against the true landmark
+vertices (median, p95, mean mm) and the issue's measurements (mean error, 95 % CI) for
+
+- none; in sample (the model fitting its own training scans); the 5-fold mean (what the build stores);
+- the 5-fold mean averaged over left and right (mirrored); only the components beyond 2 standard errors;
+- the test scans' own mean error (an oracle: what a perfect bias estimate could give, not usable).
+
+(The adopted way, the correction applied to the landmarks the second warp holds, is ``fit``'s default:
+``scripts/bench_fit.py`` measures it.) Prints a table; ``--json`` writes it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "scripts"))
+
+import bench_fit as bf  # noqa: E402
+import formats  # noqa: E402
+from formats import measure  # noqa: E402
+from formats.atomic import write_json  # noqa: E402
+from formats.jacobian import PosedJacobians  # noqa: E402
+from formats.sections import MeshSections  # noqa: E402
+from shapemodel.geometry import SurfaceQuery  # noqa: E402
+from shapemodel.landmark_bias import SCAN_FOUND, apply_offsets, mean_offsets, scan_offsets  # noqa: E402
+from shapemodel.landmarks import load_scan_landmarks  # noqa: E402
+from shapemodel.scanfit import FitConfig, _scheme  # noqa: E402
+
+SEVEN = ("stature", "biacromial_breadth", "arm_length", "trochanterion_height", "chest_girth", "waist_girth",
+         "hip_girth")
+
+
+def evaluate(asset, offsets: np.ndarray, fits: dict, data: Path, frame) -> dict:
+    """Landmark error and measurement error of the test fits with ``offsets`` (L, 3) m applied to their output."""
+    with_offsets = type(asset)(**{**asset.__dict__, "landmark_offsets": offsets.astype(np.float32)})
+    jac = PosedJacobians(asset)
+    faces = asset.faces.astype(np.int64)
+    names = [str(n) for n in asset.landmark_names]
+    errs, meas = [], {}
+    for sid, r in sorted(fits.items()):
+        gt = bf.truth(data, sid, frame)
+        lm = apply_offsets(with_offsets, jac, r.shape, r.pose, r.rotation, r.scale, r.landmarks_canonical,
+                           SurfaceQuery(r.vertices_canonical, faces, 1))
+        errs.append(np.linalg.norm(lm - gt["landmarks_canonical"], axis=1) * 1000)
+        m = measure.measurements(r.vertices_canonical, dict(zip(names, lm)), MeshSections(faces),
+                                 bf.scan_surface(data / "scans" / f"{sid}.ply", frame))
+        t = measure.measurements(gt["canonical"], dict(zip(gt["names"], gt["landmarks_canonical"])), MeshSections(gt["faces"]))
+        for k in SEVEN:
+            meas.setdefault(k, []).append(1000 * (m[k] - t[k]))
+    e = np.concatenate(errs)
+    return {"landmarks_mm": bf.stats(e), "measurements": bf.error_table(meas)}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--data", type=Path, default=REPO.parent / "shared" / "bodyscans" / "dev")
+    ap.add_argument("--work", type=Path, default=REPO / "build" / "bench_kf")
+    ap.add_argument("--train", default="0-19")
+    ap.add_argument("--test", default="20-29")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args(argv)
+    asset = formats.load_asset(args.work / "model" / "body.npz")
+    info = json.loads((args.work / "model" / "metrics.json").read_text()).get("landmark_offsets", {})
+    if "per_scan_mm" not in info:
+        raise SystemExit(f"{args.work / 'model'} has no landmark_offsets.per_scan_mm: build it with this statbody")
+    names = [str(n) for n in asset.landmark_names]
+    tips = np.isin(names, SCAN_FOUND)
+    frame = bf.ScanFrame("mm", "z")
+    plain = FitConfig(landmark_correction=False)
+    test_ids, train_ids = bf.ids_from(args.test), bf.ids_from(args.train)
+    bare = bf.link_set(args.data, test_ids, args.work / "variants" / "test_scans", landmarks=False)
+    test = bf.fit_set(bare, args.work / "variants" / "test_fit", asset, args.workers, plain).results
+    train = bf.fit_set({s: args.data / "scans" / f"{s}.ply" for s in train_ids}, args.work / "variants" / "train_fit",
+                       asset, args.workers, plain).results
+    jac = PosedJacobians(asset)
+
+    def hand_placed(sid, r):
+        pts, _ = load_scan_landmarks(args.data / "scans" / f"{sid}.ply", _scheme(asset), args.data / "landmarks" / f"{sid}.pp")
+        return r.frame.to_canonical(pts)
+
+    folds = np.array([[info["per_scan_mm"][s][n] for n in names] for s in sorted(info["per_scan_mm"])], np.float64) / 1000
+    kfold = mean_offsets(names, folds)
+    in_sample = mean_offsets(names, np.stack([scan_offsets(asset, jac, r, hand_placed(s, r)) for s, r in train.items()]))
+    mirrored = kfold.copy()
+    for i, n in enumerate(names):
+        if n.endswith("_l") and n[:-2] + "_r" in names:
+            j, flip = names.index(n[:-2] + "_r"), np.array([-1.0, 1.0, 1.0])
+            mirrored[i] = 0.5 * (kfold[i] + kfold[j] * flip)
+            mirrored[j] = mirrored[i] * flip
+    se = np.nanstd(folds, axis=0, ddof=1) / np.sqrt(len(folds))
+    significant = np.where(np.abs(kfold) > 2 * se, kfold, 0.0)
+    oracle = mean_offsets(names, np.stack([scan_offsets(asset, jac, r, bf.truth(args.data, s, frame)["landmarks_canonical"])
+                                           for s, r in test.items()]))
+    variants = {"none": np.zeros_like(kfold), "in sample": in_sample, "5-fold mean (stored)": kfold,
+                "5-fold, left/right averaged": mirrored, "5-fold, beyond 2 standard errors only": significant,
+                "oracle: the test scans' own mean error": oracle}
+    out = {}
+    corr = {k: [round(float(np.corrcoef(v[~tips, c], oracle[~tips, c])[0, 1]), 2) for c in range(3)]
+            for k, v in variants.items() if k not in ("none",)}
+    print(f"{'offsets':40s} {'|offset| mm':>11s} {'corr x,y,z with the test error':>32s}   landmarks median/p95/mean  "
+          + "  ".join(SEVEN))
+    for label, off in variants.items():
+        res = evaluate(asset, off, test, args.data, frame)
+        size = float(np.linalg.norm(off[~tips], axis=1).mean() * 1000)
+        out[label] = {**res, "mean_offset_mm": round(size, 2), "correlation_with_test_error": corr.get(label)}
+        lm, m = res["landmarks_mm"], res["measurements"]
+        print(f"{label:40s} {size:11.2f} {str(corr.get(label, '')):>32s}   {lm['median']:.2f}/{lm['p95']:.2f}/{lm['mean']:.2f}  "
+              + "  ".join(f"{m[k]['mean']:+.2f} [{m[k]['ci95'][0]:.2f}, {m[k]['ci95'][1]:.2f}]" for k in SEVEN))
+    if args.json:
+        write_json(args.json, out, overwrite=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
