@@ -371,6 +371,10 @@ def _build(scans_dir: Path, out_dir: Path, stage: Path, config: BuildConfig, map
     lap("evaluation")
     hand_placed = [sid for sid in ids if sid not in auto_files]  # auto-landmarked scans would measure fit by fit
     chosen = landmark_bias.training_choice(hand_placed, config.landmark_offset_scans)
+    if 0 < len(chosen) < landmark_bias.MIN_SCANS:
+        say(f"landmark correction: skipped ({len(chosen)} training scan(s) with hand-placed landmarks; a mean error "
+            f"needs at least {landmark_bias.MIN_SCANS})")
+        chosen = []
     if chosen:
         asset.landmark_offsets, evaluation["landmark_offsets"] = _landmark_correction(
             asset, run, ids, chosen, marks, stage, config, mapper, progress, say)
@@ -471,7 +475,11 @@ def _landmark_correction(asset: BodyAsset, run: RegistrationRun, ids: list[str],
     scans the model has not seen. Returns (offsets (L, 3) float32, metrics.json's ``landmark_offsets``)."""
     from .scanfit import FitConfig
 
-    folds = landmark_bias.folds(chosen, config.landmark_offset_folds)
+    t = config.n_components or 1
+    k = config.landmark_offset_folds
+    while k > 1 and len(ids) - -(-len(chosen) // k) < max(3, t + 1):  # a fold model needs its scans
+        k -= 1
+    folds = landmark_bias.folds(chosen, k)
     say(f"landmark correction: {len(chosen)} training scan(s) fitted without their landmarks, "
         + (f"each by a model of the other scans ({len(folds)} folds)" if len(folds) > 1 else "by this model (in sample)"))
     groups = []
@@ -480,8 +488,8 @@ def _landmark_correction(asset: BodyAsset, run: RegistrationRun, ids: list[str],
             groups.append((asset, {sid: run.results[sid] for sid in held}))
             continue
         rest = [sid for sid in ids if sid not in held]
-        t = config.n_components
-        fold_config = config if t is None or t <= len(rest) - 1 else dataclasses.replace(config, components=len(rest) - 1)
+        fold_config = config if config.n_components is None or config.n_components <= len(rest) - 1 \
+            else dataclasses.replace(config, components=len(rest) - 1)
         fold_asset = _shape_model(run, rest, marks, fold_config, mapper, {}, lambda msg: None, lambda name: None)[0]
         groups.append((fold_asset, {sid: run.results[sid] for sid in held}))
     reg = config.registration

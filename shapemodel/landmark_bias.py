@@ -36,6 +36,7 @@ from formats.jacobian import PosedJacobians
 
 from .extremal import RULES, SIDES
 
+MIN_SCANS = 5  # a build learns no correction from fewer training scans with hand-placed landmarks
 # landmarks the fit finds on the scan (extremal points): never corrected
 SCAN_FOUND = tuple(pattern.format(s=s) for pattern in RULES for s in SIDES)
 
