@@ -22,6 +22,7 @@ vertices (median, p95, mean mm) and the issue's measurements (mean error, 95 % C
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -41,7 +42,9 @@ from formats.sections import MeshSections  # noqa: E402
 from shapemodel.geometry import SurfaceQuery  # noqa: E402
 from shapemodel.landmark_bias import SCAN_FOUND, apply_offsets, mean_offsets, scan_offsets  # noqa: E402
 from shapemodel.landmarks import load_scan_landmarks  # noqa: E402
+from shapemodel.autofit import fit_scans  # noqa: E402
 from shapemodel.scanfit import FitConfig, _scheme  # noqa: E402
+from statbody.jobs import make_mapper  # noqa: E402
 
 SEVEN = ("stature", "biacromial_breadth", "arm_length", "trochanterion_height", "chest_girth", "waist_girth",
          "hip_girth")
@@ -49,7 +52,7 @@ SEVEN = ("stature", "biacromial_breadth", "arm_length", "trochanterion_height", 
 
 def evaluate(asset, offsets: np.ndarray, fits: dict, data: Path, frame) -> dict:
     """Landmark error and measurement error of the test fits with ``offsets`` (L, 3) m applied to their output."""
-    with_offsets = type(asset)(**{**asset.__dict__, "landmark_offsets": offsets.astype(np.float32)})
+    with_offsets = dataclasses.replace(asset, landmark_offsets=offsets.astype(np.float32))
     jac = PosedJacobians(asset)
     faces = asset.faces.astype(np.int64)
     names = [str(n) for n in asset.landmark_names]
@@ -86,10 +89,11 @@ def main(argv=None) -> int:
     frame = bf.ScanFrame("mm", "z")
     plain = FitConfig(landmark_correction=False)
     test_ids, train_ids = bf.ids_from(args.test), bf.ids_from(args.train)
-    bare = bf.link_set(args.data, test_ids, args.work / "variants" / "test_scans", landmarks=False)
-    test = bf.fit_set(bare, args.work / "variants" / "test_fit", asset, args.workers, plain).results
-    train = bf.fit_set({s: args.data / "scans" / f"{s}.ply" for s in train_ids}, args.work / "variants" / "train_fit",
-                       asset, args.workers, plain).results
+    bare = {s: args.data / "scans" / f"{s}.ply" for s in test_ids}  # a dict of paths: no landmark file is read
+    mapper = make_mapper(args.workers)  # the fits resume from their caches when the script runs again
+    test = fit_scans(bare, args.work / "variants" / "test_fit", asset, plain, mapper, overwrite=True, progress=False).results
+    train = fit_scans({s: args.data / "scans" / f"{s}.ply" for s in train_ids}, args.work / "variants" / "train_fit",
+                      asset, plain, mapper, overwrite=True, progress=False).results
     jac = PosedJacobians(asset)
 
     def hand_placed(sid, r):

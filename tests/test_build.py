@@ -142,7 +142,8 @@ def test_build_learns_the_fit_landmark_correction(built):
     asset = load_asset(built.out_dir / "body.npz")
     names = [str(n) for n in asset.landmark_names]
     info = built.evaluation["landmark_offsets"]
-    assert info["scans"] == list(SCANS) and not info["left_out"]
+    assert info["folds"] == 5 and sorted(info["scans"] + list(info["left_out"])) == list(SCANS), info["left_out"]
+    assert len(info["scans"]) >= 4 and all("fit" in why for why in info["left_out"].values())
     off = asset.landmark_offsets
     assert off is not None and off.shape == (len(names), 3) and asset.metadata["format_version"] == "1.1"
     assert np.array_equal(load_asset(built.out_dir / "body.usda").landmark_offsets, off)
@@ -151,7 +152,9 @@ def test_build_learns_the_fit_landmark_correction(built):
     assert (size_mm[tips] == 0).all()
     assert 0.3 < np.median(size_mm[~tips]) < 8.0 and size_mm.max() < 25.0, dict(zip(names, size_mm.round(1)))
     assert np.allclose([info["offset_mm"][n] for n in names], off * 1000, atol=0.01)
-    assert sorted(p.stem for p in (built.out_dir / "landmark_bias" / "landmarks").glob("*.csv")) == list(SCANS)
+    fitted = sorted(p.stem for p in (built.out_dir / "landmark_bias").glob("fold*/landmarks/*.csv"))
+    assert fitted == list(SCANS)  # each scan fitted once, by the model of the other four
+    assert set(info["per_scan_mm"]) == set(info["scans"])
 
 
 # ----------------------------------------------------------------------------- resume, determinism
