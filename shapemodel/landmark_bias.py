@@ -10,9 +10,9 @@ displacement that turns and scales with the body part, so one mean serves any po
 The mean over the training scans is the asset's ``landmark_offsets`` (L, 3), metres. The scans are fitted
 in folds, each by a model built from the other training scans (``shapemodel.build``), so the error measured
 is the one of a scan the model has not seen: on the dev set, fitting the model to its own training scans
-(in sample) finds the same directions but smaller errors (docs/fit.md, *Landmark correction*). ``fit`` adds it, posed
-the same way, to every landmark it reads from the registration, and puts the result back on the registration's
-surface.
+(in sample) finds the same directions but smaller errors (docs/fit.md, *Landmark correction*). ``fit`` adds
+it, posed the same way, to the landmarks its second warp holds (so the registration follows them), or without
+a second warp to the landmarks it reads from the registration, put back on its surface.
 
 The hand and toe tips get no offset: ``fit`` finds them on the scan itself (``shapemodel.extremal``).
 
