@@ -16,13 +16,16 @@ Stages (``docs/model.md``):
 5. **Rig**: joint regressor (``shapemodel.joints``), rest frames and rotation limits
    (``shapemodel.skeleton``), bone-heat skin weights (``shapemodel.skinning``) on the mean.
 6. **Evaluation** (``shapemodel.evaluation``, ``posture.bone_direction_drift``) -> ``metrics.json``.
+   **Landmark correction** (``shapemodel.landmark_bias``): up to ``landmark_offset_scans`` training scans with
+   hand-placed landmarks fitted by ``statbody fit`` without them; the mean error of the fitted landmarks is the
+   asset's ``landmark_offsets``, which ``fit`` then removes (``landmark_bias/``).
 7. **Outputs**: ``body.npz`` (+ ``body.usda``/``.usdc``), ``registrations/``, ``metrics.json``, ``report/``,
    ``build.log``, ``cache/``.
 
 Everything is written into a hidden sibling folder ``.<OUT_DIR name>.partial`` that becomes ``OUT_DIR``
 only when the build has succeeded, so OUT_DIR never holds a half-written asset. A build that is
 interrupted keeps that folder (its registration cache), and the next run with the same OUT_DIR resumes
-from it. An existing, non-empty OUT_DIR is refused unless ``overwrite``; its registration cache is then
+from it. An existing, non-empty OUT_DIR is refused unless ``overwrite``; its registration cache (and the landmark correction's fits) is then
 reused, and only statbody's own outputs in it (``BUILD_OUTPUTS``) are replaced: each is moved in from the
 staging folder by a rename (``body.npz`` and ``metrics.json`` last), stale ones of the earlier build are
 removed, and every other file in OUT_DIR (a user's notes, say) is kept.
@@ -48,7 +51,7 @@ from formats.measure import heading_transform
 from formats.outdir import publish
 from formats.sections import MeshSections
 
-from . import evaluation, joints as jr, posture as ps, skeleton as sk
+from . import evaluation, joints as jr, landmark_bias, posture as ps, skeleton as sk
 from .batch import RegistrationRun, TemplateChoice, find_scans, register_dir
 from .pca import METHODS, fit_pca
 from .registration import RegistrationConfig
@@ -59,6 +62,7 @@ DEFAULT_COMPONENTS = 11
 POSTURE_PARALLEL_MIN = 64  # posture fitting goes through the mapper from this many scans on
 # what a build writes into OUT_DIR; --overwrite replaces these and nothing else
 BUILD_OUTPUTS = ("body.npz", "body.usda", "body.usdc", "registrations", "metrics.json", "report", "build.log", "cache",
+                 "landmark_bias",
                  "template.ply", "template_landmarks.json", "run.json")
 
 
@@ -80,6 +84,10 @@ class BuildConfig:
     seed: seed of every random choice (the builds are deterministic).
     landmarks: ``files`` (every scan has a landmark file) or ``auto``: scans without one are landmarked by
         ``statbody fit`` with ``fit_asset`` (``shapemodel.autofit``; OUT_DIR/autofit/), flagged fits are left out.
+    landmark_offset_scans: how many training scans with hand-placed landmarks are fitted without them to learn
+        the asset's ``landmark_offsets`` (``shapemodel.landmark_bias``; OUT_DIR/landmark_bias/; 0 = none);
+        landmark_offset_folds: in how many folds, each fitted by a model built from the other training scans
+        (held out; 1 = every scan by the model itself, in sample).
     """
 
     registration: RegistrationConfig = RegistrationConfig()
@@ -104,6 +112,9 @@ class BuildConfig:
     seed: int = 0
     landmarks: str = "files"  # "files": every scan needs a landmark file; "auto": scans without one are fitted
     fit_asset: str = "default"  # the body asset that landmarks the scans without a file (landmarks="auto")
+    landmark_offset_scans: int = 40  # training scans (hand-placed landmarks) fitted to learn the fit's landmark
+    #   correction (shapemodel.landmark_bias; evenly chosen; 0 = none: the asset then has no landmark_offsets)
+    landmark_offset_folds: int = 5  # ... each by a model of the other training scans (1 = by the model itself)
 
     def __post_init__(self):
         if self.components is not None and self.variance is not None:
@@ -286,6 +297,8 @@ def build_model(scans_dir: str | Path, out_dir: str | Path, config: BuildConfig 
         shutil.copytree(out_dir / "cache", stage / "cache")  # reuse the earlier build's registrations
     if overwrite and (out_dir / "autofit").is_dir() and not (stage / "autofit").exists():
         shutil.copytree(out_dir / "autofit", stage / "autofit")  # and its automatic landmarks
+    if overwrite and (out_dir / "landmark_bias").is_dir() and not (stage / "landmark_bias").exists():
+        shutil.copytree(out_dir / "landmark_bias", stage / "landmark_bias")  # and its landmark-correction fits
     (stage / "build.log").unlink(missing_ok=True)
     say = BuildLog(stage / "build.log", log)
     say(f"statbody build {scans_dir} -> {out_dir}" + (" (resuming)" if resumed else ""))
@@ -348,6 +361,59 @@ def _build(scans_dir: Path, out_dir: Path, stage: Path, config: BuildConfig, map
                              np.asarray(template.landmark_barycentrics, np.float64))
     sections = MeshSections(faces)
 
+    # ---- 2. heading, 3. posture normalisation, 4. PCA, 5. rig on the mean
+    asset, pca, pset, ids = _shape_model(run, ids, marks, config, mapper, excluded, say, lap)
+    sources = _sources(run, ids, scans_dir, set(auto_files))
+    created = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+
+    # ---- 6. evaluation, the fit's landmark correction
+    quality, evaluation = _evaluate(asset, pca, pset, ids, marks, sections, config, say)
+    lap("evaluation")
+    hand_placed = [sid for sid in ids if sid not in auto_files]  # auto-landmarked scans would measure fit by fit
+    chosen = landmark_bias.training_choice(hand_placed, config.landmark_offset_scans)
+    if 0 < len(chosen) < landmark_bias.MIN_SCANS:
+        say(f"landmark correction: skipped ({len(chosen)} training scan(s) with hand-placed landmarks; a mean error "
+            f"needs at least {landmark_bias.MIN_SCANS})")
+        chosen = []
+    if chosen:
+        asset.landmark_offsets, evaluation["landmark_offsets"] = _landmark_correction(
+            asset, run, ids, chosen, marks, stage, config, mapper, progress, say)
+        lap("landmark_correction")
+    asset.metadata.update(_metadata(config, sources, created, quality, pca))
+
+    # ---- 7. outputs
+    from formats.io import load_asset, save_asset
+
+    files = {"npz": stage / "body.npz"}
+    save_asset(asset, files["npz"], overwrite=True)
+    if config.usd != "none":
+        files["usd"] = stage / f"body.{config.usd}"
+        save_asset(asset, files["usd"], overwrite=True)
+    for path in files.values():
+        load_asset(path)  # the reader's full validation, on what was written
+    written = load_asset(files["npz"])
+    lap("asset")
+    summary = BuildSummary(len(find_scans(scans_dir)), len(ids), ids, excluded, sorted(auto_files), auto, timings)
+    result = BuildResult(out_dir, files, written, summary, quality, run, evaluation)
+    if config.report:
+        from .report import write_report
+
+        files["report"] = write_report(stage / "report", result, pca, pset.shapes, marks)
+        lap("report")
+    timings["total"] = round(sum(v for k, v in timings.items()), 3)
+    files["metrics"] = write_json(stage / "metrics.json", result.to_json(), overwrite=True)
+    say(f"wrote {', '.join(sorted(p.name for p in files.values()))}; total {timings['total']:.1f} s")
+    files["log"] = stage / "build.log"
+    return result
+
+
+def _shape_model(run: RegistrationRun, ids: list[str], marks: ps.SurfacePoints, config: BuildConfig, mapper: Mapper,
+                 excluded: dict[str, str], say: Callable[[str], None], lap: Callable[[str], None]
+                 ) -> tuple[BodyAsset, object, ps.PostureSet, list[str]]:
+    """Stages 2-5 on the registrations ``ids`` of ``run``: heading, posture normalisation (scans it cannot
+    normalise go into ``excluded``), PCA and the rig on the mean. Returns (the asset without metadata, the PCA,
+    the posture set, the ids kept)."""
+    faces = marks.faces
     # ---- 2. heading, 3. posture normalisation
     shapes = []
     for sid in ids:
@@ -385,8 +451,6 @@ def _build(scans_dir: Path, out_dir: Path, stage: Path, config: BuildConfig, map
                                     max_influences=config.max_influences, smoothing=config.skin_smoothing)
     lap("rig")
 
-    sources = _sources(run, ids, scans_dir, set(auto_files))
-    created = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     asset = BodyAsset(
         mean_vertices=mean.astype(np.float32), faces=faces.astype(np.int32),
         components=pca.components.astype(np.float32), variances=pca.variances.astype(np.float64),
@@ -395,40 +459,47 @@ def _build(scans_dir: Path, out_dir: Path, stage: Path, config: BuildConfig, map
         joint_orientations=orientations.astype(np.float32), joint_dof_limits=sk.dof_limits(),
         regressor_indptr=indptr, regressor_indices=indices, regressor_weights=weights,
         skin_joint_indices=skin_idx, skin_joint_weights=skin_w,
-        landmark_names=np.array(template.landmark_names), landmark_faces=marks.face_ids.astype(np.int32),
+        landmark_names=np.array(marks.names), landmark_faces=marks.face_ids.astype(np.int32),
         landmark_barycentrics=marks.barycentrics.astype(np.float32),
         metadata={},
     )
+    return asset, pca, pset, ids
 
-    # ---- 6. evaluation
-    quality, evaluation = _evaluate(asset, pca, pset, ids, marks, sections, config, say)
-    lap("evaluation")
-    asset.metadata.update(_metadata(config, sources, created, quality, pca))
 
-    # ---- 7. outputs
-    from formats.io import load_asset, save_asset
+def _landmark_correction(asset: BodyAsset, run: RegistrationRun, ids: list[str], chosen: list[str],
+                         marks: ps.SurfacePoints, stage: Path, config: BuildConfig, mapper: Mapper, progress: bool,
+                         say: BuildLog) -> tuple[np.ndarray, dict]:
+    """The asset's ``landmark_offsets`` (``shapemodel.landmark_bias``): the ``chosen`` training scans split into
+    ``landmark_offset_folds`` folds, each fitted (without its landmarks) by a model built as this one from the
+    other training scans (stages 2-5; one fold: the asset itself, in sample), so the error is the one of
+    scans the model has not seen. Returns (offsets (L, 3) float32, metrics.json's ``landmark_offsets``)."""
+    from .scanfit import FitConfig
 
-    files = {"npz": stage / "body.npz"}
-    save_asset(asset, files["npz"], overwrite=True)
-    if config.usd != "none":
-        files["usd"] = stage / f"body.{config.usd}"
-        save_asset(asset, files["usd"], overwrite=True)
-    for path in files.values():
-        load_asset(path)  # the reader's full validation, on what was written
-    written = load_asset(files["npz"])
-    lap("asset")
-    summary = BuildSummary(len(find_scans(scans_dir)), len(ids), ids, excluded, sorted(auto_files), auto, timings)
-    result = BuildResult(out_dir, files, written, summary, quality, run, evaluation)
-    if config.report:
-        from .report import write_report
-
-        files["report"] = write_report(stage / "report", result, pca, pset.shapes, marks)
-        lap("report")
-    timings["total"] = round(sum(v for k, v in timings.items()), 3)
-    files["metrics"] = write_json(stage / "metrics.json", result.to_json(), overwrite=True)
-    say(f"wrote {', '.join(sorted(p.name for p in files.values()))}; total {timings['total']:.1f} s")
-    files["log"] = stage / "build.log"
-    return result
+    t = config.n_components or 1
+    k = config.landmark_offset_folds
+    while k > 1 and len(ids) - -(-len(chosen) // k) < max(3, t + 1):  # a fold model needs its scans
+        k -= 1
+    folds = landmark_bias.folds(chosen, k)
+    say(f"landmark correction: {len(chosen)} training scan(s) fitted without their landmarks, "
+        + (f"each by a model of the other scans ({len(folds)} folds)" if len(folds) > 1 else "by this model (in sample)"))
+    groups = []
+    for held in folds:
+        if len(folds) == 1:
+            groups.append((asset, {sid: run.results[sid] for sid in held}))
+            continue
+        rest = [sid for sid in ids if sid not in held]
+        fold_config = config if config.n_components is None or config.n_components <= len(rest) - 1 \
+            else dataclasses.replace(config, components=len(rest) - 1)
+        fold_asset = _shape_model(run, rest, marks, fold_config, mapper, {}, lambda msg: None, lambda name: None)[0]
+        groups.append((fold_asset, {sid: run.results[sid] for sid in held}))
+    reg = config.registration
+    offsets, info = landmark_bias.learn_offsets(groups, stage / "landmark_bias", FitConfig(units=reg.units, up=reg.up),
+                                                mapper, progress, say)
+    names = [str(n) for n in asset.landmark_names]
+    worst = int(np.argmax(np.linalg.norm(offsets, axis=1)))
+    say(f"landmark correction from {len(info['scans'])} fit(s): largest {names[worst]} "
+        f"{np.linalg.norm(offsets[worst]) * 1000:.1f} mm")
+    return offsets, info
 
 
 def _sources(run, ids, scans_dir: Path, auto: set[str] = frozenset()) -> list[dict]:
