@@ -87,6 +87,21 @@ def truth(data: Path, sid: str, frame: ScanFrame) -> dict:
             "landmarks_canonical": frame.to_canonical(v[lm_v])}
 
 
+def truth_measurements(gt: dict) -> dict:
+    """``formats.measure.measurements`` of a ``truth`` in canonical metres, with its landmark vertices."""
+    return measure.measurements(gt["canonical"], dict(zip(gt["names"], gt["landmarks_canonical"])), MeshSections(gt["faces"]))
+
+
+def split_arguments(ap: argparse.ArgumentParser, work: str) -> None:
+    """The experiment's options shared by the benchmark scripts: data folder, work folder (default
+    build/WORK), training and test scan ranges, worker processes."""
+    ap.add_argument("--data", type=Path, default=REPO.parent / "shared" / "bodyscans" / "dev")
+    ap.add_argument("--work", type=Path, default=REPO / "build" / work)
+    ap.add_argument("--train", default="0-19")
+    ap.add_argument("--test", default="20-29")
+    ap.add_argument("--workers", type=int, default=2)
+
+
 def left_axis(points: np.ndarray, names: list[str]) -> np.ndarray:
     left = sum(points[names.index(f"{n}_l")] - points[names.index(f"{n}_r")] for n in ("acromion", "asis", "trochanterion"))
     return left[:2] / np.linalg.norm(left[:2])
@@ -146,7 +161,7 @@ def topology_floor(data: Path, template_ply: Path, reference: str, ids: list[str
         gt = truth(data, sid, frame)
         resampled = points_on_faces(gt["canonical"], gt["faces"], hits.face_ids, hits.barycentrics)
         marks = dict(zip(gt["names"], gt["landmarks_canonical"]))
-        full = measure.measurements(gt["canonical"], marks, MeshSections(gt["faces"]))
+        full = truth_measurements(gt)
         coarse = measure.measurements(resampled, marks, sections, surfaces[sid] if surfaces else None)
         for name in measure.DEFINITIONS:
             out.setdefault(name, []).append((1.0 if measure.GROUPS[name] == "volume" else 1000.0) * (coarse[name] - full[name]))
@@ -262,8 +277,7 @@ def evaluate(data: Path, model_dir: Path, test: list[str], work: Path, workers: 
         angle, lr = swaps(r.landmarks_canonical, gt["landmarks_canonical"], names)
         headings.append(angle)
         swapped.append(lr)
-        true_m = measure.measurements(gt["canonical"] / 1.0, dict(zip(gt["names"], gt["landmarks_canonical"])),
-                                      MeshSections(gt["faces"]))
+        true_m = truth_measurements(gt)
         rr = reg.results.get(sid)
         if rr is not None:
             reg_lm_err.append(np.linalg.norm(asset.landmarks_of(rr.vertices) - gt["landmarks"], axis=1))
@@ -584,11 +598,7 @@ def print_report(res: dict) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--data", type=Path, default=REPO.parent / "shared" / "bodyscans" / "dev")
-    ap.add_argument("--work", type=Path, default=REPO / "build" / "bench_fit")
-    ap.add_argument("--train", default="0-19")
-    ap.add_argument("--test", default="20-29")
-    ap.add_argument("--workers", type=int, default=2)
+    split_arguments(ap, "bench_fit")
     ap.add_argument("--skip", nargs="*", default=[], choices=["invariance", "scaling", "bad", "synth", "landmarks"])
     ap.add_argument("--synth", type=int, default=6, help="synthetic scans per seed for the synth part")
     ap.add_argument("--synth-seeds", type=int, nargs="+", default=[11], help="simulator seeds of the synth part")

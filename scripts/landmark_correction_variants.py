@@ -64,7 +64,7 @@ def evaluate(asset, offsets: np.ndarray, fits: dict, data: Path, frame) -> dict:
         errs.append(np.linalg.norm(lm - gt["landmarks_canonical"], axis=1) * 1000)
         m = measure.measurements(r.vertices_canonical, dict(zip(names, lm)), MeshSections(faces),
                                  bf.scan_surface(data / "scans" / f"{sid}.ply", frame))
-        t = measure.measurements(gt["canonical"], dict(zip(gt["names"], gt["landmarks_canonical"])), MeshSections(gt["faces"]))
+        t = bf.truth_measurements(gt)
         for k in SEVEN:
             meas.setdefault(k, []).append(1000 * (m[k] - t[k]))
     e = np.concatenate(errs)
@@ -73,11 +73,7 @@ def evaluate(asset, offsets: np.ndarray, fits: dict, data: Path, frame) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--data", type=Path, default=REPO.parent / "shared" / "bodyscans" / "dev")
-    ap.add_argument("--work", type=Path, default=REPO / "build" / "bench_kf")
-    ap.add_argument("--train", default="0-19")
-    ap.add_argument("--test", default="20-29")
-    ap.add_argument("--workers", type=int, default=2)
+    bf.split_arguments(ap, "bench_kf")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
     asset = formats.load_asset(args.work / "model" / "body.npz")

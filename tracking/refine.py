@@ -123,14 +123,20 @@ def robust_smooth(z: np.ndarray, w0: np.ndarray, lam: np.ndarray, k: float, floo
     return s, np.where(w0 > 0, w / np.maximum(w0, 1e-12), 0.0)
 
 
+def headings(R: np.ndarray, forward: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """(F,) heading about ``up`` (rad, in (-pi, pi]) of rotations ``R`` (F, 3, 3): where the rest body's
+    facing ``forward`` (3,) turns to."""
+    e1, e2 = horizontal_basis(up)
+    f = R @ forward
+    return np.arctan2(f @ e2, f @ e1)
+
+
 def rotation_chart(rot: np.ndarray, forward: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """World axis-angles (F, 3) -> (unwrapped heading about ``up`` (F,) rad, tilt rotation vectors (F, 3)
     relative to the first frame's, the first frame's heading-free rotation (3, 3)); ``forward`` (3,) is
     the rest body's facing. Inverse: ``from_chart``."""
     R = rodrigues(rot)
-    e1, e2 = horizontal_basis(up)
-    f = R @ forward
-    heading = np.unwrap(np.arctan2(f @ e2, f @ e1))
+    heading = np.unwrap(headings(R, forward, up))
     Q = rodrigues(-heading[:, None] * up) @ R
     tilt = Rotation.from_matrix(Q @ Q[0].T).as_rotvec()
     return heading, tilt, Q[0]
@@ -192,10 +198,8 @@ def refine(model: BodyModel, params: np.ndarray, status: list[str], shape_info: 
     out = params.copy()
     excursions: tuple[int, ...] = ()
     if have.sum() >= 3:
-        f = np.where(have[:, None], params, 0.0)[:, L.rotation]
-        e1, e2 = horizontal_basis(up)
-        d = rodrigues(f) @ forward
-        exc = heading_excursions(np.arctan2(d @ e2, d @ e1), have, np.isin(status, ("poor", "initialised")), np.radians(max_turn_dps) / fps,
+        rot = rodrigues(np.where(have[:, None], params, 0.0)[:, L.rotation])
+        exc = heading_excursions(headings(rot, forward, up), have, np.isin(status, ("poor", "initialised")), np.radians(max_turn_dps) / fps,
                                  max(int(round(max_excursion_s * fps)), 1))
         excursions = tuple(int(i) for i in np.flatnonzero(exc))
         have &= ~exc

@@ -224,12 +224,19 @@ def clean_mask(raw: np.ndarray, config: SilhouetteConfig, image_area: int | None
     return out, [contours[i].reshape(-1, 2) for i in keep + holes], (int(x), int(y), int(x + bw), int(y + bh)), area
 
 
-def _fraction_inside(contour: np.ndarray, expected, origin: tuple[int, int]) -> float:
-    """Fraction of the pixels inside ``contour`` (an OpenCV contour, offset by ``origin`` in the image) for
-    which ``expected`` (n, 2) int (x, y) -> (n,) bool is True."""
+def _filled(contour: np.ndarray) -> tuple[int, int, np.ndarray]:
+    """(x, y, inside): ``contour`` (an OpenCV contour) filled in its bounding box, whose corner is pixel
+    (x, y); inside (h, w) uint8, 255 inside."""
     x, y, w, h = cv2.boundingRect(contour)
     inside = np.zeros((h, w), np.uint8)
     cv2.drawContours(inside, [contour], -1, 255, thickness=cv2.FILLED, offset=(-x, -y))
+    return x, y, inside
+
+
+def _fraction_inside(contour: np.ndarray, expected, origin: tuple[int, int]) -> float:
+    """Fraction of the pixels inside ``contour`` (an OpenCV contour, offset by ``origin`` in the image) for
+    which ``expected`` (n, 2) int (x, y) -> (n,) bool is True."""
+    x, y, inside = _filled(contour)
     xy = cv2.findNonZero(inside)
     if xy is None:
         return 0.0
@@ -239,9 +246,8 @@ def _fraction_inside(contour: np.ndarray, expected, origin: tuple[int, int]) -> 
 
 def _median_inside(image: np.ndarray, contour: np.ndarray) -> float:
     """Median of ``image`` (H, W) over the pixels inside ``contour`` (an OpenCV contour)."""
-    x, y, w, h = cv2.boundingRect(contour)
-    inside = np.zeros((h, w), np.uint8)
-    cv2.drawContours(inside, [contour], -1, 255, thickness=cv2.FILLED, offset=(-x, -y))
+    x, y, inside = _filled(contour)
+    h, w = inside.shape
     return float(np.median(image[y:y + h, x:x + w][inside > 0]))
 
 
