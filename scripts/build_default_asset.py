@@ -19,6 +19,7 @@ import tempfile
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))  # install into this checkout, not another statbody on the path
 MAX_BYTES = 5 * 1024 * 1024
 
 
@@ -35,7 +36,7 @@ def main() -> int:
     ap.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     args = ap.parse_args()
 
-    config = BuildConfig(components=args.components, name="statbody-default-body", asset_version="1.0.0",
+    config = BuildConfig(components=args.components, name="statbody-default-body", asset_version="1.1.0",
                          license="CC-BY-4.0",
                          description="statbody default body: built with `statbody build` from the 30 statbody dev scans "
                                      "(synthetic MakeHuman-based subjects with scanner holes, noise and posture variation)")
