@@ -343,15 +343,38 @@ def project_onto_scan(template: Template, warped: np.ndarray, scan: Scan, config
     for code, name in ((1, "hole_rim"), (2, "wrong_facing"), (3, "too_far")):
         reasons[name] = int((rejected & np.isfinite(nearest_t) & (nearest_reason == code)).sum())
     displacement = np.where(projected[:, None], best_pt - warped, 0.0)
-    for _ in range(5):  # projection must not flip triangles: refill the vertices of flipped faces
-        displacement = geometry.harmonic_fill(template.laplacian, projected, displacement, order=2)
-        result = warped + displacement
-        flipped = geometry.flipped_faces(geometry.face_normals(warped, tf), geometry.face_normals(result, tf))
-        if not flipped.any():
-            break
-        projected[tf[flipped].ravel()] = False
-    info = {"rejected": reasons, "refilled_for_flips": int((~projected).sum() - rejected.sum())}
+    result, projected, rings = _refill_flips(template, warped, displacement, projected)
+    info = {"rejected": reasons, "refilled_for_flips": int((~projected).sum() - rejected.sum()), "refill_rings": rings}
     return result, ~projected, info
+
+
+def _refill_flips(template: Template, warped: np.ndarray, displacement: np.ndarray, projected: np.ndarray,
+                  plain_rounds: int = 5) -> tuple[np.ndarray, np.ndarray, int]:
+    """``warped + displacement`` (k, 3) with no triangle flipped against ``warped``: the vertices of flipped
+    triangles are refilled from their neighbours (``projected`` (k,) False, the displacement filled
+    biharmonically); after ``plain_rounds`` rounds each further round refills one ring of neighbours more
+    (a thin part, a finger, whose vertices were projected onto different surfaces needs a wider fill),
+    which ends at the latest with nothing projected, the warp itself. Returns (vertices, projected, rings
+    added)."""
+    tf = template.faces
+    before = geometry.face_normals(warped, tf)
+    projected = projected.copy()
+    neighbours = template.laplacian != 0
+    rings = 0
+    while True:
+        filled = geometry.harmonic_fill(template.laplacian, projected, displacement, order=2)
+        result = warped + filled
+        flipped = geometry.flipped_faces(before, geometry.face_normals(result, tf))
+        if not flipped.any() or not projected.any():  # nothing projected: the warp itself, which flips nothing
+            return result, projected, rings
+        bad = np.zeros(len(warped), bool)
+        bad[tf[flipped].ravel()] = True
+        if plain_rounds > 0:
+            plain_rounds -= 1
+        else:
+            bad = (neighbours @ bad.astype(np.float64)) > 0
+            rings += 1
+        projected &= ~bad
 
 
 def fit_surface(template: Template, vertices: np.ndarray, scan: Scan, reference_normals: np.ndarray,

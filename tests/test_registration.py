@@ -355,3 +355,24 @@ def test_second_pass_starts_from_the_shape_prior(run, subset, truth_map, tmp_pat
                        exclude=["dev000", "dev002"], log=said.append, **template)
     assert one.summary.shape_prior is None and one.results["dev001"].qa["pass"] == 1
     assert any("pass 2 skipped: a shape prior needs at least 2" in s for s in said)
+
+
+def test_small_simulated_scans_register_without_flipped_triangles(tmp_path):
+    """The projection re-fills until no triangle flips (docs/registration.md, step 5): on coarse simulated
+    scans (12 000 vertices, the demo test's size) the five plain re-fill rounds left 1-9 flipped triangles
+    on half of them (``scripts/bench_registration_qa.py``), which strict QA dropped."""
+    from formats import load_asset
+    from shapemodel.synthetic_scans import ScanSimConfig, simulate_scans
+
+    asset = load_asset("default")
+    flipped, passed = [], 0
+    for seed in (1, 2):
+        folder = tmp_path / f"s{seed}"
+        simulate_scans(asset, folder, ScanSimConfig(n=3, seed=seed, vertices=12_000), progress=False)
+        result = register_dir(folder / "scans", folder / "out", CONFIG, serial_map, progress=False)
+        assert not result.errors
+        for r in result.results.values():
+            flipped.append(r.qa["flipped_triangles"])
+            passed += r.passed
+    assert flipped == [0] * 6
+    assert passed >= 5  # QA's other limits (distances, landmarks) still apply
