@@ -352,27 +352,28 @@ def _refill_flips(template: Template, warped: np.ndarray, displacement: np.ndarr
                   plain_rounds: int = 5) -> tuple[np.ndarray, np.ndarray, int]:
     """``warped + displacement`` (k, 3) with no triangle flipped against ``warped``: the vertices of flipped
     triangles are refilled from their neighbours (``projected`` (k,) False, the displacement filled
-    biharmonically); after ``plain_rounds`` rounds each further round refills one ring of neighbours more
-    (a thin part, a finger, whose vertices were projected onto different surfaces needs a wider fill),
-    which ends at the latest with nothing projected, the warp itself. Returns (vertices, projected, rings
-    added)."""
+    biharmonically). After ``plain_rounds`` such rounds (or as soon as one changes nothing) a region grows
+    around the flips, one ring of neighbours per round, and all of it is refilled (a thin part, a finger,
+    whose vertices were projected onto different surfaces needs a wider fill); the region only grows, so
+    this ends at the latest with nothing projected, the warp itself. Returns (vertices, projected, rings)."""
     tf = template.faces
     before = geometry.face_normals(warped, tf)
     projected = projected.copy()
     neighbours = template.laplacian != 0
+    region = np.zeros(len(warped), bool)
     rings = 0
     while True:
-        filled = geometry.harmonic_fill(template.laplacian, projected, displacement, order=2)
-        result = warped + filled
+        result = warped + geometry.harmonic_fill(template.laplacian, projected, displacement, order=2)
         flipped = geometry.flipped_faces(before, geometry.face_normals(result, tf))
         if not flipped.any() or not projected.any():  # nothing projected: the warp itself, which flips nothing
             return result, projected, rings
         bad = np.zeros(len(warped), bool)
         bad[tf[flipped].ravel()] = True
-        if plain_rounds > 0:
+        if plain_rounds > 0 and (bad & projected).any():
             plain_rounds -= 1
         else:
-            bad = (neighbours @ bad.astype(np.float64)) > 0
+            region = (neighbours @ (region | bad).astype(np.float64)) > 0
+            bad = region
             rings += 1
         projected &= ~bad
 
