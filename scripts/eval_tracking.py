@@ -143,6 +143,7 @@ def evaluate_run(seq: Path, run_dir: Path, silhouettes: bool = True) -> dict:
         "shoulder_swapped_frames": int(acc.shoulders_swapped.sum()),
         "hip_swapped_frames": int(acc.hips_swapped.sum()),
         "limb_swapped_frames": acc.limb_swapped_frames,
+        "swing_mirrored_frames": acc.swing_mirrored_frames,
         "model_iou_mean": float(np.nanmean(model_iou)),
         "model_iou_min": float(np.nanmin(model_iou)),
         "reinitialisations": int(sum(s == "initialised" for s in statuses[1:])),
@@ -179,7 +180,7 @@ def summary_line(name: str, label: str, r: dict) -> str:
             f"surface {r['surface_error_mm']:.1f} mm (after conv. {r['surface_error_mm_after_convergence']:.1f}) | "
             f"stature {r['stature_est_m']:.3f} m vs {r['stature_true_m']:.3f} ({r['stature_error_mm']:+.0f} mm) | "
             f"joints ({r['joint_error_mode']}) {r['joint_error_mm']:.1f} mm, p95 {r['joint_error_mm_p95']:.1f} | "
-            f"swapped frames {r['swapped_frames']} | model IoU {r['model_iou_mean']:.3f}{seg} | "
+            f"swapped frames {r['swapped_frames']} (limbs {r['limb_swapped_frames']}, mirrored swings {r['swing_mirrored_frames']}) | model IoU {r['model_iou_mean']:.3f}{seg} | "
             f"lost after conv. {r['lost_frames_after_convergence']} | re-inits {r['reinitialisations']} | "
             f"converged frame {r['shape_converged_frame']} | {r['fps']:.1f} fps")
 

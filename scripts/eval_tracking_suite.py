@@ -6,7 +6,7 @@ light, floor shadow, exposure/colour drift, plate mismatch and noise), tracks ea
 and prints per set (camera count x plain/studio): joint error (exact: the sequences are rendered from the
 tracked asset; mean over frames averaged over the sequences, the 95th percentile of all frames, the worst
 sequence), surface error, stature error, swapped frames (front/back or left/right, by the shoulder and hip
-left -> right vectors), silhouette IoU (background subtraction vs the true masks; and the fitted model's),
+left -> right vectors; limb swaps and mirrored swings apart, ``tracking.accuracy``), silhouette IoU (background subtraction vs the true masks; and the fitted model's),
 re-initialisations and fps (``scripts/eval_tracking.py``'s ``evaluate_run`` per sequence).
 
 Cases: sequence i of a camera count uses motion ``MOTIONS[i % len(MOTIONS)]`` (the procedural ones and the
@@ -205,6 +205,7 @@ def aggregate(results: list[dict], mode: str) -> dict:
             "sequences_reinitialised": int(sum(x["reinitialisations"] > 0 for x in runs)),
             "fps_median": float(np.median([x["fps"] for x in runs])),
             "limb_swapped_frames": int(sum(x["limb_swapped_frames"] for x in runs)),
+            "swing_mirrored_frames": int(sum(x["swing_mirrored_frames"] for x in runs)),
             "p95_over_mean_worst": float(np.nanmax(p95 / joint)),
             "sequences_p95_over_2x_mean": int(np.sum(p95 > 2 * joint)),
         }
@@ -232,7 +233,8 @@ def print_sets(sets: dict, mode: str) -> None:
               f"{s['model_iou_mean']:.3f} | {s['reinitialisations']:3d} ({s['sequences_reinitialised']:2d}) | {s['fps_median']:5.1f}",
               flush=True)
     for key, s in sets.items():
-        line = (f"[{mode}] {key:14s} limb-swapped frames {s['limb_swapped_frames']} | p95 / mean worst {s['p95_over_mean_worst']:.2f} "
+        line = (f"[{mode}] {key:14s} limb-swapped frames {s['limb_swapped_frames']}, mirrored swings {s['swing_mirrored_frames']} | "
+                f"p95 / mean worst {s['p95_over_mean_worst']:.2f} "
                 f"(sequences over 2x: {s['sequences_p95_over_2x_mean']})")
         if "raw_joint_error_mm_mean" in s:
             line += (f" | per-frame fits (before the refinement): joints {s['raw_joint_error_mm_mean']:.1f} mm mean, "

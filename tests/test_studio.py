@@ -343,3 +343,25 @@ def test_mirrored_and_backwards_bodies_count_as_swapped(asset):
     half = true.copy()
     half[5:10] = backwards[5:10]
     assert list(np.flatnonzero(joint_accuracy(half, names, true, names, "exact").swapped)) == [5, 6, 7, 8, 9]
+
+
+def test_opposite_swing_phase_counts_as_mirrored_swing(asset):
+    """Arms and legs swung in the opposite phase, each on its own side: not a swap, a limb swap only in some
+    frames (the sides stay apart), a mirrored swing wherever the true swing is at least 10 cm."""
+    true, names = _walking_joints(asset)
+    ix = {n: i for i, n in enumerate(names)}
+    B = body_frames(true, ix)
+    est = true.copy()
+    for chain, root in ((("elbow", "wrist"), "shoulder"), (("knee", "ankle"), "hip")):
+        for j in chain:  # exchange the left and right forward offsets from the shoulders / hips
+            off = {s: np.einsum("fki,fk->fi", B, true[:, ix[f"{j}_{s}"]] - true[:, ix[f"{root}_{s}"]]) for s in "lr"}
+            for s, o in (("l", "r"), ("r", "l")):
+                local = off[s].copy()
+                local[:, 1] = off[o][:, 1]
+                est[:, ix[f"{j}_{s}"]] = true[:, ix[f"{root}_{s}"]] + np.einsum("fki,fi->fk", B, local)
+    fwd = lambda j, r: np.einsum("fk,fk->f", (true[:, ix[f"{j}_l"]] - true[:, ix[f"{r}_l"]]) - (true[:, ix[f"{j}_r"]] - true[:, ix[f"{r}_r"]]), B[:, :, 1])  # noqa: E731
+    expected = (np.abs(fwd("wrist", "shoulder")) >= 0.1) | (np.abs(fwd("ankle", "hip")) >= 0.1)
+    acc = joint_accuracy(est, names, true, names, "exact")
+    assert expected.sum() >= 5 and list(np.flatnonzero(acc.swings_mirrored)) == list(np.flatnonzero(expected))
+    assert acc.swapped_frames == 0 and acc.limb_swapped_frames < acc.swing_mirrored_frames  # the crossed assignment
+    assert joint_accuracy(true, names, true, names, "offset").swing_mirrored_frames == 0   # sees only some of them

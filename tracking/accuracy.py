@@ -18,6 +18,11 @@ ankles), the crossed assignment (the estimated left one at the true right one an
 than the straight one by more than ``LIMB_MARGIN_M`` summed over the pair, on the compared (offset-free)
 positions: an arm swung forward for backward, or the legs crossed, with the body facing the right way.
 It is not a swap by the definition above (the shoulders and hips are right), and is counted apart.
+A frame has a **mirrored swing** when, for the wrists or the ankles, the left one is ahead of the right
+one (relative to its shoulder / hip, along each body's own forward axis) where the truth has it behind,
+both by at least ``SWING_MARGIN_M``: the arms or legs swung in the opposite phase, each on its own side
+(a front and a side camera see nearly the same silhouettes); the limb swap's crossed assignment sees only
+some of those frames, as the two sides stay apart (an arm's wrist 0.3-0.4 m from the other's).
 Arrays: joints (F, J, 3) metres; frames where the estimate is missing (NaN) are left out.
 """
 
@@ -30,6 +35,8 @@ import numpy as np
 MODES = ("exact", "offset")
 LIMB_PAIRS = (("elbow_l", "elbow_r"), ("wrist_l", "wrist_r"), ("knee_l", "knee_r"), ("ankle_l", "ankle_r"))
 LIMB_MARGIN_M = 0.1
+SWING_PAIRS = (("wrist_l", "wrist_r", "shoulder_l", "shoulder_r"), ("ankle_l", "ankle_r", "hip_l", "hip_r"))
+SWING_MARGIN_M = 0.1
 
 
 @dataclass(frozen=True)
@@ -40,7 +47,8 @@ class JointAccuracy:
     the joints per frame (NaN where the estimate is missing); mean_mm, p95_mm, max_mm: over the frames;
     per_joint_mm: mean over the frames per joint; shoulders_swapped, hips_swapped (F,) bool per frame;
     swapped (F,) bool (either); swapped_frames: their count; limbs_swapped (F,) bool: a limb swap (module
-    doc); limb_swapped_frames: their count.
+    doc); limb_swapped_frames: their count; swings_mirrored (F,) bool: a mirrored swing (module doc);
+    swing_mirrored_frames: their count.
     """
 
     mode: str
@@ -56,6 +64,8 @@ class JointAccuracy:
     swapped_frames: int
     limbs_swapped: np.ndarray
     limb_swapped_frames: int
+    swings_mirrored: np.ndarray
+    swing_mirrored_frames: int
 
     def to_json(self) -> dict:
         return {"mode": self.mode, "joints": list(self.joints), "mean_mm": self.mean_mm, "p95_mm": self.p95_mm,
@@ -63,6 +73,8 @@ class JointAccuracy:
                 "shoulder_swapped_frames": int(self.shoulders_swapped.sum()), "hip_swapped_frames": int(self.hips_swapped.sum()),
                 "swapped": [int(f) for f in np.flatnonzero(self.swapped)],
                 "limb_swapped_frames": self.limb_swapped_frames, "limbs_swapped": [int(f) for f in np.flatnonzero(self.limbs_swapped)],
+                "swing_mirrored_frames": self.swing_mirrored_frames,
+                "swings_mirrored": [int(f) for f in np.flatnonzero(self.swings_mirrored)],
                 "per_frame_mm": [None if not np.isfinite(v) else round(float(v), 2) for v in self.per_frame_mm]}
 
 
@@ -124,6 +136,7 @@ def joint_accuracy(est: np.ndarray, est_names, true: np.ndarray, true_names, mod
             crossed = np.linalg.norm(ea - tb, axis=1) + np.linalg.norm(eb - ta, axis=1)
             limbs |= crossed < straight - LIMB_MARGIN_M
     limbs &= ok
+    swings = _mirrored_swings(compared, t, index) & ok
     return JointAccuracy(
         mode=mode, joints=tuple(common), per_frame_mm=per_frame,
         mean_mm=float(good.mean()) if good.size else float("nan"),
@@ -131,4 +144,18 @@ def joint_accuracy(est: np.ndarray, est_names, true: np.ndarray, true_names, mod
         max_mm=float(good.max()) if good.size else float("nan"),
         per_joint_mm={n: float(err[ok, j].mean()) if ok.any() else float("nan") for j, n in enumerate(common)},
         shoulders_swapped=sh, hips_swapped=hp, swapped=swapped, swapped_frames=int(swapped.sum()),
-        limbs_swapped=limbs, limb_swapped_frames=int(limbs.sum()))
+        limbs_swapped=limbs, limb_swapped_frames=int(limbs.sum()),
+        swings_mirrored=swings, swing_mirrored_frames=int(swings.sum()))
+
+
+def _mirrored_swings(est: np.ndarray, true: np.ndarray, index: dict) -> np.ndarray:
+    """(F,) bool: a mirrored swing (module doc) of ``est`` against ``true`` (F, J, 3), joints by ``index``."""
+    out = np.zeros(len(est), dtype=bool)
+    forward_e, forward_t = body_frames(est, index)[:, :, 1], body_frames(true, index)[:, :, 1]
+    for a, b, ra, rb in SWING_PAIRS:
+        if not {a, b, ra, rb} <= set(index):
+            continue
+        ahead = lambda j, fwd: np.einsum("fk,fk->f", (j[:, index[a]] - j[:, index[ra]]) - (j[:, index[b]] - j[:, index[rb]]), fwd)  # noqa: E731
+        e, t = ahead(est, forward_e), ahead(true, forward_t)
+        out |= (e * t < 0) & (np.abs(e) >= SWING_MARGIN_M) & (np.abs(t) >= SWING_MARGIN_M)
+    return out
