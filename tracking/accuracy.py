@@ -114,8 +114,8 @@ def joint_accuracy(est: np.ndarray, est_names, true: np.ndarray, true_names, mod
     ok = np.isfinite(e).all(axis=(1, 2))
     d = e - t
     index = {n: i for i, n in enumerate(common)}
+    B = body_frames(t, index)  # the true body frames, (F, 3, 3)
     if mode == "offset":
-        B = body_frames(np.asarray(true, dtype=np.float64), it)
         local = np.einsum("fki,fjk->fji", B, d)  # B^T d per joint
         local -= np.nanmean(np.where(ok[:, None, None], local, np.nan), axis=0)
         d = local
@@ -127,7 +127,7 @@ def joint_accuracy(est: np.ndarray, est_names, true: np.ndarray, true_names, mod
     sh = _reversed(np.asarray(est, float), np.asarray(true, float), ie, it, "shoulder_l", "shoulder_r") & ok
     hp = _reversed(np.asarray(est, float), np.asarray(true, float), ie, it, "hip_l", "hip_r") & ok
     swapped = sh | hp
-    compared = t + (np.einsum("fij,fkj->fki", body_frames(np.asarray(true, dtype=np.float64), it), d) if mode == "offset" else d)
+    compared = t + (np.einsum("fij,fkj->fki", B, d) if mode == "offset" else d)
     limbs = np.zeros(len(ok), dtype=bool)
     for a, b in LIMB_PAIRS:
         if a in index and b in index:
@@ -136,7 +136,7 @@ def joint_accuracy(est: np.ndarray, est_names, true: np.ndarray, true_names, mod
             crossed = np.linalg.norm(ea - tb, axis=1) + np.linalg.norm(eb - ta, axis=1)
             limbs |= crossed < straight - LIMB_MARGIN_M
     limbs &= ok
-    swings = _mirrored_swings(compared, t, index) & ok
+    swings = _mirrored_swings(compared, t, B, index) & ok
     return JointAccuracy(
         mode=mode, joints=tuple(common), per_frame_mm=per_frame,
         mean_mm=float(good.mean()) if good.size else float("nan"),
@@ -148,10 +148,11 @@ def joint_accuracy(est: np.ndarray, est_names, true: np.ndarray, true_names, mod
         swings_mirrored=swings, swing_mirrored_frames=int(swings.sum()))
 
 
-def _mirrored_swings(est: np.ndarray, true: np.ndarray, index: dict) -> np.ndarray:
-    """(F,) bool: a mirrored swing (module doc) of ``est`` against ``true`` (F, J, 3), joints by ``index``."""
+def _mirrored_swings(est: np.ndarray, true: np.ndarray, true_frames: np.ndarray, index: dict) -> np.ndarray:
+    """(F,) bool: a mirrored swing (module doc) of ``est`` against ``true`` (F, J, 3, joints by ``index``; its
+    body frames ``true_frames`` (F, 3, 3))."""
     out = np.zeros(len(est), dtype=bool)
-    forward_e, forward_t = body_frames(est, index)[:, :, 1], body_frames(true, index)[:, :, 1]
+    forward_e, forward_t = body_frames(est, index)[:, :, 1], true_frames[:, :, 1]
     for a, b, ra, rb in SWING_PAIRS:
         if not {a, b, ra, rb} <= set(index):
             continue
