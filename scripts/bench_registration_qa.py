@@ -69,14 +69,15 @@ def main(argv=None) -> int:
                 row["registered"] += 1
                 row["passed"] += bool(r.passed)
                 row["with_flips"] += flips > 0
-                row["refilled_for_flips"] += int(r.qa.get("projection", {}).get("refilled_for_flips", 0))
+                row["refilled_for_flips"] += int(r.qa["projection"]["refilled_for_flips"])
                 worst = max(worst, flips)
                 for p in r.problems:  # by kind: the numbers left out
                     problems[re.sub(r"[-+]?\d[\d.]*", "#", p)] += 1
             row["failed"] += len(run.errors)
         out["sizes"][size] = {**row, "max_flipped": worst, "problems": dict(problems)}
         print(f"{size:7d} vertices: {row['registered']} registered ({row['failed']} failed), {row['passed']} passed QA, "
-              f"{row['with_flips']} with flipped triangles (max {worst}); problems {dict(problems)}", flush=True)
+              f"{row['with_flips']} with flipped triangles (max {worst}), {row['refilled_for_flips']} vertices refilled for flips; "
+              f"problems {dict(problems)}", flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1))
     if tmp is not None:
