@@ -13,6 +13,9 @@ vertices (median, p95, mean mm) and the issue's measurements (mean error, 95 % C
 
 - none; in sample (the model fitting its own training scans); the 5-fold mean (what the build stores);
 - the 5-fold mean averaged over left and right (mirrored); only the components beyond 2 standard errors;
+- the 5-fold offsets regressed on the shape (ridge, ``b`` of each training scan's in-sample fit -> its held-out
+  offsets; the ridge weight chosen by leave-one-out over the training scans), each test scan corrected by
+  the prediction from its own fitted ``b``: whether the per-scan spread (not only the mean) is predictable;
 - the test scans' own mean error (an oracle: what a perfect bias estimate could give, not usable).
 
 (The adopted way, the correction applied to the landmarks the second warp holds, is ``fit``'s default:
@@ -50,14 +53,16 @@ SEVEN = ("stature", "biacromial_breadth", "arm_length", "trochanterion_height", 
          "hip_girth")
 
 
-def evaluate(asset, offsets: np.ndarray, fits: dict, data: Path, frame) -> dict:
-    """Landmark error and measurement error of the test fits with ``offsets`` (L, 3) m applied to their output."""
-    with_offsets = dataclasses.replace(asset, landmark_offsets=offsets.astype(np.float32))
+def evaluate(asset, offsets, fits: dict, data: Path, frame) -> dict:
+    """Landmark error and measurement error of the test fits with ``offsets`` (L, 3) m applied to their output
+    (or {scan id: (L, 3)}, one per scan)."""
     jac = PosedJacobians(asset)
     faces = asset.faces.astype(np.int64)
     names = [str(n) for n in asset.landmark_names]
     errs, meas = [], {}
     for sid, r in sorted(fits.items()):
+        off = offsets[sid] if isinstance(offsets, dict) else offsets
+        with_offsets = dataclasses.replace(asset, landmark_offsets=off.astype(np.float32))
         gt = bf.truth(data, sid, frame)
         lm = apply_offsets(with_offsets, jac, r.shape, r.pose, r.rotation, r.scale, r.landmarks_canonical,
                            SurfaceQuery(r.vertices_canonical, faces, 1))
@@ -69,6 +74,35 @@ def evaluate(asset, offsets: np.ndarray, fits: dict, data: Path, frame) -> dict:
             meas.setdefault(k, []).append(1000 * (m[k] - t[k]))
     e = np.concatenate(errs)
     return {"landmarks_mm": bf.stats(e), "measurements": bf.error_table(meas)}
+
+
+def shape_regressed(names: list[str], folds: np.ndarray, b_train: np.ndarray, b_test: dict,
+                    ridge=(0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0)) -> dict:
+    """{scan id: (L, 3) offsets} predicted from each test scan's shape: a ridge regression of the training
+    scans' held-out offsets ``folds`` (n, L, 3) on their shapes ``b_train`` (n, t) (sigma), the weight of
+    ``ridge`` with the lowest leave-one-out error; missing (NaN) offsets take the landmark's mean."""
+    n = len(folds)
+    y = np.where(np.isfinite(folds), folds, mean_offsets(names, folds)[None]).reshape(n, -1)
+    x = b_train - b_train.mean(axis=0)
+    yc = y - y.mean(axis=0)
+    best = None
+    for lam in ridge:
+        hat = x @ np.linalg.solve(x.T @ x + lam * np.eye(x.shape[1]), x.T)
+        loo = ((yc - hat @ yc) / (1.0 - np.diag(hat))[:, None]) ** 2
+        if best is None or loo.mean() < best[0]:
+            best = (loo.mean(), lam)
+    lam = best[1]
+    w = np.linalg.solve(x.T @ x + lam * np.eye(x.shape[1]), x.T @ yc)
+    print(f"shape regression: ridge {lam} (leave-one-out mean square {best[0] * 1e6:.2f} mm^2, "
+          f"the mean alone {(yc ** 2).mean() * 1e6 * n / (n - 1):.2f} mm^2)")
+    mean = mean_offsets(names, folds)
+    tips = np.isin(names, SCAN_FOUND)
+    out = {}
+    for sid, b in b_test.items():
+        pred = mean + ((b - b_train.mean(axis=0)) @ w).reshape(len(names), 3)
+        pred[tips] = 0.0
+        out[sid] = pred
+    return out
 
 
 def main(argv=None) -> int:
@@ -107,19 +141,23 @@ def main(argv=None) -> int:
             mirrored[j] = mirrored[i] * flip
     se = np.nanstd(folds, axis=0, ddof=1) / np.sqrt(len(folds))
     significant = np.where(np.abs(kfold) > 2 * se, kfold, 0.0)
+    regressed = shape_regressed(names, folds, np.stack([train[s].shape for s in sorted(info["per_scan_mm"])]),
+                                {s: r.shape for s, r in test.items()})
     oracle = mean_offsets(names, np.stack([scan_offsets(asset, jac, r, bf.truth(args.data, s, frame)["landmarks_canonical"])
                                            for s, r in test.items()]))
     variants = {"none": np.zeros_like(kfold), "in sample": in_sample, "5-fold mean (stored)": kfold,
                 "5-fold, left/right averaged": mirrored, "5-fold, beyond 2 standard errors only": significant,
+                "5-fold, regressed on the shape (ridge)": regressed,
                 "oracle: the test scans' own mean error": oracle}
     out = {}
     corr = {k: [round(float(np.corrcoef(v[~tips, c], oracle[~tips, c])[0, 1]), 2) for c in range(3)]
-            for k, v in variants.items() if k not in ("none",)}
+            for k, v in variants.items() if k not in ("none",) and not isinstance(v, dict)}
     print(f"{'offsets':40s} {'|offset| mm':>11s} {'corr x,y,z with the test error':>32s}   landmarks median/p95/mean  "
           + "  ".join(SEVEN))
     for label, off in variants.items():
         res = evaluate(asset, off, test, args.data, frame)
-        size = float(np.linalg.norm(off[~tips], axis=1).mean() * 1000)
+        stack = np.stack(list(off.values())) if isinstance(off, dict) else off[None]
+        size = float(np.linalg.norm(stack[:, ~tips], axis=2).mean() * 1000)
         out[label] = {**res, "mean_offset_mm": round(size, 2), "correlation_with_test_error": corr.get(label)}
         lm, m = res["landmarks_mm"], res["measurements"]
         print(f"{label:40s} {size:11.2f} {str(corr.get(label, '')):>32s}   {lm['median']:.2f}/{lm['p95']:.2f}/{lm['mean']:.2f}  "
