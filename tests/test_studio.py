@@ -365,3 +365,35 @@ def test_opposite_swing_phase_counts_as_mirrored_swing(asset):
     assert expected.sum() >= 5 and list(np.flatnonzero(acc.swings_mirrored)) == list(np.flatnonzero(expected))
     assert acc.swapped_frames == 0 and acc.limb_swapped_frames < acc.swing_mirrored_frames  # the crossed assignment
     assert joint_accuracy(true, names, true, names, "offset").swing_mirrored_frames == 0   # sees only some of them
+
+
+def _hull_of(seq, erase_legs_in: int | None = None):
+    """The first frame's visual hull of ``seq`` from its true masks; with ``erase_legs_in`` that camera's
+    mask loses everything below the middle of its person's box (legs that camera misses)."""
+    from tracking.initialise import visual_hull
+    from tracking.silhouette import Silhouette, outline
+
+    cams = list(load_calibration(seq).values())
+    sils = []
+    for k, cam in enumerate(cams):
+        mask = cv2.imread(str(sorted((seq / "masks" / cam.name).iterdir())[0]), cv2.IMREAD_GRAYSCALE)
+        mask = np.where(mask > 127, 255, 0).astype(np.uint8)
+        if k == erase_legs_in:
+            ys = np.nonzero(mask)[0]
+            mask[(ys.min() + ys.max()) // 2:] = 0
+        contours, bbox, area = outline(mask)
+        sils.append(Silhouette(mask, contours, bbox, area, 20.0))
+    return visual_hull(cams, sils, np.array([0.0, 0.0, 1.0]))
+
+
+def test_legs_one_camera_misses_do_not_shorten_the_start(tmp_path):
+    """A camera whose silhouette lacks the legs (trousers of the floor's hue taken for shadow) lifted the
+    first frame's foot estimate (the highest of the cameras') and the start's height with it; with the other
+    camera seeing the feet on the floor they are put there (``initialise.visual_hull``)."""
+    seq = synth_sequence(load_asset("default"), tmp_path / "seq", SynthConfig(cams=2, frames=1, res=(320, 240), seed=3,
+                                                                                motion="walk"))
+    gt = np.load(seq / "gt.npz")
+    true = float(gt["vertices"][0][:, 2].max() - gt["vertices"][0][:, 2].min())
+    whole, missing = _hull_of(seq), _hull_of(seq, erase_legs_in=0)
+    assert abs(missing.height - true) < 0.03, (missing.height, true)
+    assert abs(missing.top - whole.top) < 0.01  # the head top is the same

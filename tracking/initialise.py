@@ -16,15 +16,25 @@ from .arms import half_masks, search_arms, silhouette_mismatch
 from .body import BodyModel, standing_pose
 from .cameras import Camera, horizontal_basis
 from .config import TrackConfig
+from .floorcheck import MIN_HEIGHT_M
 from .fit import Fitter
 from .silhouette import Silhouette
+
+
+# the floor: the plane through the world origin perpendicular to up (the calibration convention of
+# ``tracking.floorcheck``), used when every camera is at least ``floorcheck.MIN_HEIGHT_M`` above it; a
+# camera sees the feet on it when its foot estimate lies within this band about it (m), and a camera whose
+# estimate lies more than MISSED_LEGS_M above it then misses the legs
+FEET_ON_FLOOR_M = (-0.25, 0.05)
+MISSED_LEGS_M = 0.1
 
 
 @dataclass(frozen=True)
 class Hull:
     """Where the silhouettes put the person: ``centre`` (3,) of the carved visual hull (m, world), ``top``
     (head top along the up axis, m) and an estimate of the ``height`` (m; the feet are less certain: a
-    two-camera hull reaches below the floor, rays through the lowest pixel pass off-axis feet)."""
+    two-camera hull reaches below the floor, rays through the lowest pixel pass off-axis feet, and legs
+    one camera misses lift its estimate: ``visual_hull`` then puts them on the floor)."""
 
     centre: np.ndarray
     top: float
@@ -32,7 +42,16 @@ class Hull:
 
 
 def visual_hull(cams: list[Camera], sils: list[Silhouette | None], up: np.ndarray, cell: float = 0.03) -> Hull | None:
-    """The person's ``Hull`` from the silhouettes seen along ``up`` (3,), or None when they do not meet."""
+    """The person's ``Hull`` from the silhouettes seen along ``up`` (3,), or None when they do not meet.
+
+    The feet: each camera's ray through its silhouette's lowest pixel, where it passes the vertical line
+    through the hull centre, estimates them; the highest estimate (at least the hull's lowest voxel) is the
+    bottom, except when, with a usable floor, one camera sees the feet on it (``FEET_ON_FLOOR_M``) and the
+    bottom lies more than ``MISSED_LEGS_M`` above it: that camera's silhouette lacks the legs (trousers of
+    the floor's hue taken for shadow, or below the colour threshold), and the feet are put on the floor.
+    That is 4 of the 180 sequences of ``scripts/eval_tracking_suite.py`` (seeds 0 and 9000), whose starts
+    were 0.13-0.72 m short (the shape then started that much short and the track never recovered it), and
+    no other."""
     used = [(c, s) for c, s in zip(cams, sils) if s is not None and not s.empty]
     if not used:
         return None
@@ -93,6 +112,10 @@ def visual_hull(cams: list[Camera], sils: list[Silhouette | None], up: np.ndarra
                 out.append(float((c.centre + (b_ * e_ - d_) / den * d) @ up))
     top = float(np.median(tops)) if tops else float(h.max())
     bottom = max(float(h.min()), float(np.max(bottoms)) if bottoms else float(h.min()))
+    floor_usable = min(float(c.centre @ up) for c in cams) >= MIN_HEIGHT_M
+    feet_on_floor = floor_usable and bool(bottoms) and FEET_ON_FLOOR_M[0] <= min(bottoms) <= FEET_ON_FLOOR_M[1]
+    if feet_on_floor and bottom > MISSED_LEGS_M:
+        bottom = 0.0  # the floor's height
     return Hull(centre, top, top - bottom)
 
 
