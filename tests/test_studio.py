@@ -397,3 +397,4 @@ def test_legs_one_camera_misses_do_not_shorten_the_start(tmp_path):
     whole, missing = _hull_of(seq), _hull_of(seq, erase_legs_in=0)
     assert abs(missing.height - true) < 0.03, (missing.height, true)
     assert abs(missing.top - whole.top) < 0.01  # the head top is the same
+    assert missing.legs_missed and not whole.legs_missed  # the start then takes the shape of the hull's height

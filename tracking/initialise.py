@@ -34,11 +34,13 @@ class Hull:
     """Where the silhouettes put the person: ``centre`` (3,) of the carved visual hull (m, world), ``top``
     (head top along the up axis, m) and an estimate of the ``height`` (m; the feet are less certain: a
     two-camera hull reaches below the floor, rays through the lowest pixel pass off-axis feet, and legs
-    one camera misses lift its estimate: ``visual_hull`` then puts them on the floor)."""
+    one camera misses lift its estimate: ``visual_hull`` then puts them on the floor and sets
+    ``legs_missed``)."""
 
     centre: np.ndarray
     top: float
     height: float
+    legs_missed: bool = False
 
 
 def visual_hull(cams: list[Camera], sils: list[Silhouette | None], up: np.ndarray, cell: float = 0.03) -> Hull | None:
@@ -114,9 +116,10 @@ def visual_hull(cams: list[Camera], sils: list[Silhouette | None], up: np.ndarra
     bottom = max(float(h.min()), float(np.max(bottoms)) if bottoms else float(h.min()))
     floor_usable = min(float(c.centre @ up) for c in cams) >= MIN_HEIGHT_M
     feet_on_floor = floor_usable and bool(bottoms) and FEET_ON_FLOOR_M[0] <= min(bottoms) <= FEET_ON_FLOOR_M[1]
-    if feet_on_floor and bottom > MISSED_LEGS_M:
+    missed = feet_on_floor and bottom > MISSED_LEGS_M
+    if missed:
         bottom = 0.0  # the floor's height
-    return Hull(centre, top, top - bottom)
+    return Hull(centre, top, top - bottom, missed)
 
 
 def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -171,7 +174,9 @@ def initialise(fitter: Fitter, model: BodyModel, views, sils, cams, up, shape, c
     """Best fitted standing-pose start (params, FitResult) for this frame, or None without silhouettes:
     every heading fitted briefly (pose only), then the ``init_candidates`` best of distinct headings each
     fitted with the shape, its arms searched (``arms.search_arms``) and refined; the best of those by
-    silhouette overlap. A brief fit's overlap ranks the headings poorly while an arm is raised or swung
+    silhouette overlap. When a camera misses the legs (``Hull.legs_missed``) this frame's silhouettes do
+    not inform the shape: it stays the one of the hull's height (fitted, those silhouettes shrank the
+    body again, 1.618 -> 1.438 m on c2-03-hop-studio of ``scripts/eval_tracking_suite.py``). A brief fit's overlap ranks the headings poorly while an arm is raised or swung
     (the standing start has it hanging), the two best are often each other's front/back reflection, and
     before the last refinement two candidates can still tie (dev-studio-2cam: 0.263 / 0.265 after the
     arm search, 0.271 / 0.214 after it, the second one right)."""
@@ -191,10 +196,11 @@ def initialise(fitter: Fitter, model: BodyModel, views, sils, cams, up, shape, c
         if len(kept) < config.init_candidates and all(_turn_deg(model, r.params, k.params, up) > 30.0 for k in kept):
             kept.append(r)
     finished = []
+    fit_shape = config.shape and not hull.legs_missed
     for r in kept:
-        r = fitter.fit(views, r.params, None, shape=config.shape, iterations=config.init_iterations)
+        r = fitter.fit(views, r.params, None, shape=fit_shape, iterations=config.init_iterations)
         r, _ = search_arms(fitter, model, views, cams, masks, r, n_it)
-        finished.append(fitter.fit(views, r.params, memory, shape=config.shape, iterations=config.init_iterations))
+        finished.append(fitter.fit(views, r.params, memory, shape=fit_shape, iterations=config.init_iterations))
     return min(finished, key=score)
 
 
