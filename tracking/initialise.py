@@ -27,6 +27,10 @@ from .silhouette import Silhouette
 # estimate lies more than MISSED_LEGS_M above it then misses the legs
 FEET_ON_FLOOR_M = (-0.25, 0.05)
 MISSED_LEGS_M = 0.1
+# when a camera misses the legs, the hull's height joins the shape memory with this weight per m^2 of rest
+# height (the memory's cost units, a frame's mean robust residual, px^2: a 5 cm change costs about what a
+# frame's whole residual does); 300 / 1000 / 3000 measured, docs/tracking.md
+HULL_HEIGHT_WEIGHT = 1000.0
 
 
 @dataclass(frozen=True)
@@ -134,15 +138,19 @@ def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return rodrigues(v / np.linalg.norm(v) * math.atan2(np.linalg.norm(v), c))
 
 
+def height_gradient(model: BodyModel) -> tuple[np.ndarray, float]:
+    """(d(rest height)/db (t,) in m per sigma, the mean body's rest height (m))."""
+    z = model.mean[:, 2]
+    top, bot = int(np.argmax(z)), int(np.argmin(z))
+    return model.basis_vt[top, 2] - model.basis_vt[bot, 2], float(z[top] - z[bot])
+
+
 def shape_for_height(model: BodyModel, height: float, limit: float = 2.5) -> np.ndarray:
     """Least-norm shape (t,) (sigma) whose rest height is ``height`` (the visual hull's, m)."""
     b = np.zeros(model.n_shape)
     if model.n_shape == 0:
         return b
-    z = model.mean[:, 2]
-    top, bot = int(np.argmax(z)), int(np.argmin(z))
-    g = model.basis_vt[top, 2] - model.basis_vt[bot, 2]  # d(height)/db
-    s0 = z[top] - z[bot]
+    g, s0 = height_gradient(model)
     if g @ g < 1e-12:
         return b
     return np.clip(g * (height - s0) / (g @ g), -limit, limit)
@@ -176,8 +184,11 @@ def initialise(fitter: Fitter, model: BodyModel, views, sils, cams, up, shape, c
     fitted with the shape, its arms searched (``arms.search_arms``) and refined; the best of those by
     silhouette overlap. When a camera misses the legs (``Hull.legs_missed``) this frame's silhouettes do
     not inform the shape: it stays the one of the hull's height (fitted, those silhouettes shrank the
-    body again, 1.618 -> 1.438 m on c2-03-hop-studio of ``scripts/eval_tracking_suite.py``). A brief fit's overlap ranks the headings poorly while an arm is raised or swung
-    (the standing start has it hanging), the two best are often each other's front/back reflection, and
+    body again, 1.618 -> 1.438 m on c2-03-hop-studio of ``scripts/eval_tracking_suite.py``), and the
+    start's height (the hull's; a re-initialisation's, the track's) joins the shape ``memory``
+    (``HULL_HEIGHT_WEIGHT``, along the height's gradient only), so the next frames' fits, whose memory would be empty, do not shrink it at once (1.618 -> 1.548 m at frame
+    2). A brief fit's overlap ranks the headings poorly while an arm is raised or swung (the standing
+    start has it hanging), the two best are often each other's front/back reflection, and
     before the last refinement two candidates can still tie (dev-studio-2cam: 0.263 / 0.265 after the
     arm search, 0.271 / 0.214 after it, the second one right)."""
     hull = visual_hull(cams, sils, up)
@@ -197,6 +208,9 @@ def initialise(fitter: Fitter, model: BodyModel, views, sils, cams, up, shape, c
             kept.append(r)
     finished = []
     fit_shape = config.shape and not hull.legs_missed
+    if hull.legs_missed and config.shape and memory is not None and model.n_shape:
+        g, _ = height_gradient(model)
+        memory.update(shape, HULL_HEIGHT_WEIGHT * np.outer(g, g))
     for r in kept:
         r = fitter.fit(views, r.params, None, shape=fit_shape, iterations=config.init_iterations)
         r, _ = search_arms(fitter, model, views, cams, masks, r, n_it)
