@@ -10,12 +10,14 @@ Pipelines take a *mapper*: ``mapper(fn, items)`` yields ``(index, result)`` pair
 
 A job whose worker process dies is retried up to ``retries`` times before it is reported as failed.
 Local workers never outlive the command: each one exits when its parent process dies (``PR_SET_PDEATHSIG``
-on Linux, else a watchdog thread that polls the parent's id), ignores Ctrl-C (the parent handles it), and
-an interrupted or abandoned map terminates its workers instead of waiting for their jobs to end.
+on Linux, else a watchdog thread that polls the parent's id), ignores Ctrl-C from its start (the parent
+handles it; ``ctrl_c_held``), and an interrupted or abandoned map terminates its workers instead of
+waiting for their jobs to end.
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import os
@@ -48,7 +50,42 @@ def _worker_init(parent_pid: int) -> None:
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = "1"
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # a terminal's Ctrl-C reaches the whole group; the parent acts
+    if hasattr(signal, "pthread_sigmask"):  # started with it held back (``ctrl_c_held``): now ignored, let go
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     exit_with_parent(parent_pid)
+
+
+@contextlib.contextmanager
+def ctrl_c_held() -> Iterator[None]:
+    """Ctrl-C held back while local workers are started, handed to the previous handler when the block ends
+    (by default a KeyboardInterrupt there).
+
+    Two holds, for the two races of a Ctrl-C that reaches the whole process group as workers start: the
+    signal is blocked in this thread, and a process started meanwhile inherits the block through fork and
+    exec, so a worker whose interpreter is still starting (before ``_worker_init`` makes it ignore the
+    signal) cannot die of it with a "Fatal Python error" traceback; and (in the main thread) the Python
+    handler only notes it, since another thread of this process (a BLAS pool) can take the signal and an
+    interrupt in the middle of a start would cut the data sent to the new worker (its "EOFError: Ran out
+    of input" traceback). multiprocessing's resource tracker, when it starts, *unblocks* the signal in
+    the calling thread: create the pool (whose queues start it) before, submit (which starts the workers)
+    inside. The mask part is a no-op where signal masks do not exist (Windows)."""
+    noted: list[int] = []
+    handler = None
+    if threading.current_thread() is threading.main_thread():
+        handler = signal.signal(signal.SIGINT, lambda signum, frame: noted.append(signum))
+    masked = hasattr(signal, "pthread_sigmask")
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT}) if masked else None
+    try:
+        yield
+    finally:
+        if masked:
+            signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+        if handler is not None:
+            signal.signal(signal.SIGINT, handler)
+    if noted and callable(handler):
+        handler(signal.SIGINT, None)
+    elif noted and handler == signal.SIG_DFL:
+        signal.raise_signal(signal.SIGINT)
 
 
 def exit_with_parent(parent_pid: int) -> None:
@@ -74,10 +111,10 @@ def exit_with_parent(parent_pid: int) -> None:
 def _terminate(pool: ProcessPoolExecutor) -> None:
     """Stop ``pool`` now: cancel the queued jobs and kill the running ones' workers."""
     processes = list(getattr(pool, "_processes", {}).values())  # no public API for this before Python 3.14
-    pool.shutdown(wait=False, cancel_futures=True)
-    for proc in processes:
+    for proc in processes:  # first: a worker still starting must not see its pipes closed (an EOFError traceback)
         if proc.is_alive():
             proc.kill()
+    pool.shutdown(wait=False, cancel_futures=True)
     for proc in processes:
         proc.join(timeout=5)
 
@@ -92,7 +129,8 @@ def process_map(workers: int, retries: int = 2) -> Mapper:
             pool = ProcessPoolExecutor(max_workers=min(workers, len(pending)), initializer=_worker_init,
                                        initargs=(os.getpid(),), mp_context=_spawn_context())
             try:
-                futures = {pool.submit(fn, items[i]): i for i in pending}
+                with ctrl_c_held():  # the submits start the workers
+                    futures = {pool.submit(fn, items[i]): i for i in pending}
                 pending = []
                 waiting = set(futures)
                 while waiting:
