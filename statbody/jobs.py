@@ -70,9 +70,8 @@ def ctrl_c_held() -> Iterator[None]:
     the calling thread: create the pool (whose queues start it) before, submit (which starts the workers)
     inside. The mask part is a no-op where signal masks do not exist (Windows)."""
     noted: list[int] = []
-    handler = None
-    if threading.current_thread() is threading.main_thread():
-        handler = signal.signal(signal.SIGINT, lambda signum, frame: noted.append(signum))
+    installed = threading.current_thread() is threading.main_thread()  # only it may set handlers
+    handler = signal.signal(signal.SIGINT, lambda signum, frame: noted.append(signum)) if installed else None
     masked = hasattr(signal, "pthread_sigmask")
     previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT}) if masked else None
     try:
@@ -80,8 +79,8 @@ def ctrl_c_held() -> Iterator[None]:
     finally:
         if masked:
             signal.pthread_sigmask(signal.SIG_SETMASK, previous)
-        if handler is not None:
-            signal.signal(signal.SIGINT, handler)
+        if installed:  # None: a handler set outside Python, which cannot be put back; the default then
+            signal.signal(signal.SIGINT, signal.SIG_DFL if handler is None else handler)
     if noted and callable(handler):
         handler(signal.SIGINT, None)
     elif noted and handler == signal.SIG_DFL:
