@@ -82,8 +82,9 @@ def shape_regressed(names: list[str], folds: np.ndarray, b_train: np.ndarray, b_
     scans' held-out offsets ``folds`` (n, L, 3) on their shapes ``b_train`` (n, t) (sigma), the weight of
     ``ridge`` with the lowest leave-one-out error; missing (NaN) offsets take the landmark's mean."""
     n = len(folds)
-    y = np.where(np.isfinite(folds), folds, mean_offsets(names, folds)[None]).reshape(n, -1)
-    x = b_train - b_train.mean(axis=0)
+    mean, b_mean = mean_offsets(names, folds), b_train.mean(axis=0)
+    y = np.where(np.isfinite(folds), folds, mean[None]).reshape(n, -1)
+    x = b_train - b_mean
     yc = y - y.mean(axis=0)
     best = None
     for lam in ridge:
@@ -95,11 +96,10 @@ def shape_regressed(names: list[str], folds: np.ndarray, b_train: np.ndarray, b_
     w = np.linalg.solve(x.T @ x + lam * np.eye(x.shape[1]), x.T @ yc)
     print(f"shape regression: ridge {lam} (leave-one-out mean square {best[0] * 1e6:.2f} mm^2, "
           f"the mean alone {(yc ** 2).mean() * 1e6 * n / (n - 1):.2f} mm^2)")
-    mean = mean_offsets(names, folds)
     tips = np.isin(names, SCAN_FOUND)
     out = {}
     for sid, b in b_test.items():
-        pred = mean + ((b - b_train.mean(axis=0)) @ w).reshape(len(names), 3)
+        pred = mean + ((b - b_mean) @ w).reshape(len(names), 3)
         pred[tips] = 0.0
         out[sid] = pred
     return out

@@ -28,13 +28,19 @@ from .cameras import Camera, CameraStack, estimate_up
 MIN_HEIGHT_M = 0.5
 
 
+def floor_usable(cameras: list[Camera], up: np.ndarray) -> bool:
+    """Whether the floor convention (the plane through the origin perpendicular to ``up`` (3,)) can hold for
+    these cameras: every one at least ``MIN_HEIGHT_M`` above it."""
+    return min(float(c.centre @ up) for c in cameras) >= MIN_HEIGHT_M
+
+
 class FloorCheck:
     """Floor points of the cameras' pixels and the cross-view background test (module doc)."""
 
     def __init__(self, cameras: list[Camera], max_range_m: float = 25.0):
         self.cameras = list(cameras)
         self.up = estimate_up(self.cameras)
-        self.usable = min(float(c.centre @ self.up) for c in self.cameras) >= MIN_HEIGHT_M
+        self.usable = floor_usable(self.cameras, self.up)
         self.stack = CameraStack(self.cameras)
         self.max_range = max_range_m
         self._floor: dict[int, np.ndarray] = {}

@@ -17,12 +17,12 @@ from .body import BodyModel, standing_pose
 from .cameras import Camera, horizontal_basis
 from .config import TrackConfig
 from .fit import Fitter
-from .floorcheck import MIN_HEIGHT_M
+from .floorcheck import floor_usable
 from .silhouette import Silhouette
 
 
 # the floor: the plane through the world origin perpendicular to up (the calibration convention of
-# ``tracking.floorcheck``), used when every camera is at least ``floorcheck.MIN_HEIGHT_M`` above it; a
+# ``tracking.floorcheck``), used where ``floorcheck.floor_usable``; a
 # camera sees the feet on it when its foot estimate lies within this band about it (m), and a camera whose
 # estimate lies more than MISSED_LEGS_M above it then misses the legs
 FEET_ON_FLOOR_M = (-0.25, 0.05)
@@ -118,8 +118,7 @@ def visual_hull(cams: list[Camera], sils: list[Silhouette | None], up: np.ndarra
                 out.append(float((c.centre + (b_ * e_ - d_) / den * d) @ up))
     top = float(np.median(tops)) if tops else float(h.max())
     bottom = max(float(h.min()), float(np.max(bottoms)) if bottoms else float(h.min()))
-    floor_usable = min(float(c.centre @ up) for c in cams) >= MIN_HEIGHT_M
-    feet_on_floor = floor_usable and bool(bottoms) and FEET_ON_FLOOR_M[0] <= min(bottoms) <= FEET_ON_FLOOR_M[1]
+    feet_on_floor = floor_usable(cams, up) and bool(bottoms) and FEET_ON_FLOOR_M[0] <= min(bottoms) <= FEET_ON_FLOOR_M[1]
     missed = feet_on_floor and bottom > MISSED_LEGS_M
     if missed:
         bottom = 0.0  # the floor's height
