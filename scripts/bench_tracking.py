@@ -6,7 +6,8 @@ run, the bare distance transforms of each frame's silhouettes: the signed exact 
 ``DIST_MASK_PRECISE``) of the full frame per camera (the reference of the speed target), one plain
 unsigned OpenCV ``distanceTransform`` per full frame, and on the tracker's crops the exact EDT, the 5x5
 chamfer EDT and the Fast Marching Method (scikit-fmm); and the segmentation of the same frames in the
-same boxes without the studio model (no gain, no shadow test: plain subtraction), beside the tracker's.
+same boxes without the studio model (no gain, no shadow test: plain subtraction), beside the tracker's. The
+first frame's start (the initialisation's search) is timed apart: it is not steady-state tracking.
 
 The frames are tracked ``--repeat`` times (a fresh tracker each time) and the repeat with the lowest
 median total is reported, with every repeat's median beside it. Everything runs on one core (OpenCV and BLAS limited to one thread). Both wall-clock and CPU time
@@ -101,16 +102,19 @@ def plain_segmentation_ms(tracker: Tracker, images: dict, rois: dict) -> float:
     return c.cpu
 
 
-def run_once(tracker: Tracker, decoded: list, margin: int, fmm_frames: int) -> tuple[dict, dict, dict]:
-    """Track the decoded frames once: per stage the wall and CPU ms of every tracked frame, and the bare
-    distance transforms and plain segmentation of the same frames."""
+def run_once(tracker: Tracker, decoded: list, margin: int, fmm_frames: int) -> tuple[dict, dict, dict, list]:
+    """Track the decoded frames once: per stage the wall and CPU ms of every tracked frame, the bare
+    distance transforms and plain segmentation of the same frames, and the total CPU ms of each start."""
     wall = {s: [] for s in STAGES}
     cpu = {s: [] for s in STAGES}
     bare = {}
+    starts = []
     with threadpool_limits(limits=1):
         for images in decoded:
             rois = dict(tracker.rois)
             fr = tracker.process(images)
+            if fr.status == "initialised":
+                starts.append(fr.timings["total_cpu"])
             if fr.status != "tracked":  # initialisation and lost frames are not steady-state tracking
                 continue
             for s in STAGES:
@@ -120,7 +124,7 @@ def run_once(tracker: Tracker, decoded: list, margin: int, fmm_frames: int) -> t
             for k, v in bare_transforms(sils, margin, len(cpu["total"]) <= fmm_frames).items():
                 bare.setdefault(k, []).append(v)
             bare.setdefault("plain_segmentation", []).append(plain_segmentation_ms(tracker, images, rois))
-    return wall, cpu, bare
+    return wall, cpu, bare, starts
 
 
 def main(argv=None) -> int:
@@ -149,7 +153,8 @@ def main(argv=None) -> int:
     asset = load_asset("default")
     runs = [run_once(Tracker(asset, rig, config), decoded, config.margin_px, args.fmm_frames) for _ in range(args.repeat)]
     totals = [float(np.median(r[1]["total"])) for r in runs]
-    wall, cpu, bare = runs[int(np.argmin(totals))]  # the least disturbed repeat
+    wall, cpu, bare, _ = runs[int(np.argmin(totals))]  # the least disturbed repeat
+    first_start = min(r[3][0] for r in runs) if all(r[3] for r in runs) else None  # the least disturbed
     med_wall = {s: float(np.median(v)) for s, v in wall.items()}
     med_cpu = {s: float(np.median(v)) for s, v in cpu.items()}
     med_bare = {k: float(np.median(v)) for k, v in bare.items()}
@@ -162,6 +167,7 @@ def main(argv=None) -> int:
         "total_ms_cpu_mean": float(np.mean(cpu["total"])),
         "total_ms_cpu_p95": float(np.percentile(cpu["total"], 95)),
         "total_ms_cpu_max": float(np.max(cpu["total"])),
+        "first_start_ms_cpu": first_start,
         "fps_median_cpu": 1000.0 / med_cpu["total"],
         "fps_median_wall": 1000.0 / med_wall["total"],
         "bare_cpu_ms_median": med_bare,
@@ -182,6 +188,8 @@ def main(argv=None) -> int:
     print(f"  median total CPU ms of each repeat: {', '.join(f'{t:.2f}' for t in totals)} (the lowest reported)")
     print(f"  total CPU ms per frame: mean {out['total_ms_cpu_mean']:.2f}, 95th percentile {out['total_ms_cpu_p95']:.2f}, "
           f"max {out['total_ms_cpu_max']:.2f} (frames with an arm re-search cost more)")
+    if first_start is not None:
+        print(f"  the first frame's start (initialisation, not in the figures above): {first_start:.0f} ms CPU (lowest of the repeats)")
     print(f"  plain subtraction (no gain, no shadow test) of the same frames in the same boxes {med_bare['plain_segmentation']:7.2f}"
           f"   silhouettes / this = {med_cpu['silhouette'] / med_bare['plain_segmentation']:.2f}")
     print("  bare distance transforms of the same silhouettes (CPU ms per frame, all cameras):")

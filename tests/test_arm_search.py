@@ -1,5 +1,6 @@
-"""The arm check's search (tracking/arms.py): both arms swung the wrong way are brought back (the gain is
-asked of the whole search, not of each arm), the truth is left alone."""
+"""The limb search (tracking/arms.py): both arms swung the wrong way are brought back (the gain is asked of
+the whole search, not of each arm), a leg on the wrong side of the stride too (the start's leg search),
+the truth is left alone."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import pytest
 
 from formats import load_asset
 from tracking.accuracy import joint_accuracy
-from tracking.arms import half_masks, mirrored_swing, search_arms, silhouette_mismatch
+from tracking.arms import SEARCH_GAIN, half_masks, leg_variants, mirrored_swing, search_arms, search_legs, silhouette_mismatch
 from tracking.body import BodyModel
 from tracking.config import TrackConfig
 from tracking.fit import Fitter
@@ -37,6 +38,12 @@ def stride(tmp_path_factory):
     return asset, model, Fitter(model, config.fit), views, rig.cameras, half_masks(sils), true, j[f:f + 1], names
 
 
+def _error(stride, params) -> float:
+    """Mean joint error (mm) of ``params`` against the stride frame's true joints."""
+    asset, model, *_, joints, names = stride
+    return joint_accuracy(model.kinematics(params).pos[None], asset.joint_names, joints, names, "exact").mean_mm
+
+
 def _search(stride, start):
     """The arm check's search (its settings) from a short fit of ``start``: (mismatch before, after,
     joint error mm before, after, whether the fit was kept)."""
@@ -44,13 +51,19 @@ def _search(stride, start):
     config = TrackConfig()
     res = fitter.fit(views, start, None, shape=False, iterations=config.recheck_iterations)
     before = silhouette_mismatch(fitter, res.params, cams, masks)
-    best, after = search_arms(fitter, model, views, cams, masks, res, config.recheck_iterations, gain=0.85, score=before,
-                              mirror=True, screen=config.recheck_screen)
+    best, after = search_arms(fitter, model, views, cams, masks, res, config.recheck_iterations, gain=SEARCH_GAIN,
+                              score=before, mirror=True, screen=config.recheck_screen)
+    return before, after, _error(stride, res.params), _error(stride, best.params), best is res
 
-    def error(p):
-        return joint_accuracy(model.kinematics(p).pos[None], asset.joint_names, joints, names, "exact").mean_mm
 
-    return before, after, error(res.params), error(best.params), best is res
+def _search_legs(stride, start):
+    """The start's leg search (its settings) from a short fit of ``start``: as ``_search``."""
+    asset, model, fitter, views, cams, masks, *_ = stride
+    n_it = TrackConfig().init_iterations // 2
+    res = fitter.fit(views, start, None, shape=False, iterations=n_it)
+    best, after = search_legs(fitter, model, views, cams, masks, res, n_it)
+    return (silhouette_mismatch(fitter, res.params, cams, masks), after, _error(stride, res.params),
+            _error(stride, best.params), best is res)
 
 
 def test_the_truth_is_kept(stride):
@@ -63,3 +76,17 @@ def test_both_arms_swung_the_wrong_way_come_back(stride):
     assert not kept and after < 0.85 * before
     assert err0 > 50.0 and err1 < 25.0, (err0, err1)  # measured: 62.0 -> 15.3 mm
 
+
+
+def test_the_start_leg_search_keeps_the_truth(stride):
+    *_, kept = _search_legs(stride, stride[6])
+    assert kept
+
+
+def test_a_leg_on_the_wrong_side_of_the_stride_comes_back(stride):
+    model, true = stride[1], stride[6]
+    # the worst of each leg placed as the front or the rear leg of a stride: the wrong side for one of them
+    start = max((leg_variants(model, true, leg)[k] for leg in range(2) for k in (1, 2)), key=lambda p: _error(stride, p))
+    before, after, err0, err1, kept = _search_legs(stride, start)
+    assert not kept and after < SEARCH_GAIN * before
+    assert err0 > 20.0 and err1 < 12.0, (err0, err1)  # mean over the 17 joints, one leg wrong: measured 28.6 -> 8.0 mm

@@ -1,8 +1,10 @@
-"""The arm search: an arm swung the wrong way (forward for backward) or hidden in front of the torso is a
-local minimum of the contour terms, not of the silhouette overlap. ``search_arms`` fits each arm from a few
-placements and keeps what overlaps the observed silhouettes clearly better; ``recheck_arms`` runs it during
-tracking when the overlap has become worse than in recent frames (then both arms swung the other way too,
-and every arm) or an arm lies outside the silhouettes (that arm)."""
+"""The limb search: an arm swung the wrong way (forward for backward) or hidden in front of the torso, or a
+leg on the wrong side of a stride, is a local minimum of the contour terms, not of the silhouette overlap.
+``search_arms`` fits each arm from a few placements and keeps what overlaps the observed silhouettes clearly
+better; ``recheck_arms`` runs it during tracking when the overlap has become worse than in recent frames
+(then both arms swung the other way too, and every arm) or an arm lies outside the silhouettes (that arm).
+``search_legs`` does the same for the legs, at the start only (``initialise``): during tracking it made
+hops and a zombie walk worse (docs/tracking.md)."""
 
 from __future__ import annotations
 
@@ -15,6 +17,8 @@ from .body import BodyModel, lowering_sign, posed_joints, standing_pose
 from .cameras import Camera
 from .contour import rasterise
 from .fit import Fitter
+
+SEARCH_GAIN = 0.85  # a search's outcome is kept when its mismatch is below this times the fit's
 
 
 def recheck_arms(fitter: Fitter, model: BodyModel, views, sils, cams, res, memory, shape_on: bool,
@@ -35,7 +39,7 @@ def recheck_arms(fitter: Fitter, model: BodyModel, views, sils, cams, res, memor
     if not rose:
         arms = [a for a, v in enumerate(arms_out) if v > outside]
     if arms is None or arms:
-        best, best_score = search_arms(fitter, model, views, cams, masks, res, iterations, gain=0.85, score=score,
+        best, best_score = search_arms(fitter, model, views, cams, masks, res, iterations, gain=SEARCH_GAIN, score=score,
                                        mirror=rose, screen=screen, arms=arms)
         if best is not res:
             res, score = fitter.fit(views, best.params, memory, shape=shape_on), best_score
@@ -63,20 +67,45 @@ def search_arms(fitter: Fitter, model: BodyModel, views, cams, masks, res, itera
         sc = silhouette_mismatch(fitter, r.params, cams, masks)
         if sc < best_score:
             best, best_score = r, sc
-    rest = max((iterations or fitter.config.iterations) - screen, 1) if screen else iterations
     for arm in range(len(model.roles.arms)) if arms is None else arms:
-        trials = arm_variants(model, best.params, arm)
-        if screen:  # a few steps from every variant, the rest only from the one that overlaps best
-            fits = [fitter.fit(views, t, None, shape=False, iterations=screen) for t in trials]
-            scores = [silhouette_mismatch(fitter, r.params, cams, masks) for r in fits]
-            trials = [fits[int(np.argmin(scores))].params]
-        for trial in trials:
-            r = fitter.fit(views, trial, None, shape=False, iterations=rest)
-            sc = silhouette_mismatch(fitter, r.params, cams, masks)
-            if sc < best_score:
-                best, best_score = r, sc
+        best, best_score = _fit_variants(fitter, views, cams, masks, best, best_score,
+                                         arm_variants(model, best.params, arm), iterations, screen)
     if best_score >= gain * start_score:
         return res, start_score
+    return best, best_score
+
+
+def search_legs(fitter: Fitter, model: BodyModel, views, cams, masks, res, iterations: int | None,
+                gain: float = SEARCH_GAIN):
+    """Each leg in turn fitted (pose only, ``iterations``) from each of its ``leg_variants``; the outcome
+    (FitResult, ``silhouette_mismatch``) when its mismatch is below ``gain`` times that of ``res``, else
+    ``res``. For the start: a leg on the wrong side of the stride there stays wrong for frames
+    (c2-06-walk1-studio of ``scripts/eval_tracking_suite.py``: frames 1-7, ankle 0.6 m off)."""
+    best = res
+    best_score = start_score = silhouette_mismatch(fitter, res.params, cams, masks)
+    for leg in range(len(model.roles.legs)):
+        best, best_score = _fit_variants(fitter, views, cams, masks, best, best_score,
+                                         leg_variants(model, best.params, leg), iterations)
+    if best_score >= gain * start_score:
+        return res, start_score
+    return best, best_score
+
+
+def _fit_variants(fitter: Fitter, views, cams, masks, best, best_score: float, trials: list[np.ndarray],
+                  iterations: int | None, screen: int = 0):
+    """The lowest-mismatch of ``best`` (its ``best_score``) and the pose-only fits from ``trials`` (each
+    (P,)): each fitted for ``iterations`` (None = the fitter's), or with ``screen`` > 0 each for
+    ``screen`` steps and only the best-overlapping one for the rest. Returns (FitResult, mismatch)."""
+    if screen:  # a few steps from every variant, the rest only from the one that overlaps best
+        fits = [fitter.fit(views, t, None, shape=False, iterations=screen) for t in trials]
+        scores = [silhouette_mismatch(fitter, r.params, cams, masks) for r in fits]
+        trials = [fits[int(np.argmin(scores))].params]
+        iterations = max((iterations or fitter.config.iterations) - screen, 1)
+    for trial in trials:
+        r = fitter.fit(views, trial, None, shape=False, iterations=iterations)
+        sc = silhouette_mismatch(fitter, r.params, cams, masks)
+        if sc < best_score:
+            best, best_score = r, sc
     return best, best_score
 
 
@@ -195,5 +224,33 @@ def arm_variants(model: BodyModel, params: np.ndarray, arm: int) -> list[np.ndar
         p = pose.copy()
         p[s, 0] += fwd
         p[s, 2] += lowers * side  # negative: raise the arm sideways
+        out.append(p)
+    return [_clipped_params(model, params, p, shape) for p in out]
+
+
+def leg_variants(model: BodyModel, params: np.ndarray, leg: int) -> list[np.ndarray]:
+    """Copies of ``params`` with leg ``leg`` (index into ``model.roles.legs``) placed another way, the hip's
+    spread and turn kept: straight, as the front leg of a stride (hip flexed 0.5 rad, knee bent 0.3), the
+    rear leg (hip extended 0.4, knee bent 0.6), the swing leg (hip flexed 0.4, knee bent 1.2), and from
+    where it is with the knee straight and bent 0.8 rad more. Flexion is about the knee's widest
+    joint-limit axis, in the sense of its larger limit (the knee's and the hip's), so no axis convention is
+    assumed."""
+    asset = model.asset
+    hip, knee = model.roles.legs[leg][:2]
+    lim = asset.joint_dof_limits
+    axis = int(np.argmax(lim[knee, :, 1] - lim[knee, :, 0]))
+    kbend = 1.0 if abs(lim[knee, axis, 1]) > abs(lim[knee, axis, 0]) else -1.0
+    hflex = 1.0 if abs(lim[hip, axis, 1]) > abs(lim[hip, axis, 0]) else -1.0
+    pose, shape, _ = _arm_start(model, params)
+    out = []
+    for h, k in ((0.0, 0.0), (0.5, 0.3), (-0.4, 0.6), (0.4, 1.2)):
+        p = pose.copy()
+        p[knee] = 0.0
+        p[hip, axis] = hflex * h
+        p[knee, axis] = kbend * k
+        out.append(p)
+    for k in (0.0, pose[knee, axis] + kbend * 0.8):
+        p = pose.copy()
+        p[knee, axis] = k
         out.append(p)
     return [_clipped_params(model, params, p, shape) for p in out]

@@ -29,6 +29,7 @@ class TrackConfig:
     freeze_shape_after: stop updating the shape after this many frames (None = never).
     init_iterations: fit steps of each first-frame start; init_headings: headings tried at the first frame;
         init_candidates: the best this many of them (distinct by > 30 degrees) are fitted with the shape.
+        init_leg_search: then each candidate's legs are searched too (``arms.search_legs``).
     lost_px: a frame whose mean contour error exceeds this (px) is flagged "poor".
     reinit_after: this many poor frames in a row re-initialise (the search competes with the tracked fit);
         reinit_backoff_max: each attempt that leaves the track poor doubles the streak the next one
@@ -81,6 +82,7 @@ class TrackConfig:
     init_iterations: int = 30
     init_headings: int = 8
     init_candidates: int = 3
+    init_leg_search: bool = True
     lost_px: float = 5.0
     reinit_after: int = 3
     reinit_backoff_max: int = 48
