@@ -76,13 +76,13 @@ def search_arms(fitter: Fitter, model: BodyModel, views, cams, masks, res, itera
 
 
 def search_legs(fitter: Fitter, model: BodyModel, views, cams, masks, res, iterations: int | None,
-                gain: float = SEARCH_GAIN):
+                gain: float = SEARCH_GAIN, score: float | None = None):
     """Each leg in turn fitted (pose only, ``iterations``) from each of its ``leg_variants``; the outcome
-    (FitResult, ``silhouette_mismatch``) when its mismatch is below ``gain`` times that of ``res``, else
-    ``res``. For the start: a leg on the wrong side of the stride there stays wrong for frames
+    (FitResult, ``silhouette_mismatch``) when its mismatch is below ``gain`` times that of ``res``
+    (``score``, when known), else ``res``. For the start: a leg on the wrong side of the stride there stays wrong for frames
     (c2-06-walk1-studio of ``scripts/eval_tracking_suite.py``: frames 1-7, ankle 0.6 m off)."""
     best = res
-    best_score = start_score = silhouette_mismatch(fitter, res.params, cams, masks)
+    best_score = start_score = silhouette_mismatch(fitter, res.params, cams, masks) if score is None else score
     for leg in range(len(model.roles.legs)):
         best, best_score = _fit_variants(fitter, views, cams, masks, best, best_score,
                                          leg_variants(model, best.params, leg), iterations)

@@ -182,8 +182,8 @@ def initialise(fitter: Fitter, model: BodyModel, views, sils, cams, up, shape, c
     every heading fitted briefly (pose only), then the ``init_candidates`` best of distinct headings each
     fitted with the shape, its arms searched (``arms.search_arms``), then its legs (``arms.search_legs``;
     not when a camera misses the legs: those silhouettes do not show where they are) and refined; the
-    best of those by silhouette overlap. When a camera misses the legs (``Hull.legs_missed``) this frame's silhouettes do
-    not inform the shape: it stays the one of the hull's height (fitted, those silhouettes shrank the
+    best of those by silhouette overlap. When a camera misses the legs (``Hull.legs_missed``) this
+    frame's silhouettes do not inform the shape: it stays the one of the hull's height (fitted, those silhouettes shrank the
     body again, 1.618 -> 1.438 m on c2-03-hop-studio of ``scripts/eval_tracking_suite.py``), and the
     start's height (the hull's; a re-initialisation's, the track's) joins the shape ``memory``
     (``HULL_HEIGHT_WEIGHT``, along the height's gradient only), so the first tracked frames do not shrink
@@ -214,9 +214,9 @@ def initialise(fitter: Fitter, model: BodyModel, views, sils, cams, up, shape, c
         memory.update(shape, HULL_HEIGHT_WEIGHT * np.outer(g, g))
     for r in kept:
         r = fitter.fit(views, r.params, None, shape=fit_shape, iterations=config.init_iterations)
-        r, _ = search_arms(fitter, model, views, cams, masks, r, n_it)
+        r, mismatch = search_arms(fitter, model, views, cams, masks, r, n_it)
         if config.init_leg_search and not hull.legs_missed:
-            r, _ = search_legs(fitter, model, views, cams, masks, r, n_it)
+            r, _ = search_legs(fitter, model, views, cams, masks, r, n_it, score=mismatch)
         finished.append(fitter.fit(views, r.params, memory, shape=fit_shape, iterations=config.init_iterations))
     return min(finished, key=score)
 
