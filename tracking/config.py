@@ -30,6 +30,8 @@ class TrackConfig:
     init_iterations: fit steps of each first-frame start; init_headings: headings tried at the first frame;
         init_candidates: the best this many of them (distinct by > 30 degrees) are fitted with the shape.
         init_leg_search: then each candidate's legs are searched too (``arms.search_legs``).
+    legs_unseen: in a fit with shape, the leg contours of a camera whose silhouette ends above the feet of
+        the expected body while another camera's reaches them are left out (``tracking.unseen``).
     lost_px: a frame whose mean contour error exceeds this (px) is flagged "poor".
     reinit_after: this many poor frames in a row re-initialise (the search competes with the tracked fit);
         reinit_backoff_max: each attempt that leaves the track poor doubles the streak the next one
@@ -83,6 +85,7 @@ class TrackConfig:
     init_headings: int = 8
     init_candidates: int = 3
     init_leg_search: bool = True
+    legs_unseen: bool = True
     lost_px: float = 5.0
     reinit_after: int = 3
     reinit_backoff_max: int = 48

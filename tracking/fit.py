@@ -31,6 +31,7 @@ moves by more than ``gate_joint_deg`` in this step do not inform the shape.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -268,6 +269,8 @@ class Fitter:
         self.topo: EdgeTopology = edge_topology(proxy_faces, self.proxy_vids.size)
         self.proxy_rest_normals = vertex_normals(model.mean[self.proxy_vids], self.topo.faces)
         self.lower, self.upper = model.lower_upper()
+        legs = [c[0] for c in model.roles.legs]
+        self.leg_joint = model.descendants[legs].any(axis=0) if legs else np.zeros(model.n_joints, bool)  # (J,)
         L = model.layout
         self.n_pose = L.n_pose
         has_child = np.zeros(model.n_joints, dtype=bool)
@@ -421,10 +424,12 @@ class Fitter:
 
     # ------------------------------------------------------------- the fit
     def fit(self, views: list[View], params0: np.ndarray, memory: ShapeMemory | None = None, *, shape: bool,
-            iterations: int | None = None, prediction: np.ndarray | None = None) -> FitResult:
+            iterations: int | None = None, prediction: np.ndarray | None = None,
+            legs_unseen: dict[int, float] | None = None) -> FitResult:
         """Fit one frame from ``params0`` (P,), the shape too when ``shape``; ``iterations`` (default
         ``config.iterations``); ``prediction`` (P,) is the pose the temporal prior pulls towards (default
-        ``params0``)."""
+        ``params0``); ``legs_unseen`` (view index -> image row, ``tracking.unseen``): leg contour rows of those
+        views below that row are left out."""
         cfg = self.config
         m = self.model
         do_shape = shape and m.n_shape > 0
@@ -434,7 +439,7 @@ class Fitter:
                         self.rest_prior, cfg.shape_prior, memory if do_shape else None, self.n_pose)
         stack, fields = self.stacks(views)
         kin = m.kinematics(x)
-        corr = self.correspondences(m.skin(kin, self.proxy), views, stack)
+        corr = self._without_legs(self.correspondences(m.skin(kin, self.proxy), views, stack), kin, views, legs_unseen)
         ev = self.residuals(kin, corr, fields, priors)
         mu = cfg.damping
         steps = it = 0
@@ -456,7 +461,7 @@ class Fitter:
             else:
                 mu *= 8.0
             if cfg.refresh and it % cfg.refresh == 0 and it < n_iter:
-                corr = self.correspondences(m.skin(kin, self.proxy), views, stack)
+                corr = self._without_legs(self.correspondences(m.skin(kin, self.proxy), views, stack), kin, views, legs_unseen)
                 ev = self.residuals(kin, corr, fields, priors)
                 ne = None
         err, pts = self.contour_error(ev, views)
@@ -488,6 +493,22 @@ class Fitter:
             to_model = float(np.minimum(along, np.sqrt(d2)).mean())
             err[c] = 0.5 * (to_image + to_model)
         return err, pts
+
+    def _without_legs(self, corr: Correspondences, kin: Kinematics, views: list[View],
+                      unseen: dict[int, float] | None) -> Correspondences:
+        """``corr`` with the rows of the views in ``unseen`` whose vertex lies on a leg (skinned mostly to a
+        leg joint) and is drawn below that view's row weighted 0: that silhouette lacks the legs there."""
+        if not unseen:
+            return corr
+        rows = np.flatnonzero(np.isin(corr.cam, list(unseen)) & self.leg_joint[corr.vertices.dominant_joint])
+        if rows.size == 0:
+            return corr
+        v = self.model.skin(kin, corr.vertices.take(rows)).vertices
+        off = np.zeros(corr.size, dtype=bool)
+        for c, cutoff in unseen.items():
+            sel = corr.cam[rows] == c
+            off[rows[sel]] = views[c].camera.project(v[sel])[0][:, 1] > cutoff
+        return dataclasses.replace(corr, row_weight=np.where(off, 0.0, corr.row_weight))
 
     def _step(self, ne: NormalEquations, ev: Evaluation, mu: float, do_shape: bool, priors: Priors):
         """One damped Gauss-Newton step (P,) and this frame's shape information (t, t) (or None)."""

@@ -19,6 +19,7 @@ from .config import TrackConfig
 from .fit import Fitter
 from .floorcheck import floor_usable
 from .silhouette import Silhouette
+from .unseen import legs_unseen
 
 
 # the floor: the plane through the world origin perpendicular to up (the calibration convention of
@@ -217,7 +218,9 @@ def initialise(fitter: Fitter, model: BodyModel, views, sils, cams, up, shape, c
         r, mismatch = search_arms(fitter, model, views, cams, masks, r, n_it)
         if config.init_leg_search and not hull.legs_missed:
             r, _ = search_legs(fitter, model, views, cams, masks, r, n_it, score=mismatch)
-        finished.append(fitter.fit(views, r.params, memory, shape=fit_shape, iterations=config.init_iterations))
+        unseen = legs_unseen(fitter, r.params, cams, sils) if fit_shape and config.legs_unseen else {}
+        finished.append(fitter.fit(views, r.params, memory, shape=fit_shape, iterations=config.init_iterations,
+                                   legs_unseen=unseen))
     return min(finished, key=score)
 
 

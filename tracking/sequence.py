@@ -52,6 +52,7 @@ from .outputs import (OWNED_OUTPUTS, FrameRecord, NoShapeComparison, TrackFailur
 from .refine import refine
 from .rig import Rig, open_rig
 from .silhouette import Silhouette
+from .unseen import legs_unseen
 
 
 @dataclass
@@ -98,6 +99,8 @@ class Tracker:
         self.frame = 0
         self.rois: dict[str, tuple[int, int, int, int]] = {}  # camera -> where to look for the person next
         self.mismatch: collections.deque = collections.deque(maxlen=8)  # silhouette mismatch of recent rechecks
+        self.unseen: dict[int, float] = {}  # cameras whose silhouette lacked the legs at the last frame (tracking.unseen)
+        self.left_out: dict[int, float] = {}  # ... and at this one: their leg contours below that row left out
 
     def process(self, images: dict, flags: list | None = None) -> FrameResult:
         """Track one frame from its images (camera name -> (H, W, 3) uint8 or None)."""
@@ -125,6 +128,8 @@ class Tracker:
             status, res, turn = self._start(f, views, sils, memory, shape_on, flags)
         else:
             res, turn = self._follow(f, views, sils, memory, shape_on)
+            flags += [f"{self.cams[c].name}: the silhouette lacks the legs below row {y:.0f}; their contours there were "
+                      "left out" for c, y in self.left_out.items()]
         if status == "lost":
             self.need_init = self.lost = True
             self.orientation.drop()
@@ -169,6 +174,7 @@ class Tracker:
                 flags.append("the re-initialisation did not explain the silhouettes better; kept the track")
                 return "tracked", followed, turn
         turn = self.orientation.start(f, views, sils, res)
+        self.unseen = legs_unseen(self.fitter, turn.res.params, self.cams, sils) if shape_on and config.legs_unseen else {}
         self.mismatch.clear()
         self.mismatch.append(turn.score)
         self.prev = turn.res.params
@@ -187,7 +193,13 @@ class Tracker:
         """(fit, orientation turn) of a tracked frame: predict, fit, every few frames the arm check, then
         the orientation step (which may switch the track to its depth reflection)."""
         config, fitter = self.config, self.fitter
-        res = fitter.fit(views, self._prediction(), memory, shape=shape_on)
+        pred = self._prediction()
+        unseen = legs_unseen(fitter, pred, self.cams, sils) if shape_on and config.legs_unseen else {}
+        # left out only when that camera lacked them at the previous frame too: a prediction a few cm off
+        # for one frame is not a silhouette without legs
+        self.left_out = {c: y for c, y in unseen.items() if c in self.unseen}
+        res = fitter.fit(views, pred, memory, shape=shape_on, legs_unseen=self.left_out)
+        self.unseen = unseen
         checked = config.recheck_every and f % config.recheck_every == 0
         rose = False
         if checked:
