@@ -179,7 +179,7 @@ def _arm_bits(fitter: Fitter) -> np.ndarray:
     return np.uint8(1) | (b[:, 0] & b[:, 1] & b[:, 2])
 
 
-def _arm_start(model: BodyModel, params: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _limb_start(model: BodyModel, params: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The asset pose (J, 3) of ``params``, its shape (t,) and the standing pose (J, 3) of that shape."""
     asset = model.asset
     L = model.layout
@@ -198,7 +198,7 @@ def mirrored_swing(model: BodyModel, params: np.ndarray) -> np.ndarray:
     """``params`` with both upper arms swung the other way about the standing pose (shoulder local x):
     the forward/backward ambiguity of a walk's arm swing seen by cameras in front or behind, where
     mending one arm at a time does not pay while the other is wrong too."""
-    pose, shape, rest = _arm_start(model, params)
+    pose, shape, rest = _limb_start(model, params)
     for chain in model.roles.arms:
         pose[chain[0], 0] = 2.0 * rest[chain[0], 0] - pose[chain[0], 0]
     return _clipped_params(model, params, pose, shape)
@@ -213,7 +213,7 @@ def arm_variants(model: BodyModel, params: np.ndarray, arm: int) -> list[np.ndar
     asset = model.asset
     chain = model.roles.arms[arm]
     s, elbow = chain[:2]
-    pose, shape, rest = _arm_start(model, params)
+    pose, shape, rest = _limb_start(model, params)
     lowers = lowering_sign(asset, None, pose, s, elbow, posed_joints(asset, None, pose))
     hanging = pose.copy()
     hanging[list(chain)] = rest[list(chain)]
@@ -241,7 +241,7 @@ def leg_variants(model: BodyModel, params: np.ndarray, leg: int) -> list[np.ndar
     axis = int(np.argmax(lim[knee, :, 1] - lim[knee, :, 0]))
     kbend = 1.0 if abs(lim[knee, axis, 1]) > abs(lim[knee, axis, 0]) else -1.0
     hflex = 1.0 if abs(lim[hip, axis, 1]) > abs(lim[hip, axis, 0]) else -1.0
-    pose, shape, _ = _arm_start(model, params)
+    pose, shape, _ = _limb_start(model, params)
     out = []
     for h, k in ((0.0, 0.0), (0.5, 0.3), (-0.4, 0.6), (0.4, 1.2)):
         p = pose.copy()

@@ -184,14 +184,14 @@ def initialise(fitter: Fitter, model: BodyModel, views, sils, cams, up, shape, c
     fitted with the shape, its arms searched (``arms.search_arms``), then its legs (``arms.search_legs``;
     not when a camera misses the legs: those silhouettes do not show where they are) and refined; the
     best of those by silhouette overlap. When a camera misses the legs (``Hull.legs_missed``) this
-    frame's silhouettes do not inform the shape: it stays the one of the hull's height (fitted, those silhouettes shrank the
-    body again, 1.618 -> 1.438 m on c2-03-hop-studio of ``scripts/eval_tracking_suite.py``), and the
-    start's height (the hull's; a re-initialisation's, the track's) joins the shape ``memory``
-    (``HULL_HEIGHT_WEIGHT``, along the height's gradient only), so the first tracked frames do not shrink
-    it at once (1.618 -> 1.548 m at frame 2 with an empty memory). A brief fit's overlap ranks the
-    headings poorly while an arm is raised or swung (the standing start has it hanging), the two best are
-    often each other's front/back reflection, and
-    before the last refinement two candidates can still tie (dev-studio-2cam: 0.263 / 0.265 after the
+    frame's silhouettes do not inform the shape: it stays the one of the hull's height (fitted, those
+    silhouettes shrank the body again, 1.618 -> 1.438 m on c2-03-hop-studio of
+    ``scripts/eval_tracking_suite.py``), and the start's height (the hull's; a re-initialisation's, the
+    track's) joins the shape ``memory`` (``HULL_HEIGHT_WEIGHT``, along the height's gradient only), so the
+    first tracked frames do not shrink it at once (1.618 -> 1.548 m at frame 2 with an empty memory). A
+    brief fit's overlap ranks the headings poorly while an arm is raised or swung (the standing start has
+    it hanging), the two best are often each other's front/back reflection, and before the last
+    refinement two candidates can still tie (dev-studio-2cam: 0.263 / 0.265 after the
     arm search, 0.271 / 0.214 after it, the second one right)."""
     hull = visual_hull(cams, sils, up)
     if hull is None:

@@ -100,7 +100,6 @@ class Tracker:
         self.rois: dict[str, tuple[int, int, int, int]] = {}  # camera -> where to look for the person next
         self.mismatch: collections.deque = collections.deque(maxlen=8)  # silhouette mismatch of recent rechecks
         self.unseen: dict[int, float] = {}  # cameras whose silhouette lacked the legs at the last frame (tracking.unseen)
-        self.left_out: dict[int, float] = {}  # ... and at this one: their leg contours below that row left out
 
     def process(self, images: dict, flags: list | None = None) -> FrameResult:
         """Track one frame from its images (camera name -> (H, W, 3) uint8 or None)."""
@@ -127,9 +126,7 @@ class Tracker:
         elif self.need_init or self.x is None:
             status, res, turn = self._start(f, views, sils, memory, shape_on, flags)
         else:
-            res, turn = self._follow(f, views, sils, memory, shape_on)
-            flags += [f"{self.cams[c].name}: the silhouette lacks the legs below row {y:.0f}; their contours there were "
-                      "left out" for c, y in self.left_out.items()]
+            res, turn = self._follow(f, views, sils, memory, shape_on, flags)
         if status == "lost":
             self.need_init = self.lost = True
             self.orientation.drop()
@@ -168,9 +165,11 @@ class Tracker:
             self.bad_streak = 0
             self.reinit_streak = min(2 * self.reinit_streak, config.reinit_backoff_max)
             masks = half_masks(sils)
-            followed, turn = self._follow(f, views, sils, memory, shape_on)
+            noted: list[str] = []  # the followed fit's flags, reported only if it is kept
+            followed, turn = self._follow(f, views, sils, memory, shape_on, noted)
             if silhouette_mismatch(self.fitter, followed.params, self.cams, masks) <= \
                     silhouette_mismatch(self.fitter, res.params, self.cams, masks):
+                flags += noted
                 flags.append("the re-initialisation did not explain the silhouettes better; kept the track")
                 return "tracked", followed, turn
         turn = self.orientation.start(f, views, sils, res)
@@ -189,17 +188,20 @@ class Tracker:
             pred[L.pose] += self.config.velocity * (self.x[L.pose] - self.prev[L.pose])
         return np.clip(pred, self.fitter.lower, self.fitter.upper)
 
-    def _follow(self, f: int, views, sils, memory, shape_on: bool):
+    def _follow(self, f: int, views, sils, memory, shape_on: bool, flags: list):
         """(fit, orientation turn) of a tracked frame: predict, fit, every few frames the arm check, then
-        the orientation step (which may switch the track to its depth reflection)."""
+        the orientation step (which may switch the track to its depth reflection); ``flags`` gets a line per
+        camera whose leg contours were left out (``tracking.unseen``)."""
         config, fitter = self.config, self.fitter
         pred = self._prediction()
         unseen = legs_unseen(fitter, pred, self.cams, sils) if shape_on and config.legs_unseen else {}
         # left out only when that camera lacked them at the previous frame too: a prediction a few cm off
         # for one frame is not a silhouette without legs
-        self.left_out = {c: y for c, y in unseen.items() if c in self.unseen}
-        res = fitter.fit(views, pred, memory, shape=shape_on, legs_unseen=self.left_out)
+        left_out = {c: y for c, y in unseen.items() if c in self.unseen}
+        res = fitter.fit(views, pred, memory, shape=shape_on, legs_unseen=left_out)
         self.unseen = unseen
+        flags += [f"{self.cams[c].name}: the silhouette lacks the legs below row {y:.0f}; their contours there were "
+                  "left out" for c, y in left_out.items()]
         checked = config.recheck_every and f % config.recheck_every == 0
         rose = False
         if checked:
