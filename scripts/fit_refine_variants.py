@@ -49,8 +49,8 @@ def finish(template, warped, scan, cfg):
     return v
 
 
-def patched(model, template, scan, target, reg_config, config, given):
-    out = orig_refine(model, template, scan, target, reg_config, config, given)
+def patched(model, template, scan, target, reg_config, config, given, correct=None):
+    out = orig_refine(model, template, scan, target, reg_config, config, given, correct)
     res = {"A": out[0], "model": template.vertices}
     lmA = scan.query.closest(template.landmarks_of(out[0])).points
     base = RegistrationConfig(crotch_landmark=False, threads=1)
