@@ -7,7 +7,8 @@ fits ``raw_*`` of ``track.npz`` and the frames' status in ``metrics.json``) with
 excursions' turn rate) (``tracking.refine.refine``; the shape is
 left per frame here, so only the smoothing is compared) and prints per set (camera count x plain/studio)
 the exact joint error (mean over frames, averaged over the sequences; the worst sequence; the mean 95th
-percentile), swapped and limb-swapped frames, and the refinement's CPU ms per frame (mean, max).
+percentile, and how many sequences have a 95th percentile above twice their own mean), swapped, limb-swapped
+and mirrored-swing frames, and the refinement's CPU ms per frame (mean, max).
 
 Usage:
     python scripts/eval_refine.py [--out /tmp/statbody-suite] [--label default] [--mode shape]
@@ -73,7 +74,7 @@ def main(argv=None) -> int:
         def measure(params):
             joints = np.stack([model.kinematics(p).pos for p in np.nan_to_num(params)])
             acc = joint_accuracy(joints, asset.joint_names, gt["joints"], gt["joint_names"], "exact")
-            return acc.mean_mm, acc.p95_mm, acc.swapped_frames, acc.limb_swapped_frames
+            return acc.mean_mm, acc.p95_mm, acc.swapped_frames, acc.limb_swapped_frames, acc.swing_mirrored_frames
 
         row = {"per_frame_fits": measure(raw)}
         for c, o, t in settings:
@@ -85,16 +86,18 @@ def main(argv=None) -> int:
     for key, rs in sorted(rows.items()):
         report[key] = {}
         for name in rs[0]:
-            v = np.array([r[name][:4] for r in rs])
+            v = np.array([r[name][:5] for r in rs])
             entry = {"sequences": len(rs), "joint_error_mm_mean": float(v[:, 0].mean()), "joint_error_mm_worst": float(v[:, 0].max()),
                      "joint_error_mm_p95_mean": float(v[:, 1].mean()), "swapped_frames": int(v[:, 2].sum()),
-                     "limb_swapped_frames": int(v[:, 3].sum())}
-            if len(rs[0][name]) > 4:
-                ms = np.array([r[name][4] for r in rs])
+                     "limb_swapped_frames": int(v[:, 3].sum()), "swing_mirrored_frames": int(v[:, 4].sum()),
+                     "sequences_p95_over_2x_mean": int(np.sum(v[:, 1] > 2.0 * v[:, 0]))}
+            if len(rs[0][name]) > 5:
+                ms = np.array([r[name][5] for r in rs])
                 entry.update(ms_per_frame_mean=float(ms.mean()), ms_per_frame_max=float(ms.max()))
             report[key][name] = entry
             print(f"{key:14s} {name:16s} joints {entry['joint_error_mm_mean']:6.2f} mm (worst {entry['joint_error_mm_worst']:6.1f}, "
-                  f"p95 {entry['joint_error_mm_p95_mean']:6.1f}) swapped {entry['swapped_frames']:3d} limb {entry['limb_swapped_frames']:3d}"
+                  f"p95 {entry['joint_error_mm_p95_mean']:6.1f}, over 2x mean {entry['sequences_p95_over_2x_mean']:2d}) swapped {entry['swapped_frames']:3d} "
+                  f"limb {entry['limb_swapped_frames']:3d} mirrored {entry['swing_mirrored_frames']:3d}"
                   + (f" | {entry['ms_per_frame_mean']:.3f} ms/frame (max {entry['ms_per_frame_max']:.3f})" if "ms_per_frame_mean" in entry else ""),
                   flush=True)
     if args.json:
