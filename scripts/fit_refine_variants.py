@@ -4,7 +4,7 @@
     python scripts/fit_refine_variants.py [IDS] [VARIANTS] [OUT_JSON] [FIT_OPTIONS_JSON]
     e.g. python scripts/fit_refine_variants.py 20-29 C,E build/bench/variants.json '{}'
 
-Needs a ``scripts/bench_fit.py --work build/bench`` folder (its model, and ``register``'s registrations of the
+Needs a ``scripts/bench_fit.py --work build/bench`` folder (``WORK=DIR`` for another; its model, and ``register``'s registrations of the
 scans, REGDIR relative to it, default register/registrations; model/registrations for the training scans).
 Each scan is fitted once (``FitConfig(**FIT_OPTIONS)``, the scan alone); after fit's own refinement ("A")
 the variants start from the same model fit: C = ``register``'s warp from the asset's mean body through A's
@@ -33,7 +33,13 @@ from shapemodel.io import ScanFrame  # noqa: E402
 from shapemodel.registration import RegistrationConfig, fit_surface, fit_warp, project_onto_scan  # noqa: E402
 
 data = REPO.parent / "shared/bodyscans/dev"
+if len(sys.argv) > 1 and sys.argv[1] in ("-h", "--help"):
+    print(__doc__)
+    sys.exit(0)
 work = Path(os.environ.get("WORK", REPO / "build/bench"))
+if not (work / "model/body.npz").is_file():
+    sys.exit(f"{work}: no benchmark folder (model/body.npz); run `python scripts/bench_fit.py --work {work}` first "
+             "or point WORK at one")
 asset = formats.load_asset(work / "model/body.npz")
 names = [str(n) for n in asset.landmark_names]
 test = bf.ids_from(sys.argv[1] if len(sys.argv) > 1 else "20-29")
