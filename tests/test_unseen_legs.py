@@ -75,7 +75,6 @@ def test_the_shape_does_not_shorten_to_a_silhouette_without_feet(frame):
     assert naive < whole - 0.02 and abs(kept - whole) < 0.01, (naive, kept, whole)  # measured 1.544 / 1.574 / 1.575 m
 
 
-
 def test_a_body_drawn_short_still_finds_the_camera_without_feet(frame):
     """The other camera's silhouette reaching below the body drawn at the frame's pose (here 5 cm too high:
     a prediction or start too short) shows the legs all the more: the camera without its feet is found."""

@@ -19,9 +19,9 @@ AGREE_FRACTION = 0.01
 
 def legs_unseen(fitter: Fitter, params: np.ndarray, cams: list[Camera], sils: list) -> dict[int, float]:
     """The cameras whose silhouette ends above the feet of the body at ``params`` (P,) (the fitter's proxy
-    mesh; the frame's prediction or the start's pose) while another camera's reaches them (or lower): camera index ->
-    the image row (px) below which that camera does not show the legs (its silhouette's lowest row, less
-    ``AGREE_FRACTION`` of the body's drawn height)."""
+    mesh; the frame's prediction or the start's pose) while another camera's reaches them (or lower):
+    camera index -> the image row (px) below which that camera does not show the legs (its silhouette's
+    lowest row, less ``AGREE_FRACTION`` of the body's drawn height)."""
     model = fitter.model
     v = model.skin(model.kinematics(params), fitter.proxy).vertices
     gaps, cutoffs = {}, {}
