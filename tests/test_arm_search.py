@@ -73,9 +73,8 @@ def test_the_truth_is_kept(stride):
 
 def test_both_arms_swung_the_wrong_way_come_back(stride):
     before, after, err0, err1, kept = _search(stride, mirrored_swing(stride[1], stride[6]))
-    assert not kept and after < 0.85 * before
+    assert not kept and after < SEARCH_GAIN * before
     assert err0 > 50.0 and err1 < 25.0, (err0, err1)  # measured: 62.0 -> 15.3 mm
-
 
 
 def test_the_start_leg_search_keeps_the_truth(stride):
